@@ -1,0 +1,233 @@
+"""The run registry (DESIGN.md §7): one SQLite file, written through sqlite-utils.
+
+Tables ``runs``, ``artifacts``, ``episodes``, ``decisions`` (the public contract)
+plus ``metrics`` (training curves) and ``difftetris_meta`` (marks the file as ours).
+WAL mode and a busy timeout let several processes write; every episode's rows go
+in one short transaction, so a killed process keeps every finished episode.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import json
+import os
+import sqlite3
+import subprocess
+import uuid
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import sqlite_utils
+
+from . import __version__
+from .errors import UserError
+
+SCHEMA_VERSION = "1"
+BUSY_TIMEOUT_S = 60.0
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS difftetris_meta (key TEXT PRIMARY KEY, value TEXT);
+CREATE TABLE IF NOT EXISTS runs (
+    run_id TEXT PRIMARY KEY, command TEXT NOT NULL, label TEXT, config TEXT NOT NULL,
+    config_hash TEXT NOT NULL, version TEXT NOT NULL, git_commit TEXT, status TEXT NOT NULL,
+    started_at TEXT NOT NULL, finished_at TEXT, error TEXT
+);
+CREATE TABLE IF NOT EXISTS artifacts (
+    path TEXT NOT NULL, sha256 TEXT NOT NULL, kind TEXT NOT NULL, run_id TEXT, meta TEXT,
+    created_at TEXT
+);
+CREATE TABLE IF NOT EXISTS episodes (
+    run_id TEXT NOT NULL, episode INTEGER NOT NULL, seed INTEGER NOT NULL,
+    score INTEGER NOT NULL, lines INTEGER NOT NULL, steps INTEGER NOT NULL,
+    termination TEXT NOT NULL, PRIMARY KEY (run_id, episode)
+);
+CREATE TABLE IF NOT EXISTS decisions (
+    run_id TEXT NOT NULL, episode INTEGER NOT NULL, step INTEGER NOT NULL,
+    piece INTEGER NOT NULL, next_piece INTEGER NOT NULL, board BLOB NOT NULL,
+    action INTEGER NOT NULL, chosen INTEGER NOT NULL, n_usable INTEGER NOT NULL,
+    masked_fraction REAL NOT NULL, rollout_scores BLOB NOT NULL, dqn_values BLOB,
+    regret REAL NOT NULL, latency_ms REAL NOT NULL, lines INTEGER NOT NULL,
+    points INTEGER NOT NULL, PRIMARY KEY (run_id, episode, step)
+);
+CREATE TABLE IF NOT EXISTS metrics (
+    run_id TEXT NOT NULL, step INTEGER NOT NULL, key TEXT NOT NULL, value REAL
+);
+CREATE INDEX IF NOT EXISTS metrics_run ON metrics (run_id, key);
+"""
+OUR_TABLES = {"difftetris_meta", "runs", "artifacts", "episodes", "decisions", "metrics"}
+
+DECISION_COLUMNS = (
+    "run_id", "episode", "step", "piece", "next_piece", "board", "action", "chosen",
+    "n_usable", "masked_fraction", "rollout_scores", "dqn_values", "regret", "latency_ms",
+    "lines", "points",
+)
+
+
+def utc_now() -> str:
+    return _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds").replace("+00:00", "Z")
+
+
+def canonical_json(obj: Any) -> str:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str)
+
+
+def config_hash(config: dict[str, Any]) -> str:
+    """sha256 (first 16 hex) of the canonical JSON of ``config``."""
+    return hashlib.sha256(canonical_json(config).encode()).hexdigest()[:16]
+
+
+def sha256_file(path: str | os.PathLike) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def git_commit() -> str | None:
+    """The commit of the checkout the package runs from, or None when unknown."""
+    here = Path(__file__).resolve().parent
+    try:
+        out = subprocess.run(
+            ["git", "-C", str(here), "rev-parse", "HEAD"], capture_output=True, text=True,
+            timeout=5, check=False,
+        )
+    except (OSError, subprocess.SubprocessError):
+        return None
+    commit = out.stdout.strip()
+    return commit if out.returncode == 0 and len(commit) == 40 else None
+
+
+def new_run_id(command: str) -> str:
+    stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%S")
+    return f"{command}-{stamp}-{uuid.uuid4().hex[:6]}"
+
+
+def check_db_path(path: str | os.PathLike) -> Path:
+    """Refuse a path that cannot be our registry, before anything is written."""
+    p = Path(path)
+    if p.is_dir():
+        raise UserError(f"--db {p} is a directory, not an SQLite file")
+    if p.exists() and p.stat().st_size > 0:
+        with open(p, "rb") as f:
+            if f.read(16) != b"SQLite format 3\x00":
+                raise UserError(f"--db {p} is not an SQLite database")
+    elif not p.parent.exists():
+        raise UserError(f"--db {p}: folder {p.parent} does not exist")
+    return p
+
+
+class Registry:
+    """A handle on one ``runs.db``."""
+
+    def __init__(self, path: str | os.PathLike, create: bool = True):
+        self.path = check_db_path(path)
+        if not create and not self.path.exists():
+            raise UserError(f"registry {self.path} does not exist; run an eval first")
+        try:
+            conn = sqlite3.connect(str(self.path), timeout=BUSY_TIMEOUT_S)
+            self.db = sqlite_utils.Database(conn)
+            names = set(self.db.table_names())
+        except sqlite3.DatabaseError as exc:
+            raise UserError(f"--db {self.path} is not a readable SQLite database ({exc})") from None
+        foreign = sorted(n for n in names - OUR_TABLES if not n.startswith("sqlite_"))
+        if foreign:
+            raise UserError(
+                f"--db {self.path} is not a DiffTetris registry (it has tables: "
+                f"{', '.join(foreign[:5])}); pass another --db path"
+            )
+        if create:
+            self._retry(lambda: self.db.conn.execute("PRAGMA journal_mode=WAL"))
+            self._retry(lambda: self.db.executescript(_SCHEMA))
+            self._retry(lambda: self.db.execute(
+                "INSERT OR IGNORE INTO difftetris_meta (key, value) VALUES ('schema_version', ?)",
+                [SCHEMA_VERSION]))
+            self.db.conn.commit()
+
+    def _retry(self, fn):
+        import time
+
+        for attempt in range(200):
+            try:
+                return fn()
+            except sqlite3.OperationalError as exc:
+                if "locked" not in str(exc) or attempt == 199:
+                    raise
+                time.sleep(0.05)
+        return None
+
+    def close(self) -> None:
+        self.db.conn.close()
+
+    # ------------------------------------------------------------------ runs
+    def start_run(self, command: str, config: dict[str, Any], label: str | None = None,
+                  hash_config: dict[str, Any] | None = None) -> str:
+        run_id = new_run_id(command)
+        row = {
+            "run_id": run_id, "command": command, "label": label,
+            "config": canonical_json(config),
+            "config_hash": config_hash(hash_config if hash_config is not None else config),
+            "version": __version__, "git_commit": git_commit(), "status": "running",
+            "started_at": utc_now(), "finished_at": None, "error": None,
+        }
+        with self.db.atomic():
+            self.db["runs"].insert(row)
+        return run_id
+
+    def set_status(self, run_id: str, status: str, error: str | None = None) -> None:
+        finished = None if status == "running" else utc_now()
+        with self.db.atomic():
+            self.db.execute(
+                "UPDATE runs SET status = ?, finished_at = ?, error = ? WHERE run_id = ?",
+                [status, finished, error, run_id])
+
+    def get_run(self, run_id: str) -> dict[str, Any] | None:
+        rows = list(self.db.query("SELECT * FROM runs WHERE run_id = ?", [run_id]))
+        return rows[0] if rows else None
+
+    def runs(self, command: str | None = None) -> list[dict[str, Any]]:
+        if command is None:
+            return list(self.db.query("SELECT * FROM runs ORDER BY started_at, rowid"))
+        return list(self.db.query(
+            "SELECT * FROM runs WHERE command = ? ORDER BY started_at, rowid", [command]))
+
+    # ------------------------------------------------------------------ artifacts / metrics
+    def add_artifact(self, path: str | os.PathLike, kind: str, run_id: str | None,
+                     meta: dict[str, Any] | None = None) -> str:
+        digest = sha256_file(path)
+        with self.db.atomic():
+            self.db["artifacts"].insert({
+                "path": str(Path(path).resolve()), "sha256": digest, "kind": kind,
+                "run_id": run_id, "meta": canonical_json(meta or {}), "created_at": utc_now(),
+            })
+        return digest
+
+    def add_metrics(self, run_id: str, step: int, values: dict[str, float]) -> None:
+        rows = [{"run_id": run_id, "step": int(step), "key": k, "value": float(v)}
+                for k, v in values.items()]
+        with self.db.atomic():
+            self.db["metrics"].insert_all(rows)
+
+    # ------------------------------------------------------------------ episodes
+    def finished_episodes(self, run_id: str) -> set[int]:
+        return {r["episode"] for r in self.db.query(
+            "SELECT episode FROM episodes WHERE run_id = ?", [run_id])}
+
+    def discard_partial(self, run_id: str) -> int:
+        """Delete decisions of episodes that have no episodes row (never finished)."""
+        with self.db.atomic():
+            cur = self.db.execute(
+                "DELETE FROM decisions WHERE run_id = ? AND episode NOT IN "
+                "(SELECT episode FROM episodes WHERE run_id = ?)", [run_id, run_id])
+        return cur.rowcount
+
+    def write_episode(self, episode_row: dict[str, Any], decision_rows: Iterable[dict]) -> None:
+        """One transaction: the episode's decisions and its episodes row."""
+        def write():
+            with self.db.atomic():
+                self.db["decisions"].insert_all(decision_rows, batch_size=500)
+                self.db["episodes"].insert(episode_row)
+        decision_rows = list(decision_rows)
+        self._retry(write)
