@@ -51,10 +51,11 @@ class Decision:
 
 def decision_regret(rollout_scores: np.ndarray, chosen: int) -> float:
     """max over usable candidates of the rollout score minus the chosen one's (0 if none)."""
-    usable = np.isfinite(rollout_scores)
-    if not usable.any() or not np.isfinite(rollout_scores[chosen]):
+    scores = np.asarray(rollout_scores, dtype=np.float64)
+    usable = np.isfinite(scores)
+    if not usable.any() or not usable[chosen]:
         return 0.0
-    return float(rollout_scores[usable].max() - rollout_scores[chosen])
+    return float(scores[usable].max() - scores[chosen])
 
 
 class ExpertPlanner:

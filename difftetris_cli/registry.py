@@ -2,8 +2,13 @@
 
 Tables ``runs``, ``artifacts``, ``episodes``, ``decisions`` (the public contract)
 plus ``metrics`` (training curves) and ``difftetris_meta`` (marks the file as ours).
-WAL mode and a busy timeout let several processes write; every episode's rows go
-in one short transaction, so a killed process keeps every finished episode.
+WAL mode and a busy timeout let several processes write. Every write is one short
+``BEGIN IMMEDIATE`` transaction (the write lock is taken up front, so a writer waits
+for another instead of failing with "database is locked" on a lock upgrade), retried
+if the busy timeout ever runs out. An episode's ``episodes`` row and the last of its
+decisions go in one transaction, so a killed process keeps every finished episode;
+decisions of an unfinished episode (written as it plays) have no ``episodes`` row and
+are discarded when the run is resumed.
 """
 
 from __future__ import annotations
@@ -14,8 +19,9 @@ import json
 import os
 import sqlite3
 import subprocess
+import time
 import uuid
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +32,9 @@ from .errors import UserError
 
 SCHEMA_VERSION = "1"
 BUSY_TIMEOUT_S = 60.0
+"""How long one statement waits for another process's write lock."""
+LOCK_RETRIES = 20
+"""Whole transactions retried after a busy timeout (about 20 minutes of waiting in all)."""
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS difftetris_meta (key TEXT PRIMARY KEY, value TEXT);
@@ -128,35 +137,75 @@ class Registry:
             raise UserError(f"registry {self.path} does not exist; run an eval first")
         try:
             conn = sqlite3.connect(str(self.path), timeout=BUSY_TIMEOUT_S)
+        except sqlite3.Error as exc:
+            raise UserError(f"--db {self.path} cannot be opened ({exc})") from None
+        try:
             self.db = sqlite_utils.Database(conn)
-            names = set(self.db.table_names())
+            names = set(self._retry(self.db.table_names))
+            self._check_ours(names, create)
+            # Safe in WAL mode: a crashed process loses nothing committed (only a power
+            # cut can roll back the last commits); commits then need no fsync each.
+            conn.execute("PRAGMA synchronous=NORMAL")
+            if create:
+                self._retry(lambda: conn.execute("PRAGMA journal_mode=WAL"))
+                self._retry(lambda: self.db.executescript(_SCHEMA))
+                self._write(lambda: self.db.execute(
+                    "INSERT OR IGNORE INTO difftetris_meta (key, value) "
+                    "VALUES ('schema_version', ?)", [SCHEMA_VERSION]))
         except sqlite3.DatabaseError as exc:
+            conn.close()
             raise UserError(f"--db {self.path} is not a readable SQLite database ({exc})") from None
+        except BaseException:
+            conn.close()
+            raise
+
+    def _check_ours(self, names: set[str], create: bool) -> None:
         foreign = sorted(n for n in names - OUR_TABLES if not n.startswith("sqlite_"))
         if foreign:
             raise UserError(
                 f"--db {self.path} is not a DiffTetris registry (it has tables: "
                 f"{', '.join(foreign[:5])}); pass another --db path"
             )
-        if create:
-            self._retry(lambda: self.db.conn.execute("PRAGMA journal_mode=WAL"))
-            self._retry(lambda: self.db.executescript(_SCHEMA))
-            self._retry(lambda: self.db.execute(
-                "INSERT OR IGNORE INTO difftetris_meta (key, value) VALUES ('schema_version', ?)",
-                [SCHEMA_VERSION]))
-            self.db.conn.commit()
+        if not create and "runs" not in names:
+            raise UserError(f"registry {self.path} is empty (no runs recorded); run an eval "
+                            "first")
 
-    def _retry(self, fn):
-        import time
-
-        for attempt in range(200):
+    def _retry(self, fn: Callable[[], Any]) -> Any:
+        """``fn()``, again after a short pause while the database stays locked."""
+        for attempt in range(LOCK_RETRIES + 1):
             try:
                 return fn()
             except sqlite3.OperationalError as exc:
-                if "locked" not in str(exc) or attempt == 199:
+                if "locked" not in str(exc) and "busy" not in str(exc):
                     raise
-                time.sleep(0.05)
+                if attempt == LOCK_RETRIES:
+                    raise UserError(f"registry {self.path} stayed locked by another process "
+                                    f"for over {LOCK_RETRIES * BUSY_TIMEOUT_S / 60:.0f} "
+                                    "minutes; try again later") from None
+                time.sleep(0.05 * (attempt + 1))
         return None
+
+    def _write(self, fn: Callable[[], Any]) -> Any:
+        """Run ``fn`` in one ``BEGIN IMMEDIATE`` transaction (retried whole when locked).
+
+        sqlite-utils' own ``atomic()`` blocks inside ``fn`` become savepoints.
+        """
+        conn = self.db.conn
+
+        def transaction():
+            conn.execute("BEGIN IMMEDIATE")
+            try:
+                out = fn()
+                conn.execute("COMMIT")
+            except BaseException:
+                if conn.in_transaction:
+                    conn.rollback()
+                raise
+            return out
+
+        if conn.in_transaction:  # a caller's transaction already holds the lock
+            return fn()
+        return self._retry(transaction)
 
     def close(self) -> None:
         self.db.conn.close()
@@ -172,16 +221,14 @@ class Registry:
             "version": __version__, "git_commit": git_commit(), "status": "running",
             "started_at": utc_now(), "finished_at": None, "error": None,
         }
-        with self.db.atomic():
-            self.db["runs"].insert(row)
+        self._write(lambda: self.db["runs"].insert(row))
         return run_id
 
     def set_status(self, run_id: str, status: str, error: str | None = None) -> None:
         finished = None if status == "running" else utc_now()
-        with self.db.atomic():
-            self.db.execute(
-                "UPDATE runs SET status = ?, finished_at = ?, error = ? WHERE run_id = ?",
-                [status, finished, error, run_id])
+        self._write(lambda: self.db.execute(
+            "UPDATE runs SET status = ?, finished_at = ?, error = ? WHERE run_id = ?",
+            [status, finished, error, run_id]))
 
     def get_run(self, run_id: str) -> dict[str, Any] | None:
         rows = list(self.db.query("SELECT * FROM runs WHERE run_id = ?", [run_id]))
@@ -197,18 +244,15 @@ class Registry:
     def add_artifact(self, path: str | os.PathLike, kind: str, run_id: str | None,
                      meta: dict[str, Any] | None = None) -> str:
         digest = sha256_file(path)
-        with self.db.atomic():
-            self.db["artifacts"].insert({
-                "path": str(Path(path).resolve()), "sha256": digest, "kind": kind,
-                "run_id": run_id, "meta": canonical_json(meta or {}), "created_at": utc_now(),
-            })
+        row = {"path": str(Path(path).resolve()), "sha256": digest, "kind": kind,
+               "run_id": run_id, "meta": canonical_json(meta or {}), "created_at": utc_now()}
+        self._write(lambda: self.db["artifacts"].insert(row))
         return digest
 
     def add_metrics(self, run_id: str, step: int, values: dict[str, float]) -> None:
         rows = [{"run_id": run_id, "step": int(step), "key": k, "value": float(v)}
                 for k, v in values.items()]
-        with self.db.atomic():
-            self.db["metrics"].insert_all(rows)
+        self._write(lambda: self.db["metrics"].insert_all(rows))
 
     # ------------------------------------------------------------------ episodes
     def finished_episodes(self, run_id: str) -> set[int]:
@@ -217,17 +261,46 @@ class Registry:
 
     def discard_partial(self, run_id: str) -> int:
         """Delete decisions of episodes that have no episodes row (never finished)."""
-        with self.db.atomic():
-            cur = self.db.execute(
-                "DELETE FROM decisions WHERE run_id = ? AND episode NOT IN "
-                "(SELECT episode FROM episodes WHERE run_id = ?)", [run_id, run_id])
+        cur = self._write(lambda: self.db.execute(
+            "DELETE FROM decisions WHERE run_id = ? AND episode NOT IN "
+            "(SELECT episode FROM episodes WHERE run_id = ?)", [run_id, run_id]))
         return cur.rowcount
 
-    def write_episode(self, episode_row: dict[str, Any], decision_rows: Iterable[dict]) -> None:
-        """One transaction: the episode's decisions and its episodes row."""
-        def write():
-            with self.db.atomic():
-                self.db["decisions"].insert_all(decision_rows, batch_size=500)
-                self.db["episodes"].insert(episode_row)
+    def write_decisions(self, decision_rows: Iterable[dict]) -> None:
+        """Decisions of an episode still being played (one transaction).
+
+        They have no ``episodes`` row yet: readers of finished episodes join on it, and
+        ``discard_partial`` removes them if the episode never finishes.
+        """
+        rows = list(decision_rows)
+        if rows:
+            self._write(lambda: self.db["decisions"].insert_all(rows, batch_size=500,
+                                                                replace=True))
+
+    def write_episode(self, episode_row: dict[str, Any], decision_rows: Iterable[dict],
+                      already_written: int = 0) -> None:
+        """One transaction: the episode's decisions and its episodes row.
+
+        ``decision_rows`` are all of the episode's decisions; the first
+        ``already_written`` of them were written by ``write_decisions`` while it played.
+        If the registry no longer holds exactly those (another process discarded them),
+        every decision of the episode is written again, so the episode is whole.
+        """
         decision_rows = list(decision_rows)
-        self._retry(write)
+        key = [episode_row["run_id"], episode_row["episode"]]
+
+        def write():
+            start = 0
+            if already_written:
+                have = self.db.execute(
+                    "SELECT COUNT(*) FROM decisions WHERE run_id = ? AND episode = ?",
+                    key).fetchone()[0]
+                if have == already_written:
+                    start = already_written
+                else:
+                    self.db.execute("DELETE FROM decisions WHERE run_id = ? AND episode = ?",
+                                    key)
+            self.db["decisions"].insert_all(decision_rows[start:], batch_size=500)
+            self.db["episodes"].insert(episode_row)
+
+        self._write(write)

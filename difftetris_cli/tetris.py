@@ -215,7 +215,7 @@ def heuristic_score(
 
 # --------------------------------------------------------------------------- the real game
 def episode_rng(seed: int, episode: int) -> np.random.Generator:
-    """The piece generator of episode ``episode`` of a run seeded ``seed`` (common random numbers)."""
+    """Piece generator of episode ``episode`` of a run seeded ``seed`` (common random numbers)."""
     return np.random.default_rng([int(seed), int(episode), 0x7E7])
 
 

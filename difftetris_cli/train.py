@@ -5,9 +5,15 @@ Each registers a run, writes its artifact, and records the artifact's sha256.
 
 from __future__ import annotations
 
+import json
+import math
+import os
 import time
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from .dataset import GenDataConfig, assemble, play_teacher_episode, save_dataset
 from .progress import make_progress
@@ -59,3 +65,173 @@ def run_gen_data(cfg: GenDataConfig, db: str) -> dict[str, Any]:
     registry.set_status(run_id, "complete")
     return {"run_id": run_id, "out": cfg.out, "sha256": digest, "windows": meta["windows"],
             "teacher": meta["teacher"], "kept_episodes": len(meta["kept"]["episode_ids"])}
+
+
+# ============================================================================ train-denoiser
+@dataclass
+class DenoiserTrainConfig:
+    data: str = "data/teacher.npz"
+    out: str = "data/denoiser.safetensors"
+    epochs: int = 10
+    batch_size: int = 256
+    lr: float = 3e-4
+    weight_decay: float = 0.01
+    grad_clip: float = 1.0
+    val_frac: float = 0.05
+    horizon: int | None = None
+    d_model: int = 128
+    n_layers: int = 4
+    n_heads: int = 4
+    d_ff: int = 512
+    dropout: float = 0.1
+    seed: int = 0
+    threads: int = 0
+    max_minutes: float | None = None
+
+
+def _split_by_episode(episode_ids: np.ndarray, val_frac: float, seed: int):
+    eps = np.unique(episode_ids)
+    rng = np.random.default_rng([seed, 17])
+    n_val = int(round(len(eps) * val_frac)) if val_frac > 0 else 0
+    if val_frac > 0 and len(eps) > 1:
+        n_val = max(1, min(n_val, len(eps) - 1))
+    val_eps = set(rng.permutation(eps)[:n_val].tolist())
+    is_val = np.isin(episode_ids, list(val_eps))
+    return np.flatnonzero(~is_val), np.flatnonzero(is_val)
+
+
+def _tensors(arrays: dict[str, np.ndarray], idx: np.ndarray, horizon: int):
+    import torch
+
+    return (
+        torch.from_numpy(arrays["boards"][idx].astype(np.float32)),
+        torch.from_numpy(arrays["pieces"][idx].astype(np.int64)),
+        torch.from_numpy(arrays["next_pieces"][idx].astype(np.int64)),
+        torch.from_numpy(arrays["actions"][idx, :horizon].astype(np.int64)),
+        torch.from_numpy(arrays["valid"][idx, :horizon].astype(bool)),
+    )
+
+
+def evaluate_denoiser(model, batch, generator, batch_size: int = 1024) -> dict[str, float]:
+    """Validation loss (fixed masking seed) and first-action accuracy, raw and feasible-masked."""
+    import torch
+
+    from . import tetris as T
+    from .denoiser import ROT_MASK, X_MASK, maskgit_loss
+
+    boards, pieces, nexts, actions, valid = batch
+    model.eval()
+    losses, hits, hits_masked, n = [], 0, 0, len(pieces)
+    with torch.no_grad():
+        for s in range(0, n, batch_size):
+            sl = slice(s, s + batch_size)
+            loss, _ = maskgit_loss(model, boards[sl], pieces[sl], nexts[sl], actions[sl],
+                                   valid[sl], generator)
+            losses.append(float(loss) * len(pieces[sl]))
+            b = len(pieces[sl])
+            h = actions.shape[1]
+            rot_in = torch.full((b, h), ROT_MASK, dtype=torch.long)
+            x_in = torch.full((b, h), X_MASK, dtype=torch.long)
+            l_rot, l_x = model(boards[sl], pieces[sl], nexts[sl], rot_in, x_in)
+            joint = (l_rot[:, 0, :, None] + l_x[:, 0, None, :]).reshape(b, 40)
+            hits += int((joint.argmax(1) == actions[sl, 0]).sum())
+            rows = T.pack_rows(boards[sl].numpy().astype(bool))
+            feas = torch.from_numpy(T.valid_mask_rows(rows, pieces[sl].numpy()))
+            joint = joint.masked_fill(~feas, -1e9)
+            hits_masked += int((joint.argmax(1) == actions[sl, 0]).sum())
+    model.train()
+    return {"val_loss": sum(losses) / max(1, n), "val_first_acc": hits / max(1, n),
+            "val_first_acc_masked": hits_masked / max(1, n)}
+
+
+def run_train_denoiser(cfg: DenoiserTrainConfig, db: str) -> dict[str, Any]:
+    """MaskGIT training (DESIGN §4) with a held-out split by episode; registers the artifact."""
+    import torch
+
+    from .dataset import load_dataset
+    from .denoiser import DenoiserConfig, PlanDenoiser, maskgit_loss, save_denoiser
+    from .errors import UserError
+    from .registry import sha256_file
+
+    arrays, meta = load_dataset(cfg.data)
+    horizon = cfg.horizon or int(meta["horizon"])
+    if horizon > arrays["actions"].shape[1]:
+        raise UserError(f"--horizon {horizon} exceeds the dataset's window {meta['horizon']}")
+    registry = Registry(db)
+    data_sha = sha256_file(cfg.data)
+    config = asdict(cfg) | {"dataset_sha256": data_sha}
+    run_id = registry.start_run("train-denoiser", config, label="denoiser")
+    torch.manual_seed(cfg.seed)
+    torch.set_num_threads(cfg.threads or (os.cpu_count() or 1))
+    gen = torch.Generator().manual_seed(cfg.seed)
+    mcfg = DenoiserConfig(horizon=horizon, d_model=cfg.d_model, n_layers=cfg.n_layers,
+                          n_heads=cfg.n_heads, d_ff=cfg.d_ff, dropout=cfg.dropout)
+    model = PlanDenoiser(mcfg)
+    ep_ids = arrays.get("episode", np.zeros(len(arrays["pieces"]), np.int32))
+    tr_idx, va_idx = _split_by_episode(ep_ids, cfg.val_frac, cfg.seed)
+    train = _tensors(arrays, tr_idx, horizon)
+    val = _tensors(arrays, va_idx, horizon) if len(va_idx) else None
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    n = len(tr_idx)
+    steps_per_epoch = (n + cfg.batch_size - 1) // cfg.batch_size
+    total = steps_per_epoch * cfg.epochs
+
+    def lr_factor(s: int) -> float:  # 200-step linear warm-up, then cosine decay to 0
+        return min(1.0, (s + 1) / 200) * 0.5 * (1 + math.cos(math.pi * min(s, total) / total))
+
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_factor)
+    t0 = time.perf_counter()
+    history: list[dict[str, float]] = []
+    step = 0
+    try:
+        with make_progress() as progress:
+            task = progress.add_task("train-denoiser", total=total, info="")
+            for epoch in range(cfg.epochs):
+                perm = torch.randperm(n, generator=gen)
+                run_loss, seen = 0.0, 0
+                for s in range(steps_per_epoch):
+                    idx = perm[s * cfg.batch_size:(s + 1) * cfg.batch_size]
+                    batch = [t[idx] for t in train]
+                    loss, _ = maskgit_loss(model, *batch, generator=gen)
+                    opt.zero_grad(set_to_none=True)
+                    loss.backward()
+                    torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+                    opt.step()
+                    sched.step()
+                    step += 1
+                    run_loss += float(loss.detach()) * len(idx)
+                    seen += len(idx)
+                    if step % 20 == 0:
+                        progress.update(task, completed=step,
+                                        info=f"epoch {epoch + 1} loss {run_loss / seen:.3f}")
+                row = {"epoch": epoch + 1, "train_loss": run_loss / max(1, seen),
+                       "seconds": time.perf_counter() - t0}
+                if val is not None:
+                    row |= evaluate_denoiser(model, val, torch.Generator().manual_seed(1))
+                history.append(row)
+                registry.add_metrics(run_id, epoch + 1, {k: v for k, v in row.items()
+                                                         if k != "epoch"})
+                progress.update(task, completed=step, info=" ".join(
+                    f"{k} {v:.3f}" for k, v in row.items() if k.startswith(("train", "val"))))
+                if cfg.max_minutes and (time.perf_counter() - t0) > 60 * cfg.max_minutes:
+                    break
+        train_meta = config | {"run_id": run_id, "history": history,
+                               "params": model.n_params(), "train_windows": n,
+                               "val_windows": int(len(va_idx)),
+                               "seconds": round(time.perf_counter() - t0, 1)}
+        model.eval()
+        save_denoiser(model, cfg.out, train_meta, data_sha)
+        digest = registry.add_artifact(cfg.out, "denoiser", run_id, {
+            "dataset_sha256": data_sha, "horizon": horizon, "params": model.n_params(),
+            "final": history[-1] if history else {}})
+        sidecar = Path(cfg.out).with_suffix(".json")
+        sidecar.write_text(json.dumps(train_meta | {"sha256": digest}, indent=2) + "\n")
+    except KeyboardInterrupt:
+        registry.set_status(run_id, "interrupted")
+        raise
+    except BaseException as exc:
+        registry.set_status(run_id, "failed", error=f"{type(exc).__name__}: {exc}")
+        raise
+    registry.set_status(run_id, "complete")
+    return {"run_id": run_id, "out": cfg.out, "sha256": digest, "params": model.n_params(),
+            "seconds": train_meta["seconds"], "final": history[-1] if history else {}}

@@ -1,0 +1,94 @@
+# DiffTetris: every step of the pipeline and every row of the paper's Table 1.
+PY      ?= python3
+VENV    ?= .venv
+BIN     := $(VENV)/bin
+DT      := $(BIN)/difftetris
+DB      ?= runs.db
+EPISODES ?= 100
+SEED    ?= 0
+WORKERS ?= 1
+MAX_STEPS ?= 2000
+FLAGS   ?=
+DATA    ?= data/teacher.npz
+PIPEDB  ?= data/pipeline.db
+
+.PHONY: install test eval lint data denoiser dqn table figures smoke docs-table bench clean \
+	row-nomask-heur row-mask-heur row-mask-heur-k16 row-mask-heur-k32 row-mask-heur-h4 \
+	row-mask-dqn-h8 row-mask-dqn-h4 row-mask-hybrid
+
+$(BIN)/python:
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q torch==2.13.0
+
+$(VENV)/.installed: $(BIN)/python pyproject.toml
+	$(BIN)/pip install -q -e '.[dev]'
+	touch $@
+
+install: $(VENV)/.installed
+
+test: install
+	$(BIN)/pytest -q
+
+lint: install
+	$(BIN)/ruff check .
+
+# The main job: the diffusion planner on the shipped checkpoints, a few episodes.
+eval: install
+	$(DT) eval --K 64 --H 4 --rerank heuristic --episodes 3 --max-steps 300 --db $(DB) --label main-job
+
+# ---------------------------------------------------------------- pipeline (shipped weights)
+data: install
+	mkdir -p data
+	$(DT) gen-data --episodes 200 --variant loose --horizon 8 --workers 2 --out $(DATA) --db $(PIPEDB)
+
+denoiser: install
+	$(DT) train-denoiser --data $(DATA) --out difftetris_cli/weights/denoiser.safetensors \
+		--epochs 10 --batch-size 256 --lr 1e-3 --threads 1 --seed 0 --db $(PIPEDB)
+
+dqn: install
+	$(DT) train-dqn --out difftetris_cli/weights/dqn.safetensors --db $(PIPEDB)
+
+# ---------------------------------------------------------------- the eight rows (DESIGN §8)
+ROW = $(DT) eval --episodes $(EPISODES) --seed $(SEED) --workers $(WORKERS) --max-steps $(MAX_STEPS) \
+	--S 8 --tau 1.0 --db $(DB) $(FLAGS)
+
+row-nomask-heur: install
+	$(ROW) --constraint none --rerank heuristic --H 8 --K 64 --label "No Mask + Heur"
+row-mask-heur: install
+	$(ROW) --constraint mask --rerank heuristic --H 8 --K 64 --label "Mask + Heur"
+row-mask-heur-k16: install
+	$(ROW) --constraint mask --rerank heuristic --H 8 --K 16 --label "Mask + Heur (K=16)"
+row-mask-heur-k32: install
+	$(ROW) --constraint mask --rerank heuristic --H 8 --K 32 --label "Mask + Heur (K=32)"
+row-mask-heur-h4: install
+	$(ROW) --constraint mask --rerank heuristic --H 4 --K 64 --label "Mask + Heur (H=4)"
+row-mask-dqn-h8: install
+	$(ROW) --constraint mask --rerank dqn --H 8 --K 64 --label "Mask + DQN (H=8)"
+row-mask-dqn-h4: install
+	$(ROW) --constraint mask --rerank dqn --H 4 --K 64 --label "Mask + DQN (H=4)"
+row-mask-hybrid: install
+	$(ROW) --constraint mask --rerank hybrid --alpha 0.05 --H 8 --K 64 --label "Mask + Hybrid"
+
+ROWS := row-nomask-heur row-mask-heur row-mask-heur-k16 row-mask-heur-k32 row-mask-heur-h4 \
+	row-mask-dqn-h8 row-mask-dqn-h4 row-mask-hybrid
+
+table: $(ROWS)
+	$(DT) report --db $(DB) --format markdown
+
+figures: install
+	$(DT) report --db $(DB) --figures docs/figures
+
+# CI: every row at 2 episodes x 30 placements, then the report.
+smoke:
+	$(MAKE) $(ROWS) EPISODES=2 MAX_STEPS=30 DB=$(or $(SMOKE_DB),scratch/smoke.db)
+	$(DT) report --db $(or $(SMOKE_DB),scratch/smoke.db) --format markdown
+
+docs-table: install
+	$(BIN)/python benchmarks/docs_table.py --db $(DB) --out docs/reproduction_table.md
+
+bench: install
+	$(DT) bench --grid --json
+
+clean:
+	rm -rf scratch .pytest_cache .ruff_cache
