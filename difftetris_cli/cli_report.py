@@ -1,0 +1,285 @@
+"""``report``, ``regret`` and ``show``: reading the registry (DESIGN.md §7-8).
+
+``cli.py`` imports this module, and the commands add themselves to its ``app``.
+Results go to stdout (or ``--out``), notes to stderr, errors are ``UserError``.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import typer
+
+from . import tetris as T
+from .cli import DEFAULT_DB, _check_out_path, _choice, app
+from .errors import UserError
+
+READ_DB_HELP = "Run registry (SQLite) to read."
+FORMAT_HELP = "Output format: markdown, csv, latex or json."
+
+
+def _open(db: str):
+    from .registry import Registry
+
+    return Registry(db, create=False)
+
+
+def _emit(text: str, out: str | None) -> None:
+    if out is None:
+        typer.echo(text, nl=False)
+        return
+    path = _check_out_path(out)
+    path.write_text(text)
+    typer.echo(f"wrote {path}", err=True)
+
+
+# ============================================================================ report
+@app.command("report")
+def report_cmd(
+    db: str = typer.Option(DEFAULT_DB, help=READ_DB_HELP),
+    format: str = typer.Option("markdown", "--format", help=FORMAT_HELP),
+    label: list[str] = typer.Option(None, "--label", help="Report the latest complete run "
+                                    "of this label (repeatable)."),
+    run: list[str] = typer.Option(None, "--run", help="Report this eval run, whatever its "
+                                  "status (repeatable)."),
+    all_runs: bool = typer.Option(False, "--all", help="Every complete eval run, not only "
+                                  "the latest of each label."),
+    compare_paper: bool = typer.Option(False, "--compare-paper", help="Add the paper's "
+                                       "published Table 1 figures beside ours."),
+    out: str = typer.Option(None, help="Write the table to this file instead of stdout."),
+    figures: str = typer.Option(None, help="Also write the three figures (PNG) into this "
+                                "folder (created if missing)."),
+) -> None:
+    """The paper's Table 1 from the registry: one row per eval run (DESIGN §8).
+
+    By default the latest complete eval run of each label, the paper's eight labels
+    first. Every figure is computed from the episodes and decisions tables.
+    """
+    from . import report as R
+
+    _choice("--format", format, R.FORMATS)
+    if out is not None:
+        _check_out_path(out)
+    registry = _open(db)
+    try:
+        runs = R.select_runs(registry, labels=label or (), run_ids=run or (),
+                             all_runs=all_runs)
+        rows = R.table_rows(registry, runs)
+        if figures is not None:
+            from .figures import write_figures
+
+            fig_dir = Path(figures)
+            if fig_dir.exists() and not fig_dir.is_dir():
+                raise UserError(f"--figures {fig_dir} is a file; give a folder")
+            for path in write_figures(registry, runs, fig_dir):
+                typer.echo(f"wrote {path}", err=True)
+    finally:
+        registry.close()
+    _emit(R.format_table(rows, format, compare_paper=compare_paper), out)
+
+
+# ============================================================================ regret
+@app.command("regret")
+def regret_cmd(
+    db: str = typer.Option(DEFAULT_DB, help=READ_DB_HELP),
+    run: list[str] = typer.Option(None, "--run", help="Analyse this eval run (repeatable)."),
+    label: list[str] = typer.Option(None, "--label", help="Analyse the latest complete run "
+                                    "of this label (repeatable)."),
+    format: str = typer.Option("markdown", "--format", help=FORMAT_HELP),
+    out: str = typer.Option(None, help="Write the analysis to this file instead of stdout."),
+) -> None:
+    """Decision regret (paper §5.3): quantiles, share > 0 and > 10, by episode quartile,
+    and the critic's rank correlation with rollout scores for runs with critic values.
+
+    Without --run or --label: the latest complete eval run of each label.
+    """
+    from . import report as R
+
+    _choice("--format", format, R.FORMATS)
+    if out is not None:
+        _check_out_path(out)
+    registry = _open(db)
+    try:
+        runs = R.select_runs(registry, labels=label or (), run_ids=run or ())
+        rows = [R.regret_row(registry, r) for r in runs]
+    finally:
+        registry.close()
+    _emit(R.format_regret(rows, format), out)
+
+
+# ============================================================================ show
+def load_episode(registry, run_id: str, episode: int) -> tuple[dict[str, Any], list[dict]]:
+    """The eval run's row and the episode's decision rows (step order), or a UserError."""
+    from .report import get_eval_run
+
+    run = get_eval_run(registry, run_id)
+    decisions = list(registry.db.query(
+        "SELECT * FROM decisions WHERE run_id = ? AND episode = ? ORDER BY step",
+        [run_id, episode]))
+    if not decisions:
+        recorded = [r["episode"] for r in registry.db.query(
+            "SELECT DISTINCT episode FROM decisions WHERE run_id = ? ORDER BY episode",
+            [run_id])]
+        span = f"{recorded[0]}..{recorded[-1]}" if recorded else "none"
+        raise UserError(f"episode {episode} is not recorded for run {run_id} "
+                        f"(recorded episodes: {span})")
+    return run, decisions
+
+
+def _piece_shape(piece: int) -> list[str]:
+    shape = T.ROTATIONS[piece][0]
+    return ["".join("██" if c else "  " for c in row) for row in shape]
+
+
+def render_decision(run: dict[str, Any], episode_row: dict[str, Any] | None,
+                    decisions: list[dict], index: int, top: int = 5):
+    """A Rich renderable of decision ``decisions[index]``."""
+    import json
+
+    from rich.console import Group
+    from rich.panel import Panel
+    from rich.table import Table
+    from rich.text import Text
+
+    from .report import action_text, decode_scores, placement
+
+    d = decisions[index]
+    board = T.unpack_board_bytes(d["board"])
+    piece, nxt, action = int(d["piece"]), int(d["next_piece"]), int(d["action"])
+    sim = placement(board, piece, action)
+
+    grid = Text()
+    cleared = set(sim.get("cleared", []))
+    for y in range(T.ROWS):
+        grid.append("│", style="grey50")
+        for x in range(T.COLS):
+            if sim["feasible"] and sim["cells"][y, x]:
+                grid.append("▓▓", style="bold black on yellow")
+            elif board[y, x]:
+                grid.append("██", style="grey70")
+            else:
+                grid.append(" ·", style="grey35")
+        grid.append("│", style="grey50")
+        grid.append(" ◀" if y in cleared else "  ", style="bold green")
+        grid.append("\n")
+    grid.append("└" + "──" * T.COLS + "┘", style="grey50")
+
+    cfg = json.loads(run["config"] or "{}")
+    info = Table.grid(padding=(0, 1))
+    info.add_column(style="bold")
+    info.add_column()
+    info.add_row("run", run["run_id"])
+    info.add_row("label", run["label"] or "(none)")
+    info.add_row("decision", f"episode {d['episode']}, step {d['step']} "
+                 f"({index + 1}/{len(decisions)})")
+    if episode_row is not None:
+        info.add_row("episode", f"score {episode_row['score']}, {episode_row['steps']} steps, "
+                     f"{episode_row['termination']}")
+    info.add_row("piece", f"{T.PIECE_NAMES[piece]}    next {T.PIECE_NAMES[nxt]}")
+    shapes = Text()
+    cur_shape, next_shape = _piece_shape(piece), _piece_shape(nxt)
+    for i in range(max(len(cur_shape), len(next_shape))):
+        a = cur_shape[i] if i < len(cur_shape) else ""
+        b = next_shape[i] if i < len(next_shape) else ""
+        shapes.append(f"{a:<10}", style="yellow")
+        shapes.append(f"{b}\n", style="cyan")
+    info.add_row("", shapes)
+    if sim["feasible"]:
+        played = f"{action} ({action_text(action)}), highlighted ▓▓"
+        played += f"; {sim['lines']} line(s) (◀), {d['points']} points"
+    else:
+        played = f"{action} ({action_text(action)}): infeasible, the planner failed to act"
+    info.add_row("action", played)
+    k = len(d["rollout_scores"]) // 4
+    info.add_row("candidates", f"K={k}, usable {d['n_usable']}")
+    info.add_row("masked", f"{100 * d['masked_fraction']:.1f}% of logits per step")
+    info.add_row("latency", f"{d['latency_ms']:.1f} ms")
+    info.add_row("regret", f"{d['regret']:.4g}")
+
+    rollout = decode_scores([d["rollout_scores"]])[0]
+    critic = decode_scores([d["dqn_values"]])[0] if d["dqn_values"] is not None else None
+    chosen = int(d["chosen"])
+    finite = np.flatnonzero(np.isfinite(rollout))
+    ranked = list(finite[np.argsort(-rollout[finite], kind="stable")][:top])
+    if 0 <= chosen < k and chosen not in ranked:
+        ranked.append(chosen)
+    is_expert = cfg.get("planner") == "expert"
+    cands = Table(title=f"top {len(ranked)} candidates by rollout score", title_justify="left")
+    cands.add_column("k", justify="right")
+    if is_expert:
+        cands.add_column("action")
+    cands.add_column("rollout", justify="right")
+    cands.add_column("critic", justify="right")
+    cands.add_column("")
+    best = ranked[0] if ranked else None
+    for c in ranked:
+        mark = " ".join(m for m, on in (("chosen", c == chosen), ("best", c == best)) if on)
+        cells = [str(c)]
+        if is_expert:
+            cells.append(action_text(int(c)))
+        cells.append(f"{rollout[c]:.3f}")
+        cells.append("—" if critic is None or not np.isfinite(critic[c]) else f"{critic[c]:.3f}")
+        cells.append(mark)
+        cands.add_row(*cells, style="bold" if c == chosen else None)
+
+    layout = Table.grid(padding=(0, 3))
+    layout.add_row(grid, info)
+    return Panel(Group(layout, cands), title="difftetris show", expand=False)
+
+
+@app.command("show")
+def show_cmd(
+    run_id: str = typer.Argument(..., help="Eval run id (see `difftetris report --all`)."),
+    episode: int = typer.Option(..., help="Episode index."),
+    step: int = typer.Option(None, help="Decision step (0-based; default: the first "
+                             "recorded). With --gif: the first frame."),
+    gif: str = typer.Option(None, help="Write the episode as an animated GIF to this file."),
+    max_frames: int = typer.Option(300, help="With --gif: at most this many decisions."),
+    fps: float = typer.Option(4.0, help="With --gif: frames per second."),
+    top: int = typer.Option(5, help="Candidates listed (by rollout score; the chosen one "
+                            "is always listed)."),
+    db: str = typer.Option(DEFAULT_DB, help=READ_DB_HELP),
+) -> None:
+    """Render a recorded decision: the board before it, the pieces, the chosen placement,
+    the top candidates' rollout and critic scores, and the regret."""
+    if max_frames <= 0:
+        raise UserError(f"--max-frames must be a positive integer (got {max_frames})")
+    if not fps > 0:
+        raise UserError(f"--fps must be > 0 (got {fps})")
+    if top < 0:
+        raise UserError(f"--top must be >= 0 (got {top})")
+    if gif is not None:
+        _check_out_path(gif)
+    registry = _open(db)
+    try:
+        run, decisions = load_episode(registry, run_id, episode)
+        ep_rows = list(registry.db.query(
+            "SELECT * FROM episodes WHERE run_id = ? AND episode = ?", [run_id, episode]))
+    finally:
+        registry.close()
+    steps = [int(d["step"]) for d in decisions]
+    if step is None:
+        index = 0
+    elif step in steps:
+        index = steps.index(step)
+    else:
+        raise UserError(f"step {step} is not recorded for episode {episode} of run {run_id} "
+                        f"(recorded steps: {steps[0]}..{steps[-1]})")
+    episode_row = ep_rows[0] if ep_rows else None
+    if gif is not None:
+        from .figures import episode_gif
+
+        start_score = sum(int(d["points"]) for d in decisions[:index])
+        frames = episode_gif(decisions[index:index + max_frames], gif, fps=fps,
+                             title=run["label"] or run_id, start_score=start_score)
+        typer.echo(f"wrote {gif} ({frames} frames, episode {episode}, "
+                   f"steps {steps[index]}..{steps[min(len(steps), index + max_frames) - 1]})",
+                   err=True)
+        return
+    from rich.console import Console
+
+    Console(file=sys.stdout, highlight=False).print(
+        render_decision(run, episode_row, decisions, index, top=top))
