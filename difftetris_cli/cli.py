@@ -84,9 +84,8 @@ def gen_data(
         raise UserError(f"--top-pct must be in (0, 100] (got {top_pct})")
     if workers < 0:
         raise UserError("--workers must be >= 0")
-    if Path(out).parent == Path("data") and not Path("data").exists():
-        Path("data").mkdir()
-    _check_out_path(out)
+    if Path(out).parent != Path("data"):  # the default folder is created once --db is checked
+        _check_out_path(out)
     cfg = GenDataConfig(episodes=episodes, max_steps=max_steps, horizon=horizon, variant=variant,
                         top_pct=top_pct, board_health=board_health, seed=seed,
                         expert_eval=expert_eval, death_penalty=death_penalty, workers=workers,

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from .dataset import GenDataConfig, assemble, play_teacher_episode, save_dataset
+from .errors import UserError
 from .progress import make_progress
 from .registry import Registry
 from .runner import resolve_workers
@@ -24,6 +25,11 @@ from .runner import resolve_workers
 def run_gen_data(cfg: GenDataConfig, db: str) -> dict[str, Any]:
     """Play the teacher episodes, filter, save the ``.npz``, register run and artifact."""
     registry = Registry(db)
+    out = Path(cfg.out)
+    if out.parent == Path("data"):
+        out.parent.mkdir(exist_ok=True)
+    if out.is_dir():
+        raise UserError(f"--out {out} is a directory; give a file path")
     run_id = registry.start_run("gen-data", asdict(cfg), label=f"data-{cfg.variant}")
     cfg_dict = asdict(cfg)
     results: list[dict[str, Any]] = []

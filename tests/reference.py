@@ -1,0 +1,166 @@
+"""A slow, per-cell reference of DESIGN.md sections 1-2, written from the spec alone.
+
+Everything here works on one board at a time, as a list of 20 lists of 10 bools
+(row 0 is the top), with plain loops over cells, so that each rule can be checked
+against the text of DESIGN.md by eye. ``to_lists`` / ``to_array`` convert from and
+to ``(20, 10)`` numpy boards.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+ROWS, COLS = 20, 10
+POINTS = {0: 0, 1: 2, 2: 5, 3: 15, 4: 60}
+
+# DESIGN §1, typed in: pieces I J L O S Z T = 0..6, rotations top row first.
+SHAPES = {
+    "I": ["1111", "1/1/1/1"],
+    "J": ["100/111", "11/10/10", "111/001", "01/01/11"],
+    "L": ["001/111", "10/10/11", "111/100", "11/01/01"],
+    "O": ["11/11"],
+    "S": ["011/110", "10/11/01"],
+    "Z": ["110/011", "01/11/10"],
+    "T": ["010/111", "10/11/10", "111/010", "01/11/01"],
+}
+PIECES = "IJLOSZT"
+
+
+def rotation_mask(piece: int, r: int) -> list[list[bool]]:
+    """The bounding-box mask of ``piece`` in rotation ``r``, top row first."""
+    text = SHAPES[PIECES[piece]][r]
+    return [[ch == "1" for ch in row] for row in text.split("/")]
+
+
+def n_rotations(piece: int) -> int:
+    return len(SHAPES[PIECES[piece]])
+
+
+def to_lists(board: np.ndarray) -> list[list[bool]]:
+    return [[bool(board[i, j]) for j in range(COLS)] for i in range(ROWS)]
+
+
+def to_array(board: list[list[bool]]) -> np.ndarray:
+    return np.array(board, dtype=bool).reshape(ROWS, COLS)
+
+
+def collides(board: list[list[bool]], mask: list[list[bool]], y: int, x: int) -> bool:
+    """Does the mask with its bounding box's top-left at (y, x) overlap a filled cell?"""
+    for i, row in enumerate(mask):
+        for j, cell in enumerate(row):
+            if cell and board[y + i][x + j]:
+                return True
+    return False
+
+
+def feasible(board: list[list[bool]], piece: int, action: int) -> bool:
+    """DESIGN §1: r below the rotation count, x + width <= 10, no collision at the top."""
+    r, x = divmod(action, 10)
+    if r >= n_rotations(piece):
+        return False
+    mask = rotation_mask(piece, r)
+    width = len(mask[0])
+    if x + width > COLS:
+        return False
+    return not collides(board, mask, 0, x)
+
+
+def valid_actions(board: list[list[bool]], piece: int) -> list[bool]:
+    return [feasible(board, piece, a) for a in range(40)]
+
+
+def landing_row(board: list[list[bool]], piece: int, action: int) -> int:
+    """Hard drop: from row 0, move down while the next position is inside and free."""
+    r, x = divmod(action, 10)
+    mask = rotation_mask(piece, r)
+    height = len(mask)
+    y = 0
+    while y + 1 + height <= ROWS and not collides(board, mask, y + 1, x):
+        y += 1
+    return y
+
+
+def clear_lines(board: list[list[bool]]) -> tuple[list[list[bool]], int]:
+    """Remove every full row; empty rows enter at the top."""
+    kept = [list(row) for row in board if not all(row)]
+    lines = ROWS - len(kept)
+    return [[False] * COLS for _ in range(lines)] + kept, lines
+
+
+def place(board: list[list[bool]], piece: int, action: int) -> tuple[list[list[bool]], int, bool]:
+    """Drop, lock, clear; return ``(board_after, lines, row0_game_over)``. Action feasible."""
+    assert feasible(board, piece, action)
+    r, x = divmod(action, 10)
+    mask = rotation_mask(piece, r)
+    y = landing_row(board, piece, action)
+    locked = [list(row) for row in board]
+    for i, row in enumerate(mask):
+        for j, cell in enumerate(row):
+            if cell:
+                assert not locked[y + i][x + j]
+                locked[y + i][x + j] = True
+    after, lines = clear_lines(locked)
+    return after, lines, any(after[0])
+
+
+def column_heights(board: list[list[bool]]) -> list[int]:
+    heights = []
+    for c in range(COLS):
+        h = 0
+        for i in range(ROWS):
+            if board[i][c]:
+                h = ROWS - i
+                break
+        heights.append(h)
+    return heights
+
+
+def features(board: list[list[bool]]) -> tuple[int, int, int, int]:
+    """``holes, height, bump, max_h`` of DESIGN §2."""
+    holes = 0
+    for c in range(COLS):
+        for i in range(ROWS):
+            if not board[i][c] and any(board[k][c] for k in range(i)):
+                holes += 1
+    h = column_heights(board)
+    bump = sum(abs(h[c] - h[c + 1]) for c in range(COLS - 1))
+    return holes, sum(h), bump, max(h)
+
+
+def heuristic_score(board: list[list[bool]], lines: int, dead: bool = False,
+                    death_penalty: float = 100.0) -> float:
+    """``5.0*lines - 0.8*holes - 0.05*height - 0.03*bump - 0.02*max_h`` (- penalty if dead)."""
+    holes, height, bump, max_h = features(board)
+    v = 5.0 * lines - 0.8 * holes - 0.05 * height - 0.03 * bump - 0.02 * max_h
+    if dead:
+        v -= death_penalty
+    return v
+
+
+def expert_scores(board: list[list[bool]], piece: int, next_piece: int,
+                  death_penalty: float = 100.0) -> list[float]:
+    """Brute-force two-piece search with the section-2 score, per first action.
+
+    A first placement that ends the game (row 0 filled, or no feasible action for
+    the next piece) scores its own board as a death; otherwise the best second
+    placement, with lines summed over both and a death if the second fills row 0.
+    Infeasible first actions score ``-inf``.
+    """
+    scores = []
+    for a1 in range(40):
+        if not feasible(board, piece, a1):
+            scores.append(-math.inf)
+            continue
+        b1, l1, over1 = place(board, piece, a1)
+        seconds = [a2 for a2 in range(40) if feasible(b1, next_piece, a2)]
+        if over1 or not seconds:
+            scores.append(heuristic_score(b1, l1, True, death_penalty))
+            continue
+        best = -math.inf
+        for a2 in seconds:
+            b2, l2, over2 = place(b1, next_piece, a2)
+            best = max(best, heuristic_score(b2, l1 + l2, over2, death_penalty))
+        scores.append(best)
+    return scores
