@@ -157,6 +157,10 @@ def eval_cmd(
     expert_eval: str = typer.Option("heuristic", help="Board evaluation of --planner expert."),
     denoiser: str = typer.Option(None, help="Denoiser checkpoint (default: the shipped one)."),
     dqn: str = typer.Option(None, help="Critic checkpoint (default: the shipped one)."),
+    precision: str = typer.Option("fp32", help="Denoiser arithmetic: fp32 (the reference) "
+                                  "or bf16 (faster where the CPU has bf16 units; changes play)."),
+    compile: bool = typer.Option(False, "--compile/--no-compile",
+                                 help="torch.compile the denoiser (changes float results)."),
     label: str = typer.Option(None, help="Label of the run (the report's Configuration)."),
     workers: int = typer.Option(1, help="Episode processes (0 = all cores)."),
     threads: int = typer.Option(1, help="Torch threads per process."),
@@ -171,7 +175,8 @@ def eval_cmd(
     cfg = EvalConfig(planner=planner, episodes=episodes, seed=seed, max_steps=max_steps, K=K,
                      H=H, S=S, tau=tau, constraint=constraint, rerank=rerank, alpha=alpha,
                      death_penalty=death_penalty, oracle_pieces=oracle_pieces,
-                     expert_eval=expert_eval, denoiser=denoiser, dqn=dqn, label=label,
+                     expert_eval=expert_eval, denoiser=denoiser, dqn=dqn,
+                     precision=precision, compile=compile, label=label,
                      workers=workers, threads=threads)
     summary = evaluate(cfg, db, resume=resume)
     typer.echo(json.dumps(summary))
@@ -195,7 +200,11 @@ _register_optional_commands()
 def main(argv: list[str] | None = None) -> None:
     """Console entry point: one-line errors, exit code 2."""
     try:
-        app(args=argv, standalone_mode=False, prog_name="difftetris")
+        rc = app(args=argv, standalone_mode=False, prog_name="difftetris")
+        if rc == 130:  # typer turns Ctrl-C into Exit(130) and returns it
+            raise KeyboardInterrupt
+        if isinstance(rc, int) and rc:
+            sys.exit(rc)
     except UserError as exc:
         print(f"Error: {exc}", file=sys.stderr)
         sys.exit(2)

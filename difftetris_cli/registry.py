@@ -17,6 +17,7 @@ import datetime as _dt
 import hashlib
 import json
 import os
+import socket
 import sqlite3
 import subprocess
 import time
@@ -112,6 +113,51 @@ def git_commit() -> str | None:
 def new_run_id(command: str) -> str:
     stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%S")
     return f"{command}-{stamp}-{uuid.uuid4().hex[:6]}"
+
+
+def _start_time(pid: int) -> str | None:
+    """The kernel's start time of live process ``pid`` (Linux; None if dead or a zombie).
+
+    With the pid it tells a process apart from a later one that reuses its pid.
+    """
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    if len(fields) < 20 or fields[0] in ("Z", "X"):
+        return None
+    return fields[19]
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    except OSError:
+        return False
+    return True
+
+
+def owner_token() -> dict[str, Any]:
+    """Who this process is: host, pid and (where known) the pid's start time."""
+    return {"host": socket.gethostname(), "pid": os.getpid(),
+            "start": _start_time(os.getpid())}
+
+
+def owner_alive(owner: dict[str, Any]) -> bool | None:
+    """Whether the process that claimed a run still runs: None when it is on another host."""
+    if owner.get("host") != socket.gethostname():
+        return None
+    pid = int(owner.get("pid", -1))
+    if pid <= 0:
+        return False
+    if owner.get("start") is not None and os.path.exists("/proc/self/stat"):
+        return _start_time(pid) == owner["start"]
+    return _pid_alive(pid)
 
 
 def check_db_path(path: str | os.PathLike) -> Path:
@@ -229,6 +275,46 @@ class Registry:
         self._write(lambda: self.db.execute(
             "UPDATE runs SET status = ?, finished_at = ?, error = ? WHERE run_id = ?",
             [status, finished, error, run_id]))
+
+    def claim_run(self, run_id: str) -> dict[str, Any] | None:
+        """Record that this process plays ``run_id``; refuse if a live process already does.
+
+        The claim is a row of ``difftetris_meta`` (key ``owner:RUN_ID``), checked and
+        written in one transaction, so two resumes of one run cannot both start. A claim
+        left by a killed process is taken over. Returns the previous owner when it runs on
+        another host (liveness unknown there) for the caller to warn about, else None.
+        """
+        key = f"owner:{run_id}"
+        me = owner_token()
+
+        def claim():
+            row = self.db.execute("SELECT value FROM difftetris_meta WHERE key = ?",
+                                  [key]).fetchone()
+            previous = None
+            if row is not None:
+                try:
+                    previous = json.loads(row[0])
+                except (TypeError, ValueError):
+                    previous = None
+            if previous is not None and previous != me:
+                alive = owner_alive(previous)
+                if alive:
+                    raise UserError(f"run {run_id} is being played right now by process "
+                                    f"{previous.get('pid')}; wait for it to finish or stop it "
+                                    "before resuming")
+                if alive is False:
+                    previous = None
+            self.db.execute("INSERT OR REPLACE INTO difftetris_meta (key, value) VALUES (?, ?)",
+                            [key, canonical_json(me)])
+            return previous
+
+        return self._write(claim)
+
+    def release_run(self, run_id: str) -> None:
+        """Drop this process's claim on ``run_id`` (see ``claim_run``)."""
+        self._write(lambda: self.db.execute(
+            "DELETE FROM difftetris_meta WHERE key = ? AND value = ?",
+            [f"owner:{run_id}", canonical_json(owner_token())]))
 
     def get_run(self, run_id: str) -> dict[str, Any] | None:
         rows = list(self.db.query("SELECT * FROM runs WHERE run_id = ?", [run_id]))

@@ -334,9 +334,11 @@ def decisions_frame(registry: Registry, run_id: str, scores: bool = False) -> pd
     cols = "episode, step, regret, latency_ms, masked_fraction, n_usable, chosen"
     if scores:
         cols += ", rollout_scores, dqn_values"
+    # only finished episodes: an unfinished one's decisions (if any) are replayed on resume
     return pd.read_sql_query(
-        f"SELECT {cols} FROM decisions WHERE run_id = ? ORDER BY episode, step",
-        registry.db.conn, params=[run_id])
+        f"SELECT {cols} FROM decisions WHERE run_id = ? AND episode IN "
+        "(SELECT episode FROM episodes WHERE run_id = ?) ORDER BY episode, step",
+        registry.db.conn, params=[run_id, run_id])
 
 
 def _nan_mean(x: np.ndarray) -> float:

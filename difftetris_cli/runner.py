@@ -3,21 +3,32 @@
 Each episode's generators derive from ``(seed, episode)`` alone, so an episode
 gives the same records whichever process plays it, and a resumed run replays
 exactly the episodes it had not finished. Workers only compute; the parent is
-the one writer, and writes each episode in one transaction.
+the one writer, and writes each episode (its decisions and its ``episodes``
+row) in one transaction when it ends, so a killed process keeps every finished
+episode and leaves no half episode behind. (``DECISION_FLUSH_S``, off by
+default, makes a single process also write an unfinished episode's decisions as
+it plays; a resume discards such rows and replays the episode.)
+
+Torch runs ``threads`` threads per process (default 1), so ``--workers N`` uses
+N x threads cores; the BLAS/OpenMP pools of the workers get the same limit.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
-from collections.abc import Callable, Iterable
+import time
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 import numpy as np
 
 from . import tetris as T
+from .errors import UserError
 from .planner import PlanState
 from .registry import Registry
 
@@ -26,6 +37,9 @@ CONSTRAINTS = ("none", "mask")
 RERANKS = ("heuristic", "dqn", "hybrid")
 EXECUTION_ONLY = ("workers", "threads", "label")
 """Options that never change a decision: kept in the config, left out of its hash."""
+DECISION_FLUSH_S: float | None = None
+"""If set, one process also writes an unfinished episode's decisions this often (seconds)."""
+THREAD_ENV = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 
 
 @dataclass
@@ -50,6 +64,9 @@ class EvalConfig:
     denoiser_sha256: str | None = None
     dqn: str | None = None
     dqn_sha256: str | None = None
+    dataset_sha256: str | None = None  # the denoiser's training data (from its metadata)
+    precision: str = "fp32"
+    compile: bool = False
     label: str | None = None
     workers: int = 1
     threads: int = 1
@@ -88,9 +105,13 @@ def build_planner(cfg: EvalConfig):
 
 
 def play_episode(
-    planner, cfg: EvalConfig, episode: int, on_decision: Callable[[], None] | None = None
+    planner, cfg: EvalConfig, episode: int, on_decision: Callable[[], None] | None = None,
+    on_rows: Callable[[list[dict[str, Any]]], None] | None = None,
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
-    """Play one episode; return its ``episodes`` row and ``decisions`` rows (no run_id)."""
+    """Play one episode; return its ``episodes`` row and ``decisions`` rows (no run_id).
+
+    ``on_decision()`` is called after each decision, ``on_rows(decisions_so_far)`` too.
+    """
     game = T.TetrisGame(cfg.seed, episode, cfg.max_steps)
     planner.start_episode(cfg.seed, episode)
     decisions: list[dict[str, Any]] = []
@@ -114,6 +135,8 @@ def play_episode(
         })
         if on_decision is not None:
             on_decision()
+        if on_rows is not None:
+            on_rows(decisions)
     row = {"episode": episode, "seed": cfg.seed, "score": game.score, "lines": game.lines,
            "steps": game.steps, "termination": game.termination}
     return row, decisions
@@ -122,11 +145,13 @@ def play_episode(
 # ---------------------------------------------------------------------------- workers
 _WORKER_PLANNER = None
 _WORKER_CFG: EvalConfig | None = None
+_PARENT_PID: int | None = None
 
 
 def _worker_init(cfg_dict: dict[str, Any], threads: int) -> None:
-    global _WORKER_PLANNER, _WORKER_CFG
+    global _WORKER_PLANNER, _WORKER_CFG, _PARENT_PID
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C
+    _PARENT_PID = os.getppid()
     import torch
 
     torch.set_num_threads(max(1, threads))
@@ -134,12 +159,85 @@ def _worker_init(cfg_dict: dict[str, Any], threads: int) -> None:
     _WORKER_PLANNER = build_planner(_WORKER_CFG)
 
 
+def _exit_if_orphaned() -> None:
+    """A worker whose parent died (SIGKILL) stops at its next decision, not at episode end."""
+    if _PARENT_PID is not None and os.getppid() != _PARENT_PID:
+        os._exit(1)
+
+
 def _worker_play(episode: int):
-    return play_episode(_WORKER_PLANNER, _WORKER_CFG, episode)
+    return play_episode(_WORKER_PLANNER, _WORKER_CFG, episode, _exit_if_orphaned)
+
+
+def available_cores() -> int:
+    """Cores this process may run on (its CPU affinity where the OS reports it)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
 
 
 def resolve_workers(workers: int) -> int:
-    return (os.cpu_count() or 1) if workers == 0 else workers
+    return available_cores() if workers == 0 else workers
+
+
+@contextlib.contextmanager
+def _thread_env(threads: int) -> Iterator[None]:
+    """Cap the OpenMP/BLAS pools of processes started inside (unless the user set them)."""
+    saved = {k: os.environ.get(k) for k in THREAD_ENV}
+    for k in THREAD_ENV:
+        os.environ.setdefault(k, str(max(1, threads)))
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+class WorkerDied(UserError):
+    """A worker process ended abruptly (killed, out of memory, failed to start)."""
+
+
+def _stop_pool(pool: ProcessPoolExecutor) -> None:
+    """Stop at once: cancel queued episodes and end the running ones (they are replayed)."""
+    procs = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in procs:
+        with contextlib.suppress(Exception):
+            proc.terminate()
+    for proc in procs:
+        with contextlib.suppress(Exception):
+            proc.join(5)
+
+
+class _EpisodeWriter:
+    """Writes one run's episodes; in one process, also their decisions as they are made."""
+
+    def __init__(self, registry: Registry, run_id: str, flush_s: float | None):
+        self.registry, self.run_id, self.flush_s = registry, run_id, flush_s
+        self.written = 0
+        self.last = time.monotonic()
+
+    def start(self) -> None:
+        self.written, self.last = 0, time.monotonic()
+
+    def partial(self, decisions: list[dict[str, Any]]) -> None:
+        if self.flush_s is None or time.monotonic() - self.last < self.flush_s:
+            return
+        rows = [{"run_id": self.run_id, **d} for d in decisions[self.written:]]
+        self.registry.write_decisions(rows)
+        self.written = len(decisions)
+        self.last = time.monotonic()
+
+    def finish(self, row: dict[str, Any], decisions: list[dict[str, Any]]) -> dict[str, Any]:
+        row = {"run_id": self.run_id, **row}
+        rows = [{"run_id": self.run_id, **d} for d in decisions]
+        self.registry.write_episode(row, rows, already_written=self.written)
+        self.written = 0
+        return row
 
 
 def run_episodes(
@@ -157,12 +255,10 @@ def run_episodes(
     workers = min(resolve_workers(cfg.workers), max(1, len(todo)))
     total_decisions = 0
 
-    def record(row: dict[str, Any], decisions: list[dict[str, Any]]) -> None:
+    def record(writer: _EpisodeWriter, row: dict[str, Any],
+               decisions: list[dict[str, Any]]) -> None:
         nonlocal total_decisions
-        row = {"run_id": run_id, **row}
-        for d in decisions:
-            d["run_id"] = run_id
-        registry.write_episode(row, decisions)
+        row = writer.finish(row, decisions)
         total_decisions += len(decisions)
         if progress is not None:
             progress.episode_done(row, len(decisions), parallel=workers > 1)
@@ -171,26 +267,33 @@ def run_episodes(
         torch.set_num_threads(max(1, cfg.threads))
         planner = planner if planner is not None else build_planner(cfg)
         tick = progress.decision if progress is not None else None
+        writer = _EpisodeWriter(registry, run_id, DECISION_FLUSH_S)
         for ep in todo:
-            record(*play_episode(planner, cfg, ep, tick))
+            writer.start()
+            record(writer, *play_episode(planner, cfg, ep, tick, writer.partial))
         return total_decisions
 
     import multiprocessing as mp
 
+    writer = _EpisodeWriter(registry, run_id, None)  # workers hand over whole episodes
     ctx = mp.get_context("spawn")
-    with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init,
-                             initargs=(cfg.to_dict(), cfg.threads)) as pool:
-        pending = {pool.submit(_worker_play, ep) for ep in todo}
+    with _thread_env(cfg.threads):
+        pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init,
+                                   initargs=(cfg.to_dict(), cfg.threads))
         try:
+            pending = {pool.submit(_worker_play, ep) for ep in todo}
             while pending:
                 done, pending = wait(pending, return_when=FIRST_COMPLETED)
                 for fut in done:
-                    record(*fut.result())
+                    record(writer, *fut.result())
+        except BrokenProcessPool:
+            _stop_pool(pool)
+            raise WorkerDied("a worker process died (killed, out of memory, or it could not "
+                             "start)") from None
         except BaseException:
-            for fut in pending:
-                fut.cancel()
-            pool.shutdown(wait=False, cancel_futures=True)
+            _stop_pool(pool)
             raise
+        pool.shutdown(wait=True)
     return total_decisions
 
 
@@ -207,7 +310,8 @@ def execute_run(cfg: EvalConfig, registry: Registry, run_id: str, progress=None,
     """Play every unfinished episode of ``run_id``; keep the run's status true.
 
     Ctrl-C and SIGTERM mark the run ``interrupted``, an exception ``failed``;
-    finished episodes are already in the registry either way.
+    finished episodes are already in the registry either way, and the decisions of
+    the unfinished ones are removed (a SIGKILL leaves them; the resume removes them).
     """
     registry.discard_partial(run_id)
     done = registry.finished_episodes(run_id)
@@ -219,15 +323,29 @@ def execute_run(cfg: EvalConfig, registry: Registry, run_id: str, progress=None,
             progress.progress.update(progress.task, completed=len(done))
         n = run_episodes(cfg, registry, run_id, todo, progress, planner)
     except (KeyboardInterrupt, _Terminated):
-        registry.set_status(run_id, "interrupted")
+        _close_unfinished(registry, run_id, "interrupted")
         raise KeyboardInterrupt from None
     except BaseException as exc:
-        registry.set_status(run_id, "failed", error=f"{type(exc).__name__}: {exc}")
+        _close_unfinished(registry, run_id, "failed", f"{type(exc).__name__}: {exc}")
         raise
     finally:
         signal.signal(signal.SIGTERM, previous)
     registry.set_status(run_id, "complete")
     return {"run_id": run_id, "played": len(todo), "decisions": n}
+
+
+def _close_unfinished(registry: Registry, run_id: str, status: str,
+                      error: str | None = None) -> None:
+    """Mark the run and drop partial episodes; a second signal here must not stop it."""
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    term = signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    try:
+        with contextlib.suppress(Exception):
+            registry.discard_partial(run_id)
+        registry.set_status(run_id, status, error=error)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        signal.signal(signal.SIGTERM, term)
 
 
 def summarize_run(registry: Registry, run_id: str) -> dict[str, Any]:

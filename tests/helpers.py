@@ -1,0 +1,88 @@
+"""Shared test helpers: tiny checkpoints, bad files, the CLI in process, registry records."""
+
+from __future__ import annotations
+
+import hashlib
+import sqlite3
+from pathlib import Path
+
+import torch
+
+from difftetris_cli.cli import main
+from difftetris_cli.registry import DECISION_COLUMNS
+
+TINY = {"horizon": 4, "d_model": 32, "n_layers": 1, "n_heads": 2, "d_ff": 64}
+COMPARED = tuple(c for c in DECISION_COLUMNS if c not in ("run_id", "latency_ms"))
+"""Every decisions column that must be identical between equal runs."""
+EPISODE_COLUMNS = ("episode", "seed", "score", "lines", "steps", "termination")
+
+
+def tiny_denoiser(path: Path, seed: int = 0, horizon: int = 4) -> Path:
+    """An untrained PlanDenoiser checkpoint (~40k parameters), deterministic in ``seed``."""
+    from difftetris_cli.denoiser import DenoiserConfig, PlanDenoiser, save_denoiser
+
+    torch.manual_seed(seed)
+    model = PlanDenoiser(DenoiserConfig(**(TINY | {"horizon": horizon})))
+    save_denoiser(model, path, {"tiny": True}, "0" * 64)
+    return path
+
+
+def foreign_safetensors(path: Path, kind: str | None = None) -> Path:
+    """A valid safetensors file that is not ours (no metadata, or another ``kind``)."""
+    from safetensors.torch import save_file
+
+    save_file({"weight": torch.randn(3, 5)}, str(path),
+              metadata=None if kind is None else {"kind": kind})
+    return path
+
+
+def truncated_copy(src: Path, dst: Path) -> Path:
+    data = src.read_bytes()
+    dst.write_bytes(data[: len(data) // 2])
+    return dst
+
+
+def run_cli(argv: list[str], capsys) -> tuple[int, str, str]:
+    """``difftetris_cli.cli.main(argv)`` in process: (exit code, stdout, stderr)."""
+    capsys.readouterr()
+    try:
+        main([str(a) for a in argv])
+        code = 0
+    except SystemExit as exc:
+        code = exc.code if isinstance(exc.code, int) else 1
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def connect(db: Path) -> sqlite3.Connection:
+    conn = sqlite3.connect(str(db), timeout=60)
+    conn.row_factory = sqlite3.Row
+    return conn
+
+
+def records(db: Path, run_id: str) -> tuple[list[tuple], list[tuple]]:
+    """The run's episodes rows and decisions rows (latency and run_id left out), in order."""
+    conn = connect(db)
+    try:
+        eps = conn.execute(f"SELECT {', '.join(EPISODE_COLUMNS)} FROM episodes WHERE run_id = ? "
+                           "ORDER BY episode", [run_id]).fetchall()
+        decs = conn.execute(f"SELECT {', '.join(COMPARED)} FROM decisions WHERE run_id = ? "
+                            "ORDER BY episode, step", [run_id]).fetchall()
+    finally:
+        conn.close()
+    return [tuple(r) for r in eps], [tuple(r) for r in decs]
+
+
+def run_ids(db: Path) -> list[str]:
+    conn = connect(db)
+    try:
+        return [r[0] for r in conn.execute("SELECT run_id FROM runs ORDER BY rowid")]
+    finally:
+        conn.close()
+
+
+def snapshot(folder: Path) -> dict[str, str]:
+    """Every path under ``folder`` with the sha256 of its bytes ('dir' for folders)."""
+    return {str(p.relative_to(folder)): (hashlib.sha256(p.read_bytes()).hexdigest()
+                                         if p.is_file() else "dir")
+            for p in sorted(folder.rglob("*"))}
