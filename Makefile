@@ -40,7 +40,8 @@ eval: install
 # ---------------------------------------------------------------- pipeline (shipped weights)
 data: install
 	mkdir -p data
-	$(DT) gen-data --episodes 200 --variant loose --horizon 8 --workers 2 --out $(DATA) --db $(PIPEDB)
+	$(DT) gen-data --episodes 200 --variant loose --horizon 8 --expert-eval heuristic --seed 0 \
+		--workers 2 --out $(DATA) --db $(PIPEDB)
 
 denoiser: install
 	$(DT) train-denoiser --data $(DATA) --out difftetris_cli/weights/denoiser.safetensors \
@@ -80,9 +81,12 @@ figures: install
 	$(DT) report --db $(DB) --figures docs/figures
 
 # CI: every row at 2 episodes x 30 placements, then the report.
-smoke:
-	$(MAKE) $(ROWS) EPISODES=2 MAX_STEPS=30 DB=$(or $(SMOKE_DB),scratch/smoke.db)
-	$(DT) report --db $(or $(SMOKE_DB),scratch/smoke.db) --format markdown
+SMOKE_DB ?= scratch/smoke.db
+smoke: install
+	mkdir -p $(dir $(SMOKE_DB))
+	rm -f $(SMOKE_DB) $(SMOKE_DB)-wal $(SMOKE_DB)-shm
+	$(MAKE) $(ROWS) EPISODES=2 MAX_STEPS=30 WORKERS=1 DB=$(SMOKE_DB)
+	$(DT) report --db $(SMOKE_DB) --format markdown
 
 docs-table: install
 	$(BIN)/python benchmarks/docs_table.py --db $(DB) --out docs/reproduction_table.md

@@ -28,6 +28,15 @@ planner's (action, chosen) on every state: with the same checkpoint and options
 it must not change when the planner only gets faster (fp32 eager is the
 reference). Timings on a shared machine are noisy; compare only numbers measured
 in the same run, on the same machine.
+
+``--precision bf16`` and ``--compile`` time the planner's optional fast modes
+(``DenoiserRunner``): ``batched_ms`` and ``forward_ms`` are then measured in that
+mode (the sequential reference stays the paper's fp32 eager way), ``compile_s`` is the
+planner's construction time (graphs compiled there, never inside a timed decision),
+``compiled`` says whether the compiled graphs actually ran (False after a fallback),
+and ``fp32_agreement`` is the share of states whose chosen action equals the fp32
+eager planner's (an untimed extra run): their ``decisions_digest`` differs from the
+fp32 one by design, and this says by how much.
 """
 
 from __future__ import annotations
@@ -50,12 +59,21 @@ import torch
 
 from . import diffusion as D
 from . import tetris as T
-from .denoiser import ROT_MASK, X_MASK, DenoiserConfig, PlanDenoiser, load_denoiser
+from .denoiser import (
+    PRECISIONS,
+    ROT_MASK,
+    X_MASK,
+    DenoiserConfig,
+    PlanDenoiser,
+    load_denoiser,
+)
 from .errors import UserError
 from .expert import expert_scores
 from .planner import Decision, PlanState, decision_regret
 
 CONSTRAINTS = ("mask", "none")
+BENCH_PRECISIONS = PRECISIONS
+"""``--precision`` choices (the planner's, from ``denoiser.PRECISIONS``)."""
 RERANKS = ("heuristic", "dqn", "hybrid")
 PAPER_GRID: tuple[tuple[int, int], ...] = tuple((k, h) for h in (8, 4) for k in (16, 32, 64))
 """The paper's K x H grid: K 16/32/64 at H 8 and 4."""
@@ -84,6 +102,8 @@ class BenchConfig:
     warmup: int = 2
     denoiser: str | None = None
     dqn: str | None = None
+    precision: str = "fp32"
+    compile: bool = False
 
 
 class BenchSkip(Exception):
@@ -369,20 +389,20 @@ def floor_tokens(K: int, H: int, constraint: str, S: int,
 
 
 @torch.inference_mode()
-def forward_floor_ms(model: PlanDenoiser, state: PlanState,
+def forward_floor_ms(runner: D.DenoiserRunner | PlanDenoiser, state: PlanState,
                      tokens: list[tuple[torch.Tensor, torch.Tensor, int | None]]) -> float:
     """ms of the bare passes of one decision: the condition once, then every token batch
-    through ``encode`` and both heads (at ``position`` when given)."""
-    board = torch.from_numpy(T.unpack_rows(state.rows).astype(np.float32))
-    piece, nxt = torch.tensor([state.piece]), torch.tensor([state.next_piece])
+    through the runner's forward (encode and both heads, at ``position`` when given).
+
+    ``runner`` is the planner's ``DenoiserRunner``, so the floor is measured in the
+    planner's own mode (precision, compiled or not); a bare model means fp32 eager.
+    """
+    if isinstance(runner, PlanDenoiser):
+        runner = D.DenoiserRunner(runner)
     t0 = time.perf_counter()
-    cond = model.condition(board, piece, nxt)
+    cond = runner.condition(state.rows, state.piece, state.next_piece)
     for rot, xs, position in tokens:
-        z = model.encode(cond, rot, xs)
-        if position is not None:
-            z = z[:, position]
-        model.rot_head(z)
-        model.x_head(z)
+        runner.forward(cond, rot, xs, position)
     return (time.perf_counter() - t0) * 1e3
 
 
@@ -441,8 +461,13 @@ MODULE_SHIMS: tuple[tuple[Any, str, str], ...] = (
 Names a module lacks are skipped, so ``diffusion.py`` may import them directly or
 not at all. A planner that moves masks or simulation into new functions should
 add their names here, or that time lands in bookkeeping."""
+RUNNER_SHIMS = ("condition", "forward")
+"""Methods of the planner's ``DenoiserRunner`` timed as forward: every model call of a
+decision goes through them, eager or compiled. (Shims inside the model would make
+dynamo's guards fail and recompile a compiled model in the middle of the bench.)"""
 MODEL_SHIMS = ("condition", "encode")
-"""Methods of the runner's model timed as forward (plus both heads' ``forward``)."""
+"""Methods of the model timed as forward (plus both heads' ``forward``) for a planner
+without a runner."""
 
 
 @contextlib.contextmanager
@@ -471,11 +496,17 @@ def breakdown_shims(planner: D.DiffusionPlanner, clock: _Clock) -> Iterator[None
         for module, name, category in MODULE_SHIMS:
             patch(module, name, lambda fn, c=category: clock.wrap(fn, c))
         patch(D, "sample_categorical", lambda fn: clock.wrap_detail(fn, "sampling"))
-        patch(D.DenoiserRunner, "logits", lambda fn: clock.wrap_detail(fn, "runner_logits"))
-        for name in MODEL_SHIMS:
-            patch_instance(model, name, "forward", name if name == "condition" else None)
-        patch_instance(getattr(model, "rot_head", None), "forward", "forward")
-        patch_instance(getattr(model, "x_head", None), "forward", "forward")
+        # the samplers call unique_logits (logits is a thin wrapper of it: not wrapped too)
+        patch(D.DenoiserRunner, "unique_logits",
+              lambda fn: clock.wrap_detail(fn, "runner_logits"))
+        if all(callable(getattr(runner, name, None)) for name in RUNNER_SHIMS):
+            for name in RUNNER_SHIMS:
+                patch_instance(runner, name, "forward", name if name == "condition" else None)
+        else:
+            for name in MODEL_SHIMS:
+                patch_instance(model, name, "forward", name if name == "condition" else None)
+            patch_instance(getattr(model, "rot_head", None), "forward", "forward")
+            patch_instance(getattr(model, "x_head", None), "forward", "forward")
         patch_instance(planner.critic, "values", "scoring")
         yield
     finally:
@@ -532,9 +563,17 @@ def run_bench(cfg: BenchConfig, model: PlanDenoiser | None = None, critic: Any =
 def _measure(cfg: BenchConfig, model: PlanDenoiser, critic: Any, states: list[PlanState],
              source: str | None, critic_source: str | None,
              progress: Callable[[str], None] | None) -> dict[str, Any]:
-    planner = D.DiffusionPlanner(model, K=cfg.K, H=cfg.H, S=cfg.S, tau=cfg.tau,
-                                 constraint=cfg.constraint, rerank=cfg.rerank, alpha=cfg.alpha,
-                                 death_penalty=cfg.death_penalty, critic=critic)
+    def make_planner(precision: str, compile: bool) -> D.DiffusionPlanner:
+        return D.DiffusionPlanner(model, K=cfg.K, H=cfg.H, S=cfg.S, tau=cfg.tau,
+                                  constraint=cfg.constraint, rerank=cfg.rerank, alpha=cfg.alpha,
+                                  death_penalty=cfg.death_penalty, critic=critic,
+                                  precision=precision, compile=compile)
+
+    fast_mode = cfg.precision != "fp32" or cfg.compile
+    t_build = time.perf_counter()
+    planner = make_planner(cfg.precision, cfg.compile)
+    planner.prepare()  # compiles here (never timed below)
+    build_s = time.perf_counter() - t_build
     reference = SequentialReference(model, cfg.K, cfg.H, cfg.S, cfg.tau, cfg.constraint,
                                     cfg.rerank, cfg.alpha, cfg.death_penalty, critic)
     token_rng = np.random.default_rng([cfg.seed, 0xF10])
@@ -543,11 +582,13 @@ def _measure(cfg: BenchConfig, model: PlanDenoiser, critic: Any, states: list[Pl
     n = len(states)
     seq_idx = _spread(n, cfg.sequential_decisions) if cfg.sequential else set()
     label = f"K={cfg.K} H={cfg.H} {cfg.constraint}/{cfg.rerank}"
+    if fast_mode:
+        label += f" {cfg.precision}{' compiled' if cfg.compile else ''}"
 
     for i in range(min(cfg.warmup, n)):  # first calls allocate; never timed
         planner.start_episode(cfg.seed, i)
         planner.plan(states[i])
-        forward_floor_ms(model, states[i], tokens[i % len(tokens)])
+        forward_floor_ms(planner.runner, states[i], tokens[i % len(tokens)])
         if seq_idx:
             reference._pass(states[i], np.zeros(cfg.H, np.int64), np.zeros(cfg.H, bool), 0)
 
@@ -590,7 +631,7 @@ def _measure(cfg: BenchConfig, model: PlanDenoiser, critic: Any, states: list[Pl
         detail["runner_overhead"] += max(inner, 0.0) * 1e3
 
     def run_forward(i: int) -> None:
-        forward.append(forward_floor_ms(model, states[i], tokens[i % len(tokens)]))
+        forward.append(forward_floor_ms(planner.runner, states[i], tokens[i % len(tokens)]))
 
     def run_sequential(i: int) -> None:
         reference.start_episode(cfg.seed, i)
@@ -613,6 +654,14 @@ def _measure(cfg: BenchConfig, model: PlanDenoiser, critic: Any, states: list[Pl
             progress(f"bench {label}: {i + 1}/{n} states ({time.perf_counter() - t_start:.0f} s)")
     if mismatches:
         _note(f"warning: {mismatches} instrumented decisions differ from the plain ones")
+    agreement = None
+    if fast_mode:  # untimed: the fp32 eager reference's decisions on the same states
+        exact = make_planner("fp32", False)
+        same = 0
+        for i in range(n):
+            exact.start_episode(cfg.seed, i)
+            same += int(exact.plan(states[i]).action == chosen[i][0])
+        agreement = same / n
 
     batched_ms = _median(batched)
     sequential_ms = _median(sequential)
@@ -635,6 +684,10 @@ def _measure(cfg: BenchConfig, model: PlanDenoiser, critic: Any, states: list[Pl
         "decisions": n, "sequential_decisions": len(sequential),
         "decisions_digest": hashlib.sha256(
             json.dumps([chosen[i] for i in range(n)]).encode()).hexdigest()[:16],
+        "precision": cfg.precision, "compile": cfg.compile,
+        "compiled": planner.runner.compiled,
+        "compile_s": _round(build_s if cfg.compile else 0.0, 1),
+        "fp32_agreement": _round(agreement, 3),
         "batched_p90_ms": _round(float(np.percentile(batched, 90))),
         "row_hours": _round(estimate_table_hours({"row": batched_ms}, workers=2), 2),
         "S": cfg.S, "threads": cfg.threads, "torch": torch.__version__,

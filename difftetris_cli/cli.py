@@ -218,8 +218,8 @@ def main(argv: list[str] | None = None) -> None:
         print("Error: aborted", file=sys.stderr)
         sys.exit(130)
     except KeyboardInterrupt:
-        print("Error: interrupted; finished episodes are kept, continue with "
-              "`difftetris eval --resume RUN_ID`", file=sys.stderr)
+        print("Error: interrupted (the run is marked 'interrupted' in the registry)",
+              file=sys.stderr)
         sys.exit(130)
     except typer.Exit as exc:
         sys.exit(exc.exit_code)

@@ -33,6 +33,13 @@ def bench_cmd(
                                  "else a randomly initialised model, with a note)."),
     dqn: str = typer.Option(None, help="Critic checkpoint for --rerank dqn/hybrid (default: "
                             "the shipped one, else a randomly initialised critic)."),
+    precision: str = typer.Option("fp32", help="Denoiser arithmetic: fp32 (the reference, "
+                                  "decisions unchanged) or bf16 (faster on bf16 CPUs; changes "
+                                  "float results, see fp32_agreement)."),
+    compile: bool = typer.Option(False, "--compile/--no-compile",
+                                 help="torch.compile the denoiser (inductor; seconds with a warm "
+                                 "compile cache, minutes the first time, before timing "
+                                 "starts; changes float results)."),
     grid: bool = typer.Option(False, "--grid", help="The paper's grid: K 16/32/64 x H 8/4 "
                               "(overrides --K and --H)."),
     json_out: bool = typer.Option(False, "--json", help="JSON instead of a table: one line per "
@@ -41,6 +48,7 @@ def bench_cmd(
     """Time one planning step: batched (what eval runs) vs one candidate at a time vs
     the bare forward passes, with a breakdown of where the batched time goes."""
     from .bench import (
+        BENCH_PRECISIONS,
         CONSTRAINTS,
         RERANKS,
         BenchConfig,
@@ -63,10 +71,12 @@ def bench_cmd(
         raise UserError(f"--alpha must be >= 0 (got {alpha})")
     _choice("--constraint", constraint, CONSTRAINTS)
     _choice("--rerank", rerank, RERANKS)
+    _choice("--precision", precision, BENCH_PRECISIONS)
     cfg = BenchConfig(K=K, H=H, S=S, constraint=constraint, rerank=rerank, alpha=alpha,
                       death_penalty=T.DEFAULT_DEATH_PENALTY, decisions=decisions,
                       sequential_decisions=sequential_decisions, sequential=sequential,
-                      threads=threads, seed=seed, denoiser=denoiser, dqn=dqn)
+                      threads=threads, seed=seed, denoiser=denoiser, dqn=dqn,
+                      precision=precision, compile=compile)
     try:
         results = run_grid(cfg) if grid else [run_bench(cfg)]
     except BenchSkip as exc:

@@ -14,6 +14,7 @@ model from the file alone (nanoGPT's ``model_args`` idea, without pickle).
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 from dataclasses import asdict, dataclass, fields
@@ -43,6 +44,20 @@ class DenoiserConfig:
     conv_channels: int = 32
 
 
+def short_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """Softmax attention written out for short sequences, ``(B, heads, T, hd)`` inputs.
+
+    With T = 9 the CPU's fused SDPA kernel spends most of its time on per-block
+    overhead (about a third of a compiled bf16 forward); written as broadcast
+    products and a float32 softmax, ``torch.compile`` fuses it into a few loops
+    (eager, it is slower than SDPA). The same function as SDPA, not the same float
+    bits: only the compiled mode uses it.
+    """
+    scores = (q.unsqueeze(-2) * k.unsqueeze(-3)).sum(-1, dtype=torch.float32)
+    p = torch.softmax(scores * (q.shape[-1] ** -0.5), dim=-1).to(v.dtype)
+    return (p.unsqueeze(-1) * v.unsqueeze(-3)).sum(-2)
+
+
 class Block(nn.Module):
     """Pre-LN Transformer encoder layer (self-attention through SDPA, GELU MLP)."""
 
@@ -59,15 +74,40 @@ class Block(nn.Module):
         self.drop = nn.Dropout(cfg.dropout)
         self.p_drop = cfg.dropout
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, short: bool = False) -> torch.Tensor:
+        """``short``: ``short_attention`` instead of SDPA (the compiled mode)."""
         b, t, d = x.shape
         q, k, v = self.qkv(self.ln1(x)).view(b, t, 3, self.n_heads, d // self.n_heads) \
             .permute(2, 0, 3, 1, 4)
-        att = F.scaled_dot_product_attention(
-            q, k, v, dropout_p=self.p_drop if self.training else 0.0)
+        if short and not self.training:
+            att = short_attention(q, k, v)
+        else:
+            att = F.scaled_dot_product_attention(
+                q, k, v, dropout_p=self.p_drop if self.training else 0.0)
         x = x + self.drop(self.proj(att.transpose(1, 2).reshape(b, t, d)))
         x = x + self.drop(self.fc2(self.drop(F.gelu(self.fc1(self.ln2(x))))))
         return x
+
+    def forward_at(self, x: torch.Tensor, index: torch.Tensor,
+                   short: bool = False) -> torch.Tensor:
+        """The layer's output at the sequence positions ``index (P,)`` only, ``(B, P, d)``.
+
+        Keys and values come from every position, queries, projection and MLP only
+        from the selected ones (inference; the same function as ``forward`` there,
+        though not the same float bits: the matrix products have other shapes).
+        """
+        b, t, d = x.shape
+        nh = self.n_heads
+        h = self.ln1(x)
+        w, bias = self.qkv.weight, self.qkv.bias
+        kv = F.linear(h, w[d:], bias[d:]).view(b, t, 2, nh, d // nh).permute(2, 0, 3, 1, 4)
+        x_sel = x.index_select(1, index)
+        p = x_sel.shape[1]
+        q = F.linear(h.index_select(1, index), w[:d], bias[:d]) \
+            .view(b, p, nh, d // nh).transpose(1, 2)
+        att = (short_attention if short else F.scaled_dot_product_attention)(q, kv[0], kv[1])
+        x_sel = x_sel + self.proj(att.transpose(1, 2).reshape(b, p, d))
+        return x_sel + self.fc2(F.gelu(self.fc1(self.ln2(x_sel))))
 
 
 class PlanDenoiser(nn.Module):
@@ -98,16 +138,49 @@ class PlanDenoiser(nn.Module):
         e = torch.cat([h, self.piece_emb(pieces), self.piece_emb(next_pieces)], dim=1)
         return self.cond(e)
 
-    def encode(self, cond: torch.Tensor, rot_tokens: torch.Tensor,
-               x_tokens: torch.Tensor) -> torch.Tensor:
-        """Condition ``(B,d)`` (or ``(1,d)``, broadcast) and tokens ``(B,H)`` -> ``(B,H,d)``."""
+    def embed(self, cond: torch.Tensor, rot_tokens: torch.Tensor,
+              x_tokens: torch.Tensor) -> torch.Tensor:
+        """The input sequence ``(B, H+1, d)``: condition token, then the H action tokens."""
         b, h = rot_tokens.shape
         act = self.rot_emb(rot_tokens) + self.x_emb(x_tokens)
         seq = torch.cat([cond.expand(b, -1).unsqueeze(1), act], dim=1) + self.pos_emb[: h + 1]
-        seq = self.drop(seq)
+        return self.drop(seq)
+
+    def encode(self, cond: torch.Tensor, rot_tokens: torch.Tensor, x_tokens: torch.Tensor,
+               position: int | None = None, short: bool = False) -> torch.Tensor:
+        """Condition ``(B,d)`` (or ``(1,d)``, broadcast) and tokens ``(B,H)`` -> ``(B,H,d)``.
+
+        ``position`` given: the final features at that action position only, ``(B,d)``
+        (the final LayerNorm acts row by row, so these are the same numbers). ``short``:
+        attention by ``short_attention`` (the compiled mode; other float bits).
+        """
+        seq = self.embed(cond, rot_tokens, x_tokens)
         for blk in self.blocks:
-            seq = blk(seq)
-        return self.ln_f(seq[:, 1:])
+            seq = blk(seq, short)
+        dtype = self.ln_f.weight.dtype  # fp32 features even in a bf16 net (a no-op in fp32)
+        if position is not None:
+            return self.ln_f(seq[:, 1 + position].to(dtype))
+        return self.ln_f(seq[:, 1:].to(dtype))
+
+    def encode_at(self, cond: torch.Tensor, rot_tokens: torch.Tensor, x_tokens: torch.Tensor,
+                  position: torch.Tensor, short: bool = False) -> torch.Tensor:
+        """``encode`` at one action position given as a tensor ``(1,)`` long, ``(B, d)``.
+
+        The last layer runs its queries and MLP at that position only (about a fifth
+        fewer operations than ``encode``), and the position is data, not a constant, so
+        one compiled graph serves every horizon step. Mathematically ``encode(...,
+        position)``; not bit-identical to it (other matrix shapes), so only the
+        optional fast modes use it.
+        """
+        seq = self.embed(cond, rot_tokens, x_tokens)
+        for blk in self.blocks[:-1]:
+            seq = blk(seq, short)
+        z = self.blocks[-1].forward_at(seq, position + 1, short)[:, 0]
+        return self.ln_f(z.to(self.ln_f.weight.dtype))
+
+    def heads(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Rotation and x logits of features ``z (..., d)``: ``(..., 4)`` and ``(..., 10)``."""
+        return self.rot_head(z), self.x_head(z)
 
     def forward(self, boards: torch.Tensor, pieces: torch.Tensor, next_pieces: torch.Tensor,
                 rot_tokens: torch.Tensor, x_tokens: torch.Tensor
@@ -121,6 +194,32 @@ class PlanDenoiser(nn.Module):
 
     def n_params(self) -> int:
         return sum(p.numel() for p in self.parameters())
+
+
+# ---------------------------------------------------------------------------- inference copies
+PRECISIONS = ("fp32", "bf16")
+"""Arithmetic of the planner's forward passes: fp32 (the reference) or bf16."""
+FP32_IN_BF16 = ("ln_f.", "rot_head.", "x_head.")
+"""Parameters a bf16 inference copy keeps in fp32 (the logits keep fp32 resolution)."""
+
+
+def inference_model(model: PlanDenoiser, precision: str = "fp32") -> PlanDenoiser:
+    """The model to run the planner's passes with, in eval mode.
+
+    ``fp32``: ``model`` itself. ``bf16``: a copy whose parameters are bfloat16 (the
+    matrix products run on the CPU's bf16 units where it has them), except the final
+    LayerNorm and the two heads, which stay fp32 so the logits keep fp32 resolution.
+    The original model is never modified.
+    """
+    if precision not in PRECISIONS:
+        raise UserError(f"precision must be one of {', '.join(PRECISIONS)} (got {precision!r})")
+    if precision == "fp32":
+        return model.eval()
+    net = copy.deepcopy(model).eval()
+    for name, p in net.named_parameters():
+        if not name.startswith(FP32_IN_BF16):
+            p.data = p.data.to(torch.bfloat16)
+    return net
 
 
 # ---------------------------------------------------------------------------- training loss
