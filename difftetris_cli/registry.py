@@ -13,6 +13,7 @@ are discarded when the run is resumed.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import hashlib
 import json
@@ -315,6 +316,19 @@ class Registry:
         self._write(lambda: self.db.execute(
             "DELETE FROM difftetris_meta WHERE key = ? AND value = ?",
             [f"owner:{run_id}", canonical_json(owner_token())]))
+
+    @contextlib.contextmanager
+    def tracked(self, run_id: str):
+        """Mark ``run_id`` complete when the block ends, interrupted on Ctrl-C, else failed."""
+        try:
+            yield
+        except KeyboardInterrupt:
+            self.set_status(run_id, "interrupted")
+            raise
+        except BaseException as exc:
+            self.set_status(run_id, "failed", error=f"{type(exc).__name__}: {exc}")
+            raise
+        self.set_status(run_id, "complete")
 
     def get_run(self, run_id: str) -> dict[str, Any] | None:
         rows = list(self.db.query("SELECT * FROM runs WHERE run_id = ?", [run_id]))

@@ -34,7 +34,7 @@ def run_gen_data(cfg: GenDataConfig, db: str) -> dict[str, Any]:
     cfg_dict = asdict(cfg)
     results: list[dict[str, Any]] = []
     t0 = time.perf_counter()
-    try:
+    with registry.tracked(run_id):
         with make_progress() as progress:
             task = progress.add_task("teacher episodes", total=cfg.episodes, info="")
 
@@ -62,13 +62,6 @@ def run_gen_data(cfg: GenDataConfig, db: str) -> dict[str, Any]:
         meta["run_id"] = run_id
         save_dataset(cfg.out, arrays, meta)
         digest = registry.add_artifact(cfg.out, "dataset", run_id, meta)
-    except KeyboardInterrupt:
-        registry.set_status(run_id, "interrupted")
-        raise
-    except BaseException as exc:
-        registry.set_status(run_id, "failed", error=f"{type(exc).__name__}: {exc}")
-        raise
-    registry.set_status(run_id, "complete")
     return {"run_id": run_id, "out": cfg.out, "sha256": digest, "windows": meta["windows"],
             "teacher": meta["teacher"], "kept_episodes": len(meta["kept"]["episode_ids"])}
 
@@ -189,7 +182,7 @@ def run_train_denoiser(cfg: DenoiserTrainConfig, db: str) -> dict[str, Any]:
     t0 = time.perf_counter()
     history: list[dict[str, float]] = []
     step = 0
-    try:
+    with registry.tracked(run_id):
         with make_progress() as progress:
             task = progress.add_task("train-denoiser", total=total, info="")
             for epoch in range(cfg.epochs):
@@ -232,12 +225,5 @@ def run_train_denoiser(cfg: DenoiserTrainConfig, db: str) -> dict[str, Any]:
             "final": history[-1] if history else {}})
         sidecar = Path(cfg.out).with_suffix(".json")
         sidecar.write_text(json.dumps(train_meta | {"sha256": digest}, indent=2) + "\n")
-    except KeyboardInterrupt:
-        registry.set_status(run_id, "interrupted")
-        raise
-    except BaseException as exc:
-        registry.set_status(run_id, "failed", error=f"{type(exc).__name__}: {exc}")
-        raise
-    registry.set_status(run_id, "complete")
     return {"run_id": run_id, "out": cfg.out, "sha256": digest, "params": model.n_params(),
             "seconds": train_meta["seconds"], "final": history[-1] if history else {}}
