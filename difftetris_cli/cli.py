@@ -63,7 +63,7 @@ def gen_data(
     top_pct: float = typer.Option(None, help="Override the variant's top percent of episodes."),
     board_health: bool = typer.Option(None, "--board-health/--no-board-health",
                                       help="Override the variant's hole filter."),
-    expert_eval: str = typer.Option("heuristic", help="Expert board evaluation: heuristic "
+    expert_eval: str = typer.Option("eltetris", help="Expert board evaluation: heuristic "
                                     "(DESIGN §2) or eltetris."),
     death_penalty: float = typer.Option(T.DEFAULT_DEATH_PENALTY, help="Expert's death penalty."),
     out: str = typer.Option("data/teacher.npz", help="Output .npz path."),
@@ -154,7 +154,7 @@ def eval_cmd(
                                         help="Rollout score cost of an imagined death."),
     oracle_pieces: bool = typer.Option(False, "--oracle-pieces",
                                        help="Ablation: imagine the true future pieces."),
-    expert_eval: str = typer.Option("heuristic", help="Board evaluation of --planner expert."),
+    expert_eval: str = typer.Option("eltetris", help="Board evaluation of --planner expert."),
     denoiser: str = typer.Option(None, help="Denoiser checkpoint (default: the shipped one)."),
     dqn: str = typer.Option(None, help="Critic checkpoint (default: the shipped one)."),
     precision: str = typer.Option("fp32", help="Denoiser arithmetic: fp32 (the reference) "

@@ -31,7 +31,7 @@ class GenDataConfig:
     top_pct: float | None = None
     board_health: bool | None = None
     seed: int = 0
-    expert_eval: str = "heuristic"
+    expert_eval: str = "eltetris"
     death_penalty: float = T.DEFAULT_DEATH_PENALTY
     workers: int = 1
     out: str = "data/teacher.npz"

@@ -59,7 +59,7 @@ class EvalConfig:
     alpha: float = 0.05
     death_penalty: float = T.DEFAULT_DEATH_PENALTY
     oracle_pieces: bool = False
-    expert_eval: str = "heuristic"
+    expert_eval: str = "eltetris"
     denoiser: str | None = None
     denoiser_sha256: str | None = None
     dqn: str | None = None

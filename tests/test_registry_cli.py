@@ -90,8 +90,9 @@ def check_run_row(row: sqlite3.Row, command: str) -> None:
 
 
 # ============================================================================ eval
-EVAL_ARGS = ["eval", "--planner", "expert", "--episodes", "2", "--max-steps", "20",
-             "--label", "expert-test"]
+# the section-2 expert, so that the decisions replay on the slow reference's scores
+EVAL_ARGS = ["eval", "--planner", "expert", "--expert-eval", "heuristic", "--episodes", "2",
+             "--max-steps", "20", "--label", "expert-test"]
 
 
 @pytest.fixture(scope="module")
@@ -119,7 +120,8 @@ def test_eval_run_row(eval_db):
     check_run_row(row, "eval")
     assert row["label"] == "expert-test"
     config = json.loads(row["config"])
-    check_config(config, "eval", {"planner": "expert", "episodes": 2, "max_steps": 20,
+    check_config(config, "eval", {"planner": "expert", "expert_eval": "heuristic",
+                                  "episodes": 2, "max_steps": 20,
                                   "label": "expert-test"})
 
 
@@ -200,11 +202,12 @@ def test_eval_summary_on_stdout_and_config_hash(tmp_path, capsys):
 
 
 # ============================================================================ gen-data
-GEN = {"episodes": 5, "max_steps": 40, "horizon": 4}
+GEN = {"episodes": 5, "max_steps": 40, "horizon": 4, "expert_eval": "heuristic"}
 
 
 def gen_args(variant: str, out: Path, db: Path) -> list[str]:
     return ["gen-data", "--episodes", "5", "--max-steps", "40", "--horizon", "4",
+            "--expert-eval", "heuristic",  # replayed on the section-2 reference below
             "--variant", variant, "--out", str(out), "--db", str(db)]
 
 
