@@ -114,6 +114,8 @@ def train_denoiser(
     seed: int = typer.Option(0, help="Seed (initialisation, split, masking, batches)."),
     threads: int = typer.Option(0, help="Torch threads (0 = all cores)."),
     max_minutes: float = typer.Option(None, help="Stop after this many minutes (whole epochs)."),
+    init: str = typer.Option(None, help="Start from this denoiser checkpoint's weights "
+                             "(same architecture) instead of a fresh initialisation."),
     db: str = typer.Option(DEFAULT_DB, help=DB_HELP),
 ) -> None:
     """Train the PlanDenoiser with the MaskGIT objective (DESIGN §4)."""
@@ -130,7 +132,7 @@ def train_denoiser(
                               weight_decay=weight_decay, grad_clip=grad_clip, val_frac=val_frac,
                               horizon=horizon, d_model=d_model, n_layers=layers, n_heads=heads,
                               d_ff=ff, dropout=dropout, seed=seed, threads=threads,
-                              max_minutes=max_minutes)
+                              max_minutes=max_minutes, init=init)
     typer.echo(json.dumps(run_train_denoiser(cfg, db)))
 
 

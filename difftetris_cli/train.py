@@ -86,6 +86,7 @@ class DenoiserTrainConfig:
     seed: int = 0
     threads: int = 0
     max_minutes: float | None = None
+    init: str | None = None
 
 
 def _split_by_episode(episode_ids: np.ndarray, val_frac: float, seed: int):
@@ -148,7 +149,7 @@ def run_train_denoiser(cfg: DenoiserTrainConfig, db: str) -> dict[str, Any]:
     import torch
 
     from .dataset import load_dataset
-    from .denoiser import DenoiserConfig, PlanDenoiser, maskgit_loss, save_denoiser
+    from .denoiser import DenoiserConfig, PlanDenoiser, load_denoiser, maskgit_loss, save_denoiser
     from .errors import UserError
     from .registry import sha256_file
 
@@ -156,16 +157,25 @@ def run_train_denoiser(cfg: DenoiserTrainConfig, db: str) -> dict[str, Any]:
     horizon = cfg.horizon or int(meta["horizon"])
     if horizon > arrays["actions"].shape[1]:
         raise UserError(f"--horizon {horizon} exceeds the dataset's window {meta['horizon']}")
+    mcfg = DenoiserConfig(horizon=horizon, d_model=cfg.d_model, n_layers=cfg.n_layers,
+                          n_heads=cfg.n_heads, d_ff=cfg.d_ff, dropout=cfg.dropout)
+    start = None
+    if cfg.init:  # checked before anything is registered
+        start, _ = load_denoiser(cfg.init)
+        if start.cfg != mcfg:
+            raise UserError(f"--init {cfg.init} has another architecture than the options ask "
+                            f"for ({start.cfg} vs {mcfg})")
     registry = Registry(db)
     data_sha = sha256_file(cfg.data)
-    config = asdict(cfg) | {"dataset_sha256": data_sha}
+    config = asdict(cfg) | {"dataset_sha256": data_sha,
+                            "init_sha256": sha256_file(cfg.init) if cfg.init else None}
     run_id = registry.start_run("train-denoiser", config, label="denoiser")
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads or (os.cpu_count() or 1))
     gen = torch.Generator().manual_seed(cfg.seed)
-    mcfg = DenoiserConfig(horizon=horizon, d_model=cfg.d_model, n_layers=cfg.n_layers,
-                          n_heads=cfg.n_heads, d_ff=cfg.d_ff, dropout=cfg.dropout)
     model = PlanDenoiser(mcfg)
+    if start is not None:
+        model.load_state_dict(start.state_dict())
     ep_ids = arrays.get("episode", np.zeros(len(arrays["pieces"]), np.int32))
     tr_idx, va_idx = _split_by_episode(ep_ids, cfg.val_frac, cfg.seed)
     train = _tensors(arrays, tr_idx, horizon)
