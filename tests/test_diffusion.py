@@ -252,3 +252,39 @@ def test_planner_decision_is_consistent(model):
     assert d.rollout_scores.dtype == np.float32 and d.rollout_scores.shape == (16,)
     assert d.chosen == int(np.argmax(d.rollout_scores)) and d.regret == 0.0
     assert game.valid_actions()[d.action]
+
+
+def test_train_denoiser_init_continues_and_refuses_other_architectures(tmp_path):
+    """--init starts from a checkpoint's weights; a mismatched one is refused before any run."""
+    import sqlite3
+
+    from difftetris_cli.cli import main
+
+    db, data = tmp_path / "r.db", tmp_path / "d.npz"
+    def run(argv: list[str]) -> int:
+        try:
+            main(argv)
+        except SystemExit as exc:
+            return int(exc.code or 0)
+        return 0
+
+    assert run(["gen-data", "--episodes", "2", "--max-steps", "12", "--horizon", "4",
+                "--out", str(data), "--db", str(db)]) == 0
+    small = dict(d_model=32, n_layers=1, n_heads=2, d_ff=64)
+    torch.manual_seed(3)
+    start = PlanDenoiser(DenoiserConfig(horizon=4, **small))
+    save_denoiser(start, tmp_path / "start.safetensors", {}, None)
+    args = ["train-denoiser", "--data", str(data), "--epochs", "1", "--batch-size", "8",
+            "--d-model", "32", "--layers", "1", "--heads", "2", "--ff", "64", "--threads", "1",
+            "--lr", "1e-9", "--db", str(db)]
+    assert run([*args, "--init", str(tmp_path / "start.safetensors"),
+                "--out", str(tmp_path / "cont.safetensors")]) == 0
+    cont, _ = load_denoiser(tmp_path / "cont.safetensors")
+    for a, b in zip(start.state_dict().values(), cont.state_dict().values(), strict=True):
+        assert torch.allclose(a, b, atol=1e-6)  # lr 1e-9: still the initial weights
+    runs = sqlite3.connect(db).execute("SELECT COUNT(*) FROM runs").fetchone()[0]
+    assert run([*args[:-2], "--d-model", "64", "--db", str(db),
+                "--init", str(tmp_path / "start.safetensors"),
+                "--out", str(tmp_path / "bad.safetensors")]) == 2
+    assert sqlite3.connect(db).execute("SELECT COUNT(*) FROM runs").fetchone()[0] == runs
+    assert not (tmp_path / "bad.safetensors").exists()
