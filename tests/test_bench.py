@@ -10,11 +10,11 @@ import json
 import numpy as np
 import pytest
 import torch
+from helpers import run_cli
 
 from difftetris_cli import bench as B
 from difftetris_cli import diffusion as D
 from difftetris_cli import tetris as T
-from difftetris_cli.cli import main
 from difftetris_cli.denoiser import DenoiserConfig, PlanDenoiser, save_denoiser
 
 KEYS = {"K", "H", "constraint", "rerank", "batched_ms", "sequential_ms", "forward_ms",
@@ -22,13 +22,7 @@ KEYS = {"K", "H", "constraint", "rerank", "batched_ms", "sequential_ms", "forwar
 TINY = DenoiserConfig(horizon=4, d_model=16, n_layers=1, n_heads=2, d_ff=32, conv_channels=4)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny ops on a loaded machine: one torch thread avoids thread hand-off stalls."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")
@@ -42,17 +36,6 @@ def tiny_path(tmp_path_factory, tiny_model) -> str:
     path = tmp_path_factory.mktemp("bench") / "tiny.safetensors"
     save_denoiser(tiny_model, path, {}, None)
     return str(path)
-
-
-def run_cli(argv: list[str], capsys) -> tuple[int, str, str]:
-    capsys.readouterr()
-    try:
-        main(argv)
-        code = 0
-    except SystemExit as exc:
-        code = exc.code if isinstance(exc.code, int) else 1
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 def check_record(rec: dict, K: int, H: int, constraint: str, rerank: str) -> None:

@@ -254,20 +254,16 @@ def test_planner_decision_is_consistent(model):
     assert game.valid_actions()[d.action]
 
 
-def test_train_denoiser_init_continues_and_refuses_other_architectures(tmp_path):
+def test_train_denoiser_init_continues_and_refuses_other_architectures(tmp_path, capsys):
     """--init starts from a checkpoint's weights; a mismatched one is refused before any run."""
     import sqlite3
 
-    from difftetris_cli.cli import main
+    from helpers import run_cli
+
+    def run(argv: list[str]) -> int:
+        return run_cli(argv, capsys)[0]
 
     db, data = tmp_path / "r.db", tmp_path / "d.npz"
-    def run(argv: list[str]) -> int:
-        try:
-            main(argv)
-        except SystemExit as exc:
-            return int(exc.code or 0)
-        return 0
-
     assert run(["gen-data", "--episodes", "2", "--max-steps", "12", "--horizon", "4",
                 "--out", str(data), "--db", str(db)]) == 0
     small = dict(d_model=32, n_layers=1, n_heads=2, d_ff=64)

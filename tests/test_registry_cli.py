@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 import reference as ref
 import typer.main
+from helpers import run_cli
 
 import difftetris_cli
 from difftetris_cli import __version__
@@ -34,18 +35,6 @@ SPEC_COLUMNS = {
 SPEC_KEYS = {"runs": ["run_id"], "episodes": ["run_id", "episode"],
              "decisions": ["run_id", "episode", "step"]}
 NOT_CONFIG = {"db", "resume"}  # where the run is stored / which run to continue
-
-
-def run_cli(argv: list[str], capsys) -> tuple[int, str, str]:
-    """``difftetris_cli.cli.main(argv)`` in process: (exit code, stdout, stderr)."""
-    capsys.readouterr()
-    try:
-        main(argv)
-        code = 0
-    except SystemExit as exc:
-        code = exc.code if isinstance(exc.code, int) else 1
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 def connect(db: Path) -> sqlite3.Connection:

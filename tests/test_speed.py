@@ -34,12 +34,7 @@ from difftetris_cli.planner import PlanState
 SMALL = DenoiserConfig(horizon=6, d_model=32, n_layers=2, n_heads=2, d_ff=64, conv_channels=4)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")
