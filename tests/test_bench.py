@@ -185,3 +185,27 @@ def test_sequential_reference_maskgit_runs(tiny_model):
     ref.start_episode(0, 0)
     d = ref.plan(B.realistic_states(1)[0])
     assert d.rollout_scores.shape == (4,) and 0 <= d.chosen < 4
+
+
+def _load_script(name: str):
+    import importlib.util
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, script)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_gemm_floor_counts_the_models_matrix_products(capsys):
+    floor = _load_script("gemm_floor")
+    cfg = DenoiserConfig(horizon=8)
+    model = PlanDenoiser(cfg)
+    macs = sum(m.weight.numel() for blk in model.blocks
+               for m in blk.modules() if isinstance(m, torch.nn.Linear))
+    assert floor.matrix_flops(576, cfg) == 2 * 576 * macs
+    floor.main(["--K", "4", "--H", "2", "--rows-per-pass", "3", "--seconds", "0.05"])
+    rec = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert rec["matrix_gflop_per_decision"] == round(floor.matrix_flops(3 * 3 * 2, cfg) / 1e9, 3)
+    assert rec["fp32_gflops"] > 0 and rec["bf16_floor_ms"] > 0
