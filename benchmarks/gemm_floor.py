@@ -47,7 +47,7 @@ def gemm_rate(tokens: int, cfg: DenoiserConfig, dtype: torch.dtype, seconds: flo
     biases = [torch.randn(o, generator=gen).to(dtype) for _, o in block_shapes(cfg)]
 
     def block() -> None:
-        for w, b in zip(weights, biases):
+        for w, b in zip(weights, biases, strict=True):
             F.linear(acts[w.shape[1]], w, b)
 
     for _ in range(5):
