@@ -82,12 +82,13 @@ KEY_BASE = T.N_ACTIONS + 1
 """Digits of a packed token row: 0 for [MASK], ``a + 1`` for a known action ``a``."""
 MAX_KEY_H = int(math.floor(63 * math.log(2) / math.log(KEY_BASE)))
 """Longest row a packed int64 key holds (11); longer rows fall back to ``np.unique(axis=0)``."""
-BUCKETS = (16, 64)
+BUCKETS = (16, 32, 48, 64)
 """Batch sizes of the compiled graphs: a pass of n unique rows is padded up to the next
-one (beyond the last, to a multiple of it), so two graphs serve every pass of K <= 64.
-(Each graph costs seconds of compiling, tens on a cold cache; five buckets 1/8/16/32/64
-saved about 3% of padded rows at K=64 H=8 with the trained model, not worth 2.5x the
-compile time.)"""
+one (beyond the last, to a multiple of it), so four graphs serve every pass of K <= 64.
+With the trained model the passes at K=64 hold 1, ~12, ~41 and then 59-64 unique rows;
+against (16, 64) these buckets pad 13% fewer rows at H=4 and 5% fewer at H=8, and in one
+process, interleaved, bf16+compile ran 17.0 vs 18.9 ms (H=4) and 53.7 vs 62.1 ms (H=8) per
+decision, same actions, for about 4 s more compiling per graph pair."""
 REFERENCE_ROWS = 8
 """Passes of at most this many unique rows run the fp32 eager reference in every mode
 (step 0 of every decision has one row, step 1 about a dozen): there per-op costs
@@ -148,7 +149,7 @@ class DenoiserRunner:
     * ``compile=True`` (with either precision): ``torch.compile`` (inductor,
       ``dynamic=False``) of that forward with ``short_attention``, the position passed
       as a tensor so one graph serves every step, unique rows padded to a ``BUCKETS``
-      size so that two graphs serve every pass. Padding rows are [MASK] rows; rows
+      size so that four graphs serve every pass. Padding rows are [MASK] rows; rows
       never interact, so they do not change the real rows. Graphs are compiled by
       ``warmup`` (the planner's ``prepare``, before its first decision), never inside
       a decision. A missing toolchain or any compiler error: one warning on stderr,

@@ -301,7 +301,8 @@ def test_inference_copies_are_shared_and_refreshed(model):
 def test_bucket_sizes():
     assert [D.bucket_size(n, (1, 8, 16, 32, 64)) for n in (1, 2, 8, 9, 33, 64, 65, 130)] == \
         [1, 8, 8, 16, 64, 64, 128, 192]
-    assert [D.bucket_size(n) for n in (5, 16, 17, 64, 65)] == [16, 16, 64, 64, 128]
+    assert [D.bucket_size(n) for n in (5, 16, 17, 33, 48, 49, 64, 65)] == \
+        [16, 16, 32, 48, 48, 64, 64, 128]
 
 
 def test_compile_failure_falls_back_to_eager_with_one_warning(model, capsys, monkeypatch):
