@@ -69,7 +69,7 @@ from .denoiser import (
 )
 from .errors import UserError
 from .expert import expert_scores
-from .planner import Decision, PlanState, decision_regret
+from .planner import Decision, PlannerOptions, PlanState, decision_regret
 
 CONSTRAINTS = ("mask", "none")
 BENCH_PRECISIONS = PRECISIONS
@@ -83,17 +83,11 @@ BREAKDOWN_KEYS = ("forward", "masks", "simulation", "scoring", "bookkeeping")
 
 
 @dataclass
-class BenchConfig:
-    """Every option of ``difftetris bench``."""
+class BenchConfig(PlannerOptions):
+    """Every option of ``difftetris bench``: the planner's (``PlannerOptions``, with the
+    paper's H=8 as the default horizon) and these."""
 
-    K: int = 64
     H: int = 8
-    S: int = 8
-    tau: float = 1.0
-    constraint: str = "mask"
-    rerank: str = "heuristic"
-    alpha: float = 0.05
-    death_penalty: float = T.DEFAULT_DEATH_PENALTY
     decisions: int = 50
     sequential_decisions: int = 5
     sequential: bool = True
@@ -102,8 +96,6 @@ class BenchConfig:
     warmup: int = 2
     denoiser: str | None = None
     dqn: str | None = None
-    precision: str = "fp32"
-    compile: bool = False
 
 
 class BenchSkip(Exception):
@@ -564,10 +556,8 @@ def _measure(cfg: BenchConfig, model: PlanDenoiser, critic: Any, states: list[Pl
              source: str | None, critic_source: str | None,
              progress: Callable[[str], None] | None) -> dict[str, Any]:
     def make_planner(precision: str, compile: bool) -> D.DiffusionPlanner:
-        return D.DiffusionPlanner(model, K=cfg.K, H=cfg.H, S=cfg.S, tau=cfg.tau,
-                                  constraint=cfg.constraint, rerank=cfg.rerank, alpha=cfg.alpha,
-                                  death_penalty=cfg.death_penalty, critic=critic,
-                                  precision=precision, compile=compile)
+        options = {**cfg.planner_options(), "precision": precision, "compile": compile}
+        return D.DiffusionPlanner(model, critic=critic, **options)
 
     fast_mode = cfg.precision != "fp32" or cfg.compile
     t_build = time.perf_counter()

@@ -551,12 +551,8 @@ class DiffusionPlanner:
             from .dqn import DQNCritic, load_dqn
 
             critic = DQNCritic(load_dqn(cfg.dqn))
-        # getattr: configs written before the speed options existed have neither field
-        return cls(model, K=cfg.K, H=cfg.H, S=cfg.S, tau=cfg.tau, constraint=cfg.constraint,
-                   rerank=cfg.rerank, alpha=cfg.alpha, death_penalty=cfg.death_penalty,
-                   oracle_pieces=cfg.oracle_pieces, critic=critic,
-                   precision=getattr(cfg, "precision", "fp32"),
-                   compile=bool(getattr(cfg, "compile", False)))
+        return cls(model, oracle_pieces=cfg.oracle_pieces, critic=critic,
+                   **cfg.planner_options())
 
     def start_episode(self, seed: int, episode: int) -> None:
         self.rng = np.random.default_rng([int(seed), int(episode), self.seed_salt])

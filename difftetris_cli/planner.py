@@ -10,12 +10,34 @@ from __future__ import annotations
 
 import copy
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
+from typing import Any
 
 import numpy as np
 
 from . import tetris as T
 from .expert import expert_scores
+
+
+@dataclass
+class PlannerOptions:
+    """The diffusion planner's options: one definition for ``eval``'s config and
+    ``bench``'s (each subclasses it and adds its own)."""
+
+    K: int = 64
+    H: int = 4
+    S: int = 8
+    tau: float = 1.0
+    constraint: str = "mask"
+    rerank: str = "heuristic"
+    alpha: float = 0.05
+    death_penalty: float = T.DEFAULT_DEATH_PENALTY
+    precision: str = "fp32"
+    compile: bool = False
+
+    def planner_options(self) -> dict[str, Any]:
+        """These fields only, as keyword arguments of ``DiffusionPlanner``."""
+        return {f.name: getattr(self, f.name) for f in fields(PlannerOptions)}
 
 
 @dataclass

@@ -29,7 +29,7 @@ import numpy as np
 
 from . import tetris as T
 from .errors import UserError
-from .planner import PlanState
+from .planner import PlannerOptions, PlanState
 from .registry import Registry
 
 PLANNERS = ("diffusion", "expert", "dqn")
@@ -43,21 +43,15 @@ THREAD_ENV = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
 
 
 @dataclass
-class EvalConfig:
-    """Every option of ``difftetris eval`` (the registry stores it whole)."""
+class EvalConfig(PlannerOptions):
+    """Every option of ``difftetris eval`` (the registry stores it whole): the planner's
+    (``PlannerOptions``: K, H, S, tau, constraint, rerank, alpha, death_penalty,
+    precision, compile) and these."""
 
     planner: str = "diffusion"
     episodes: int = 5
     seed: int = 0
     max_steps: int = 2000
-    K: int = 64
-    H: int = 4
-    S: int = 8
-    tau: float = 1.0
-    constraint: str = "mask"
-    rerank: str = "heuristic"
-    alpha: float = 0.05
-    death_penalty: float = T.DEFAULT_DEATH_PENALTY
     oracle_pieces: bool = False
     expert_eval: str = "eltetris"
     denoiser: str | None = None
@@ -65,8 +59,6 @@ class EvalConfig:
     dqn: str | None = None
     dqn_sha256: str | None = None
     dataset_sha256: str | None = None  # the denoiser's training data (from its metadata)
-    precision: str = "fp32"
-    compile: bool = False
     label: str | None = None
     workers: int = 1
     threads: int = 1

@@ -225,21 +225,28 @@ def test_encode_at_is_encode_at_one_position(model):
 
 
 def test_planner_options_and_from_config_defaults(model, tmp_path):
-    from types import SimpleNamespace
-
+    from difftetris_cli.bench import BenchConfig
     from difftetris_cli.denoiser import save_denoiser
+    from difftetris_cli.runner import EvalConfig
 
     with pytest.raises(UserError, match="precision"):
         D.DiffusionPlanner(model, K=4, H=2, precision="fp16")
     path = tmp_path / "m.safetensors"
     save_denoiser(model, path, {}, None)
-    old = SimpleNamespace(denoiser=str(path), rerank="heuristic", dqn=None, K=4, H=2, S=2,
-                          tau=1.0, constraint="mask", alpha=0.05, death_penalty=100.0,
-                          oracle_pieces=False)  # a config from before the speed options
+    # a stored config from before the speed options: neither field
+    old = EvalConfig.from_dict({"denoiser": str(path), "rerank": "heuristic", "K": 4, "H": 2,
+                                "S": 2, "tau": 1.0, "constraint": "mask", "alpha": 0.05,
+                                "death_penalty": 100.0, "oracle_pieces": False})
     p = D.DiffusionPlanner.from_config(old)
     assert p.runner.precision == "fp32" and not p.runner.compiled
-    new = SimpleNamespace(**vars(old), precision="bf16", compile=False)
+    assert (p.K, p.H, p.S, p.death_penalty) == (4, 2, 2, 100.0)
+    new = EvalConfig.from_dict({**old.to_dict(), "precision": "bf16"})
     assert D.DiffusionPlanner.from_config(new).runner.precision == "bf16"
+    # eval and bench share the planner's fields and defaults, except bench's H=8
+    shared = EvalConfig().planner_options()
+    assert {**shared, "H": 8} == BenchConfig().planner_options()
+    assert set(shared) == {"K", "H", "S", "tau", "constraint", "rerank", "alpha",
+                           "death_penalty", "precision", "compile"}
 
 
 # ---------------------------------------------------------------------------- fast modes
