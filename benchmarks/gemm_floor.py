@@ -14,6 +14,9 @@ simulation) is counted, so the real planner can only be slower. Prints one JSON
 object on stdout.
 
     .venv/bin/python benchmarks/gemm_floor.py [--K 64] [--H 8] [--rows-per-pass 46]
+                                              [--denoiser PATH]
+
+The shapes are those of ``--denoiser`` (default: the shipped checkpoint, as in ``bench``).
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ import time
 import torch
 import torch.nn.functional as F
 
+from difftetris_cli.bench import load_bench_denoiser
 from difftetris_cli.denoiser import DenoiserConfig
 
 
@@ -68,10 +72,11 @@ def main(argv: list[str] | None = None) -> None:
                     help="mean unique rows per pass (bench's unique_rows_per_pass); "
                          "default K, i.e. no de-duplication")
     ap.add_argument("--seconds", type=float, default=2.0)
+    ap.add_argument("--denoiser", default=None, help="checkpoint whose shapes to use")
     args = ap.parse_args(argv)
     old_threads = torch.get_num_threads()
     torch.set_num_threads(1)
-    cfg = DenoiserConfig(horizon=args.H)
+    cfg = load_bench_denoiser(args.denoiser)[0].cfg
     rows = args.K if args.rows_per_pass is None else args.rows_per_pass
     tokens_per_decision = rows * (args.H + 1) * args.H
     flops = matrix_flops(1, cfg) * tokens_per_decision
