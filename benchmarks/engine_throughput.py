@@ -1,7 +1,7 @@
 """Placements per second of the engine (``tetris.valid_mask_rows`` + ``place_rows``).
 
 On the bench's realistic boards (expert play at several stack heights, see
-``difftetris_cli.bench.realistic_states``), one "placement" is what a planner
+``difftetris_cli.experiments.bench.realistic_states``), one "placement" is what a planner
 does per candidate and horizon step: the feasibility mask of the piece on the
 board, then the hard drop of one feasible action. Timed for a batch of B = 1
 (one candidate at a time, the paper's way) and B = 64 (the K candidates of one
@@ -19,8 +19,8 @@ import time
 
 import numpy as np
 
-from difftetris_cli import tetris as T
-from difftetris_cli.bench import realistic_states
+from difftetris_cli.experiments.bench import realistic_states
+from difftetris_cli.game import engine as T
 
 
 def batches(n_states: int, B: int, seed: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:

@@ -28,8 +28,8 @@ import time
 import torch
 import torch.nn.functional as F
 
-from difftetris_cli.bench import load_bench_denoiser
-from difftetris_cli.denoiser import DenoiserConfig
+from difftetris_cli.experiments.bench import load_bench_denoiser
+from difftetris_cli.planning.denoiser import DenoiserConfig
 
 
 def block_shapes(cfg: DenoiserConfig) -> list[tuple[int, int]]:

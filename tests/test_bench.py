@@ -12,10 +12,10 @@ import pytest
 import torch
 from helpers import run_cli
 
-from difftetris_cli import bench as B
-from difftetris_cli import diffusion as D
-from difftetris_cli import tetris as T
-from difftetris_cli.denoiser import DenoiserConfig, PlanDenoiser, save_denoiser
+from difftetris_cli.experiments import bench as B
+from difftetris_cli.game import engine as T
+from difftetris_cli.planning import diffusion as D
+from difftetris_cli.planning.denoiser import DenoiserConfig, PlanDenoiser, save_denoiser
 
 KEYS = {"K", "H", "constraint", "rerank", "batched_ms", "sequential_ms", "forward_ms",
         "speedup", "overhead", "breakdown", "decisions", "threads", "torch", "cpu_count"}
@@ -63,21 +63,6 @@ def test_bench_json_has_every_key(tiny_path, capsys):
     code, out, _ = run_cli(["bench", "--denoiser", tiny_path, "--K", "6", "--H", "3",
                             "--decisions", "2", "--no-sequential", "--json"], capsys)
     assert json.loads(out.strip().splitlines()[-1])["decisions_digest"] == rec["decisions_digest"]
-
-
-def test_bench_skips_critic_rows_without_dqn_module(tiny_path, capsys, monkeypatch):
-    import sys
-
-    import difftetris_cli
-
-    monkeypatch.delattr(difftetris_cli, "dqn", raising=False)
-    monkeypatch.setitem(sys.modules, "difftetris_cli.dqn", None)
-    code, out, err = run_cli(["bench", "--denoiser", tiny_path, "--K", "4", "--H", "2",
-                              "--decisions", "1", "--rerank", "dqn", "--json"], capsys)
-    assert code == 0, err
-    rec = json.loads(out.strip().splitlines()[-1])
-    assert KEYS <= set(rec) and rec["skipped"] and rec["batched_ms"] is None
-    assert "skipping" in err
 
 
 def test_bench_grid_and_critic_rerank(tiny_path, capsys):

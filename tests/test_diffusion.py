@@ -6,15 +6,17 @@ import numpy as np
 import pytest
 import torch
 
-from difftetris_cli import tetris as T
-from difftetris_cli.denoiser import (
+from difftetris_cli.errors import UserError
+from difftetris_cli.game import engine as T
+from difftetris_cli.planning.base import PlanState, decision_regret
+from difftetris_cli.planning.denoiser import (
     DenoiserConfig,
     PlanDenoiser,
     load_denoiser,
     random_mask,
     save_denoiser,
 )
-from difftetris_cli.diffusion import (
+from difftetris_cli.planning.diffusion import (
     Candidates,
     DenoiserRunner,
     DiffusionPlanner,
@@ -26,8 +28,6 @@ from difftetris_cli.diffusion import (
     simulate,
     zscore,
 )
-from difftetris_cli.errors import UserError
-from difftetris_cli.planner import PlanState, decision_regret
 
 
 @pytest.fixture(scope="module")

@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 import torch
 
-from difftetris_cli import dqn as D
-from difftetris_cli import tetris as T
 from difftetris_cli.cli import main
 from difftetris_cli.errors import UserError
-from difftetris_cli.planner import PlanState
+from difftetris_cli.game import engine as T
+from difftetris_cli.planning import critic as D
+from difftetris_cli.planning.base import PlanState
 
 TINY_MODEL = D.DQNConfig(conv_channels=(4,), row_channels=2, col_channels=8, piece_emb=4,
                          hidden=8)

@@ -1,4 +1,4 @@
-"""The batched engine (difftetris_cli.tetris) against the per-cell reference of DESIGN §1-2."""
+"""The batched engine (difftetris_cli.game.engine) against the per-cell reference of DESIGN §1-2."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import reference as ref
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from difftetris_cli import tetris as T
+from difftetris_cli.game import engine as T
 
 SETTINGS = settings(max_examples=60, deadline=None,
                     suppress_health_check=[HealthCheck.too_slow])

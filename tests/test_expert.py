@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import reference as ref
 
-from difftetris_cli import tetris as T
-from difftetris_cli.expert import expert_scores
+from difftetris_cli.game import engine as T
+from difftetris_cli.game.expert import expert_scores
 
 
 def midgame_board(seed: int, placements: int) -> np.ndarray:

@@ -19,9 +19,9 @@ from helpers import run_cli
 
 import difftetris_cli
 from difftetris_cli import __version__
-from difftetris_cli import tetris as T
 from difftetris_cli.cli import app, main
-from difftetris_cli.expert import expert_scores
+from difftetris_cli.game import engine as T
+from difftetris_cli.game.expert import expert_scores
 
 SPEC_COLUMNS = {
     "runs": {"run_id", "command", "label", "config", "config_hash", "version", "git_commit",

@@ -31,10 +31,10 @@ from helpers import (
     truncated_copy,
 )
 
-from difftetris_cli import registry as registry_mod
 from difftetris_cli import weights
 from difftetris_cli.cli import app
-from difftetris_cli.runner import available_cores, resolve_workers
+from difftetris_cli.experiments import registry as registry_mod
+from difftetris_cli.experiments.runner import available_cores, resolve_workers
 
 EPISODES = 3
 
@@ -51,7 +51,8 @@ def eval_args(ckpt: Path, db: Path, *extra: str) -> list[str]:
 LAUNCHER = """
 import os, time
 import torch  # noqa: F401  (imported before the start signal)
-from difftetris_cli import diffusion, runner
+from difftetris_cli.planning import diffusion
+from difftetris_cli.experiments import runner
 from difftetris_cli.cli import main
 runner.DECISION_FLUSH_S = float(os.environ.get("DT_FLUSH_S", "1.0"))
 delay = float(os.environ.get("DT_DELAY_S", "0"))
@@ -386,7 +387,7 @@ def _has_command(name: str) -> bool:
 def _has_dqn() -> bool:
     import importlib.util
 
-    return importlib.util.find_spec("difftetris_cli.dqn") is not None
+    return importlib.util.find_spec("difftetris_cli.planning.critic") is not None
 
 
 SHIPPED_DQN = Path(weights.default_dqn_path()).exists()

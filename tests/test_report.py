@@ -15,10 +15,10 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from difftetris_cli import report as R
-from difftetris_cli import tetris as T
 from difftetris_cli.cli import main
-from difftetris_cli.registry import Registry
+from difftetris_cli.experiments import report as R
+from difftetris_cli.experiments.registry import Registry
+from difftetris_cli.game import engine as T
 
 NINF = -math.inf
 
@@ -431,7 +431,7 @@ def test_figures(db, capsys, tmp_path):
 
 
 def test_pareto_front():
-    from difftetris_cli.figures import pareto_front
+    from difftetris_cli.experiments.figures import pareto_front
 
     # (ms, score): b is slower and worse than a; c is slower and better; d ties a
     assert pareto_front([10, 20, 30, 10], [1.0, 0.5, 2.0, 1.0]) == [0, 3, 2]

@@ -19,17 +19,17 @@ import numpy as np
 import pytest
 import torch
 
-from difftetris_cli import diffusion as D
-from difftetris_cli import tetris as T
-from difftetris_cli.denoiser import (
+from difftetris_cli.errors import UserError
+from difftetris_cli.game import engine as T
+from difftetris_cli.planning import diffusion as D
+from difftetris_cli.planning.base import PlanState
+from difftetris_cli.planning.denoiser import (
     ROT_MASK,
     X_MASK,
     DenoiserConfig,
     PlanDenoiser,
     inference_model,
 )
-from difftetris_cli.errors import UserError
-from difftetris_cli.planner import PlanState
 
 SMALL = DenoiserConfig(horizon=6, d_model=32, n_layers=2, n_heads=2, d_ff=64, conv_channels=4)
 
@@ -225,9 +225,9 @@ def test_encode_at_is_encode_at_one_position(model):
 
 
 def test_planner_options_and_from_config_defaults(model, tmp_path):
-    from difftetris_cli.bench import BenchConfig
-    from difftetris_cli.denoiser import save_denoiser
-    from difftetris_cli.runner import EvalConfig
+    from difftetris_cli.experiments.bench import BenchConfig
+    from difftetris_cli.experiments.runner import EvalConfig
+    from difftetris_cli.planning.denoiser import save_denoiser
 
     with pytest.raises(UserError, match="precision"):
         D.DiffusionPlanner(model, K=4, H=2, precision="fp16")

@@ -15,8 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from . import tetris as T
-from .expert import expert_scores
+from ..game import engine as T
+from ..game.expert import expert_scores
 
 
 @dataclass

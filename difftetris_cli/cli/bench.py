@@ -8,9 +8,9 @@ from __future__ import annotations
 
 import typer
 
-from . import tetris as T
-from .cli import _choice, _positive, app
-from .errors import UserError
+from ..errors import UserError
+from ..game import engine as T
+from .app import _choice, _positive, app
 
 
 @app.command("bench")
@@ -47,7 +47,7 @@ def bench_cmd(
 ) -> None:
     """Time one planning step: batched (what eval runs) vs one candidate at a time vs
     the bare forward passes, with a breakdown of where the batched time goes."""
-    from .bench import (
+    from ..experiments.bench import (
         BENCH_PRECISIONS,
         CONSTRAINTS,
         RERANKS,

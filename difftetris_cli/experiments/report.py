@@ -2,7 +2,7 @@
 
 Every figure comes from the ``episodes`` and ``decisions`` rows of a run, read with
 pandas; nothing is taken from cached summaries. The functions here are pure: they
-take a :class:`~difftetris_cli.registry.Registry` (or frames) and return rows
+take a :class:`~difftetris_cli.experiments.registry.Registry` (or frames) and return rows
 (``dict``) or text; the CLI (``cli_report``) only parses options and prints.
 
 Definitions (where DESIGN §8 is silent, the choice is written here and in the docs):
@@ -47,9 +47,9 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from . import tetris as T
-from .errors import UserError
-from .registry import Registry
+from ..errors import UserError
+from ..experiments.registry import Registry
+from ..game import engine as T
 
 BOOTSTRAP_RESAMPLES = 10_000
 BOOTSTRAP_SEED = 0

@@ -37,10 +37,10 @@ import numpy as np
 import torch
 from torch import nn
 
-from . import tetris as T
-from .denoiser import ROT_MASK, X_MASK, PlanDenoiser, inference_model
-from .errors import UserError
-from .planner import Decision, PlanState, decision_regret
+from ..errors import UserError
+from ..game import engine as T
+from ..planning.base import Decision, PlanState, decision_regret
+from ..planning.denoiser import ROT_MASK, X_MASK, PlanDenoiser, inference_model
 
 NEG = -1.0e9
 """Logit of an infeasible action (large negative rather than -inf)."""
@@ -543,12 +543,12 @@ class DiffusionPlanner:
 
     @classmethod
     def from_config(cls, cfg) -> DiffusionPlanner:
-        from .denoiser import load_denoiser
+        from ..planning.denoiser import load_denoiser
 
         model, _ = load_denoiser(cfg.denoiser)
         critic = None
         if cfg.rerank != "heuristic":
-            from .dqn import DQNCritic, load_dqn
+            from ..planning.critic import DQNCritic, load_dqn
 
             critic = DQNCritic(load_dqn(cfg.dqn))
         return cls(model, oracle_pieces=cfg.oracle_pieces, critic=critic,

@@ -57,9 +57,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from . import diffusion as D
-from . import tetris as T
-from .denoiser import (
+from ..errors import UserError
+from ..game import engine as T
+from ..game.expert import expert_scores
+from ..planning import diffusion as D
+from ..planning.base import Decision, PlannerOptions, PlanState, decision_regret
+from ..planning.denoiser import (
     PRECISIONS,
     ROT_MASK,
     X_MASK,
@@ -67,9 +70,6 @@ from .denoiser import (
     PlanDenoiser,
     load_denoiser,
 )
-from .errors import UserError
-from .expert import expert_scores
-from .planner import Decision, PlannerOptions, PlanState, decision_regret
 
 CONSTRAINTS = ("mask", "none")
 BENCH_PRECISIONS = PRECISIONS
@@ -119,7 +119,7 @@ def load_bench_denoiser(path: str | None) -> tuple[PlanDenoiser, str]:
     if path is not None:
         model, _ = load_denoiser(path)
         return model.eval(), str(path)
-    from .weights import default_denoiser_path
+    from ..weights import default_denoiser_path
 
     default = Path(default_denoiser_path())
     if default.is_file():
@@ -139,14 +139,14 @@ def load_bench_critic(path: str | None) -> tuple[Any, str]:
     ``BenchSkip`` when the critic module (or its network) does not exist yet.
     """
     try:
-        from . import dqn as Q
+        from ..planning import critic as Q
     except ModuleNotFoundError as exc:
         if exc.name != f"{__package__}.dqn":
             raise
         raise BenchSkip("the critic module difftetris_cli/dqn.py does not exist yet") from None
     if path is not None:
         return Q.DQNCritic(Q.load_dqn(path)), str(path)
-    from .weights import default_dqn_path
+    from ..weights import default_dqn_path
 
     default = Path(default_dqn_path())
     if default.is_file():

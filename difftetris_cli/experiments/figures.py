@@ -25,8 +25,8 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.ticker import FuncFormatter
 
-from . import report as R
-from .registry import Registry
+from ..experiments import report as R
+from ..experiments.registry import Registry
 
 MASKING_LABELS = ("No Mask + Heur", "Mask + Heur", "Mask + DQN (H=8)")
 K_SCALING_LABELS = ("Mask + Heur (K=16)", "Mask + Heur (K=32)", "Mask + Heur")
@@ -231,7 +231,7 @@ def episode_gif(decisions: Sequence[dict[str, Any]], path: str | Path, fps: floa
     from matplotlib.animation import PillowWriter
     from matplotlib.colors import ListedColormap
 
-    from . import tetris as T
+    from ..game import engine as T
 
     cmap = ListedColormap(["#f4f4f4", "#6b6b6b", "#f2b705", "#d62728"])  # empty/filled/new/bad
     fig = Figure(figsize=(2.6, 4.6), dpi=80)

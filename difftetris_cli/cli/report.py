@@ -13,16 +13,16 @@ from typing import Any
 import numpy as np
 import typer
 
-from . import tetris as T
-from .cli import DEFAULT_DB, _check_out_path, _choice, app
-from .errors import UserError
+from ..errors import UserError
+from ..game import engine as T
+from .app import DEFAULT_DB, _check_out_path, _choice, app
 
 READ_DB_HELP = "Run registry (SQLite) to read."
 FORMAT_HELP = "Output format: markdown, csv, latex or json."
 
 
 def _open(db: str):
-    from .registry import Registry
+    from ..experiments.registry import Registry
 
     return Registry(db, create=False)
 
@@ -58,7 +58,7 @@ def report_cmd(
     By default the latest complete eval run of each label, the paper's eight labels
     first. Every figure is computed from the episodes and decisions tables.
     """
-    from . import report as R
+    from ..experiments import report as R
 
     _choice("--format", format, R.FORMATS)
     if out is not None:
@@ -69,7 +69,7 @@ def report_cmd(
                              all_runs=all_runs)
         rows = R.table_rows(registry, runs)
         if figures is not None:
-            from .figures import write_figures
+            from ..experiments.figures import write_figures
 
             fig_dir = Path(figures)
             if fig_dir.exists() and not fig_dir.is_dir():
@@ -96,7 +96,7 @@ def regret_cmd(
 
     Without --run or --label: the latest complete eval run of each label.
     """
-    from . import report as R
+    from ..experiments import report as R
 
     _choice("--format", format, R.FORMATS)
     if out is not None:
@@ -113,7 +113,7 @@ def regret_cmd(
 # ============================================================================ show
 def load_episode(registry, run_id: str, episode: int) -> tuple[dict[str, Any], list[dict]]:
     """The eval run's row and the episode's decision rows (step order), or a UserError."""
-    from .report import get_eval_run
+    from ..experiments.report import get_eval_run
 
     run = get_eval_run(registry, run_id)
     decisions = list(registry.db.query(
@@ -144,7 +144,7 @@ def render_decision(run: dict[str, Any], episode_row: dict[str, Any] | None,
     from rich.table import Table
     from rich.text import Text
 
-    from .report import action_text, decode_scores, placement
+    from ..experiments.report import action_text, decode_scores, placement
 
     d = decisions[index]
     board = T.unpack_board_bytes(d["board"])
@@ -270,7 +270,7 @@ def show_cmd(
                         f"(recorded steps: {steps[0]}..{steps[-1]})")
     episode_row = ep_rows[0] if ep_rows else None
     if gif is not None:
-        from .figures import episode_gif
+        from ..experiments.figures import episode_gif
 
         start_score = sum(int(d["points"]) for d in decisions[:index])
         frames = episode_gif(decisions[index:index + max_frames], gif, fps=fps,

@@ -4,7 +4,9 @@ A window is ``(board_t, c_t, n_t) -> (a_t, ..., a_{t+H-1})`` from one episode;
 positions past the episode's end are padded (action 0) and marked invalid in
 ``valid``. The file holds ``boards`` (N, 20, 10) bool, ``pieces`` and
 ``next_pieces`` (N,), ``actions`` (N, H) int8, ``valid`` (N, H) bool,
-``episode`` and ``step`` (N,), and ``meta`` (one JSON string).
+``plan_pieces`` (N, H) int8 (the piece each window position places: c, n, then the
+episode's true later pieces; format v2 only), ``episode`` and ``step`` (N,), and ``meta``
+(one JSON string). Format v1 files (no ``plan_pieces``) still load; v2 training refuses them.
 """
 
 from __future__ import annotations
@@ -15,8 +17,12 @@ from typing import Any
 
 import numpy as np
 
-from . import tetris as T
-from .expert import expert_scores
+from ..game import engine as T
+from ..game.expert import expert_scores
+
+DATASET_FORMAT = "difftetris-dataset-v2"
+"""v2 adds ``plan_pieces``; ``DATASET_FORMATS`` lists every format that loads."""
+DATASET_FORMATS = ("difftetris-dataset-v1", DATASET_FORMAT)
 
 VARIANTS = {"loose": (20.0, False), "strict": (10.0, True)}
 """variant -> (top percent of episodes kept, keep only windows that add no hole)."""
@@ -72,6 +78,7 @@ def build_windows(ep: dict[str, Any], horizon: int, board_health: bool) -> dict[
     valid = t < n
     tc = np.minimum(t, n - 1)
     actions = np.where(valid, ep["actions"][tc], 0).astype(np.int8)
+    plan_pieces = np.where(valid, ep["pieces"][tc], 0).astype(np.int8)
     keep = np.ones(n, dtype=bool)
     if board_health:
         adds_hole = np.diff(ep["holes"].astype(np.int64)) > 0  # (n,) placement t adds a hole
@@ -80,6 +87,7 @@ def build_windows(ep: dict[str, Any], horizon: int, board_health: bool) -> dict[
     return {
         "boards": T.unpack_rows(rows), "pieces": ep["pieces"][keep],
         "next_pieces": ep["next_pieces"][keep], "actions": actions[keep],
+        "plan_pieces": plan_pieces[keep],
         "valid": valid[keep], "episode": np.full(int(keep.sum()), ep["episode"], np.int32),
         "step": np.arange(n, dtype=np.int32)[keep],
     }
@@ -110,7 +118,7 @@ def assemble(cfg: GenDataConfig, results: list[dict[str, Any]]) -> tuple[dict, d
     parts = [build_windows(ep, cfg.horizon, health) for ep in kept]
     arrays = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     meta = {
-        "format": "difftetris-dataset-v1", "config": asdict(cfg), "variant": cfg.variant,
+        "format": DATASET_FORMAT, "config": asdict(cfg), "variant": cfg.variant,
         "top_pct": top_pct, "board_health": health, "horizon": cfg.horizon,
         "expert": {"search": "two-piece", "evaluation": cfg.expert_eval,
                    "death_penalty": cfg.death_penalty},
@@ -129,7 +137,7 @@ def save_dataset(path: str, arrays: dict[str, np.ndarray], meta: dict[str, Any])
 
 def load_dataset(path: str) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """Read a dataset written by ``save_dataset``; raises UserError on a bad file."""
-    from .errors import UserError
+    from ..errors import UserError
 
     try:
         with np.load(path, allow_pickle=False) as z:
@@ -142,6 +150,6 @@ def load_dataset(path: str) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         raise UserError(f"dataset {path} is not a DiffTetris dataset ({type(exc).__name__})") \
             from None
     need = {"boards", "pieces", "next_pieces", "actions", "valid"}
-    if meta.get("format") != "difftetris-dataset-v1" or not need <= set(arrays):
+    if meta.get("format") not in DATASET_FORMATS or not need <= set(arrays):
         raise UserError(f"dataset {path} is not a DiffTetris dataset")
     return arrays, meta

@@ -31,10 +31,10 @@ from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
-from .errors import UserError
-from .progress import EvalProgress, make_progress
-from .registry import Registry, check_db_path, sha256_file
-from .runner import (
+from ..errors import UserError
+from ..experiments.progress import EvalProgress, make_progress
+from ..experiments.registry import Registry, check_db_path, sha256_file
+from ..experiments.runner import (
     CONSTRAINTS,
     PLANNERS,
     RERANKS,
@@ -94,7 +94,7 @@ def resolve_checkpoints(cfg: EvalConfig) -> None:
 
     Only existence and the header are checked here; ``build_planner`` loads the files.
     """
-    from . import weights
+    from .. import weights
 
     needs_denoiser, needs_dqn = needs(cfg)
     cfg.dataset_sha256 = None
@@ -114,7 +114,7 @@ def resolve_checkpoints(cfg: EvalConfig) -> None:
 
 
 def _dataset_sha256(path: str) -> str | None:
-    from .denoiser import read_metadata
+    from ..planning.denoiser import read_metadata
 
     return read_metadata(path).get("dataset_sha256") or None
 
@@ -171,7 +171,7 @@ def _ignored_options(given: EvalConfig, stored: EvalConfig) -> list[str]:
 
 
 def _resume_config(registry: Registry, run_id: str, given: EvalConfig) -> EvalConfig:
-    from . import weights
+    from .. import weights
 
     row = registry.get_run(run_id)
     if row is None:

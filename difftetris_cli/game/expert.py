@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import tetris as T
+from ..game import engine as T
 
 ELTETRIS_WEIGHTS = {
     "landing_height": -4.500158825082766,

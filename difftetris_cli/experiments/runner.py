@@ -27,10 +27,10 @@ from typing import Any
 
 import numpy as np
 
-from . import tetris as T
-from .errors import UserError
-from .planner import PlannerOptions, PlanState
-from .registry import Registry
+from ..errors import UserError
+from ..experiments.registry import Registry
+from ..game import engine as T
+from ..planning.base import PlannerOptions, PlanState
 
 PLANNERS = ("diffusion", "expert", "dqn")
 CONSTRAINTS = ("none", "mask")
@@ -81,16 +81,16 @@ class EvalConfig(PlannerOptions):
 
 def build_planner(cfg: EvalConfig):
     """The planner an eval config describes (checkpoints are loaded here)."""
-    from .planner import ExpertPlanner
+    from ..planning.base import ExpertPlanner
 
     if cfg.planner == "expert":
         return ExpertPlanner(cfg.expert_eval, cfg.death_penalty)
     if cfg.planner == "diffusion":
-        from .diffusion import DiffusionPlanner
+        from ..planning.diffusion import DiffusionPlanner
 
         return DiffusionPlanner.from_config(cfg)
     if cfg.planner == "dqn":
-        from .dqn import DQNPlanner
+        from ..planning.critic import DQNPlanner
 
         return DQNPlanner.from_config(cfg)
     raise ValueError(f"unknown planner {cfg.planner!r}")

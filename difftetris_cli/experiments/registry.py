@@ -29,8 +29,8 @@ from typing import Any
 
 import sqlite_utils
 
-from . import __version__
-from .errors import UserError
+from .. import __version__
+from ..errors import UserError
 
 SCHEMA_VERSION = "1"
 BUSY_TIMEOUT_S = 60.0

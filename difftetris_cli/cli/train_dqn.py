@@ -15,9 +15,9 @@ from pathlib import Path
 
 import typer
 
-from .cli import DB_HELP, DEFAULT_DB, _check_out_path, app
-from .dqn import HEADS, REWARDS, DQNConfig, DQNTrainConfig
-from .errors import UserError
+from ..errors import UserError
+from ..planning.critic import HEADS, REWARDS, DQNConfig, DQNTrainConfig
+from .app import DB_HELP, DEFAULT_DB, _check_out_path, app
 
 _D = DQNTrainConfig()
 _M = _D.model
@@ -92,9 +92,9 @@ def train_dqn_cmd(
     head: str = typer.Option(_M.head, help=f"Q head: {' or '.join(HEADS)}."),
 ) -> None:
     """Train the DQN critic (double DQN, replay, target network; DESIGN §6)."""
-    from .dqn import train_dqn
-    from .progress import make_progress
-    from .registry import Registry, check_db_path
+    from ..experiments.progress import make_progress
+    from ..experiments.registry import Registry, check_db_path
+    from ..planning.critic import train_dqn
 
     if reward not in REWARDS:
         raise UserError(f"--reward must be one of {', '.join(REWARDS)} (got {reward!r})")

@@ -34,9 +34,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from . import tetris as T
-from .errors import UserError
-from .planner import Decision, PlanState, decision_regret
+from ..errors import UserError
+from ..game import engine as T
+from ..planning.base import Decision, PlanState, decision_regret
 
 CHECKPOINT_KIND = "dqn"
 CHECKPOINT_FORMAT = "1"
@@ -720,7 +720,7 @@ class DQNPlanner:
 
     @classmethod
     def from_config(cls, cfg) -> DQNPlanner:
-        from . import weights
+        from .. import weights
 
         return cls(DQNCritic.from_path(cfg.dqn or weights.default_dqn_path()),
                    cfg.death_penalty)

@@ -15,11 +15,11 @@ from typing import Any
 
 import numpy as np
 
-from .dataset import GenDataConfig, assemble, play_teacher_episode, save_dataset
-from .errors import UserError
-from .progress import make_progress
-from .registry import Registry
-from .runner import resolve_workers
+from ..errors import UserError
+from ..experiments.progress import make_progress
+from ..experiments.registry import Registry
+from ..experiments.runner import resolve_workers
+from ..game.dataset import GenDataConfig, assemble, play_teacher_episode, save_dataset
 
 
 def run_gen_data(cfg: GenDataConfig, db: str) -> dict[str, Any]:
@@ -116,8 +116,8 @@ def evaluate_denoiser(model, batch, generator, batch_size: int = 1024) -> dict[s
     """Validation loss (fixed masking seed) and first-action accuracy, raw and feasible-masked."""
     import torch
 
-    from . import tetris as T
-    from .denoiser import ROT_MASK, X_MASK, maskgit_loss
+    from ..game import engine as T
+    from ..planning.denoiser import ROT_MASK, X_MASK, maskgit_loss
 
     boards, pieces, nexts, actions, valid = batch
     model.eval()
@@ -148,10 +148,16 @@ def run_train_denoiser(cfg: DenoiserTrainConfig, db: str) -> dict[str, Any]:
     """MaskGIT training (DESIGN §4) with a held-out split by episode; registers the artifact."""
     import torch
 
-    from .dataset import load_dataset
-    from .denoiser import DenoiserConfig, PlanDenoiser, load_denoiser, maskgit_loss, save_denoiser
-    from .errors import UserError
-    from .registry import sha256_file
+    from ..errors import UserError
+    from ..experiments.registry import sha256_file
+    from ..game.dataset import load_dataset
+    from ..planning.denoiser import (
+        DenoiserConfig,
+        PlanDenoiser,
+        load_denoiser,
+        maskgit_loss,
+        save_denoiser,
+    )
 
     arrays, meta = load_dataset(cfg.data)
     horizon = cfg.horizon or int(meta["horizon"])

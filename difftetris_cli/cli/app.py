@@ -1,0 +1,78 @@
+"""The ``difftetris`` command line: parse, build a config, call one library function.
+
+Errors are one line on stderr (``Error: ...``) with exit code 2; results go to
+stdout; progress bars go to stderr.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import typer
+
+try:  # typer >= 0.20 vendors its own click
+    from typer._click import exceptions as click_exc
+except ImportError:  # pragma: no cover - older typer
+    from click import exceptions as click_exc
+
+from ..errors import UserError
+
+app = typer.Typer(
+    name="difftetris",
+    help="Diffusion-MPC for Tetris: data, training, evaluation, and the paper's table.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    rich_markup_mode=None,
+)
+
+DB_HELP = "Run registry (SQLite). Created if missing."
+DEFAULT_DB = "runs.db"
+
+
+def _check_out_path(out: str) -> Path:
+    p = Path(out)
+    if p.is_dir():
+        raise UserError(f"--out {p} is a directory; give a file path")
+    if not p.parent.exists():
+        raise UserError(f"--out {p}: folder {p.parent} does not exist (create it first)")
+    return p
+
+
+def _positive(name: str, value: int) -> None:
+    if value <= 0:
+        raise UserError(f"{name} must be a positive integer (got {value})")
+
+
+def _choice(name: str, value: str, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise UserError(f"{name} must be one of {', '.join(choices)} (got {value!r})")
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Console entry point: one-line errors, exit code 2."""
+    try:
+        rc = app(args=argv, standalone_mode=False, prog_name="difftetris")
+        if rc == 130:  # typer turns Ctrl-C into Exit(130) and returns it
+            raise KeyboardInterrupt
+        if isinstance(rc, int) and rc:
+            sys.exit(rc)
+    except UserError as exc:
+        print(f"Error: {exc}", file=sys.stderr)
+        sys.exit(2)
+    except click_exc.NoArgsIsHelpError as exc:
+        exc.show()
+        sys.exit(0)
+    except click_exc.UsageError as exc:
+        print(f"Error: {exc.format_message()}", file=sys.stderr)
+        sys.exit(2)
+    except typer.Abort:
+        print("Error: aborted", file=sys.stderr)
+        sys.exit(130)
+    except KeyboardInterrupt:
+        print("Error: interrupted (the run is marked 'interrupted' in the registry)",
+              file=sys.stderr)
+        sys.exit(130)
+    except typer.Exit as exc:
+        sys.exit(exc.exit_code)
