@@ -12,20 +12,23 @@ import torch
 from difftetris_cli.cli import main
 from difftetris_cli.errors import UserError
 from difftetris_cli.game import engine as T
+from difftetris_cli.game import training as G
 from difftetris_cli.planning import critic as D
+from difftetris_cli.planning import dqn_training as DT
 from difftetris_cli.planning.base import PlanState
+from difftetris_cli.planning.checkpoints import read_metadata
 
 TINY_MODEL = D.DQNConfig(conv_channels=(4,), row_channels=2, col_channels=8, piece_emb=4,
                          hidden=8)
 O_PIECE = T.PIECE_NAMES.index("O")
 
 
-def tiny_train_config(**kw) -> D.DQNTrainConfig:
+def tiny_train_config(**kw) -> DT.DQNTrainConfig:
     base = dict(steps=256, num_envs=4, replay_size=200, batch_size=16, learning_starts=32,
                 train_frequency=4, target_sync=10, metrics_interval=64, max_steps=40,
                 model=TINY_MODEL)
     base.update(kw)
-    return D.DQNTrainConfig(**base)
+    return DT.DQNTrainConfig(**base)
 
 
 class FixedQ(D.QNetwork):
@@ -45,18 +48,18 @@ def test_td_target_never_bootstraps_from_an_infeasible_action():
     mask = torch.tensor([[False, True, True, False], [True, True, False, True]])
     reward = torch.tensor([1.0, -1.0])
     terminal = torch.tensor([False, False])
-    y = D.td_target(reward, q_next, mask, terminal, gamma=0.5)
+    y = DT.td_target(reward, q_next, mask, terminal, gamma=0.5)
     assert y.tolist() == pytest.approx([1.0 + 0.5 * 3.0, -1.0 + 0.5 * 7.0])
     # double DQN: the online net picks among feasible actions only, the target values it
     online = torch.tensor([[0.0, 9.0, 1.0, 99.0], [0.0, 5.0, 99.0, 1.0]])
-    y = D.td_target(reward, q_next, mask, terminal, gamma=0.5, next_q_online=online)
+    y = DT.td_target(reward, q_next, mask, terminal, gamma=0.5, next_q_online=online)
     assert y.tolist() == pytest.approx([1.0 + 0.5 * 1.0, -1.0 + 0.5 * 2.0])
 
 
 def test_td_target_terminal_and_no_feasible_next_action_bootstrap_nothing():
     q_next = torch.tensor([[5.0, 6.0], [5.0, 6.0]])
     mask = torch.tensor([[True, True], [False, False]])
-    y = D.td_target(torch.tensor([2.0, 3.0]), q_next, mask, torch.tensor([True, False]), 0.9)
+    y = DT.td_target(torch.tensor([2.0, 3.0]), q_next, mask, torch.tensor([True, False]), 0.9)
     assert y.tolist() == pytest.approx([2.0, 3.0])
 
 
@@ -91,7 +94,7 @@ def test_greedy_planner_acts_on_feasible_argmax_and_records_candidates():
 
 
 # ------------------------------------------------------------------ replay, rewards, games
-def _add(buf: D.ReplayBuffer, start: int, n: int) -> None:
+def _add(buf: DT.ReplayBuffer, start: int, n: int) -> None:
     ids = np.arange(start, start + n)
     rows = np.tile(ids[:, None], (1, T.ROWS))
     buf.add(rows, ids % 7, ids % 7, ids % 40, ids.astype(np.float32), rows, ids % 7,
@@ -99,7 +102,7 @@ def _add(buf: D.ReplayBuffer, start: int, n: int) -> None:
 
 
 def test_replay_buffer_wraps_around_and_keeps_the_newest():
-    buf = D.ReplayBuffer(5)
+    buf = DT.ReplayBuffer(5)
     _add(buf, 0, 3)
     assert len(buf) == 3 and buf.pos == 3
     _add(buf, 3, 4)  # 3, 4 fill the end, 5, 6 overwrite slots 0, 1
@@ -117,18 +120,18 @@ def test_shaped_reward_by_hand():
     rows = np.zeros((1, T.ROWS), dtype=np.int32)
     after, lines, _ = T.place_rows(rows, np.array([0]), np.array([0]))  # flat I at x = 0
     # heights 1 1 1 1 0 ...: d(height) = 4, d(bump) = 1, no hole
-    r = D.shaped_reward(rows, after, lines, np.array([False]))
+    r = G.shaped_reward(rows, after, lines, np.array([False]))
     assert r[0] == pytest.approx(-0.05 * 4 - 0.02 * 1)
     rows[0, T.ROWS - 1] = T.FULL_ROW & ~0b1111  # I at x = 0 completes the bottom row
     after, lines, _ = T.place_rows(rows, np.array([0]), np.array([0]))
-    r = D.shaped_reward(rows, after, lines, np.array([True]))
+    r = G.shaped_reward(rows, after, lines, np.array([True]))
     assert lines[0] == 1
     assert r[0] == pytest.approx(2.0 - 0.05 * (0 - 6) - 0.02 * (0 - 1) - 10.0)
 
 
 def test_training_games_follow_the_real_game():
-    games = D.TrainGames(1, seed=3, max_steps=50, reward="env")
-    game = T.TetrisGame(3 + D.TRAIN_SEED_OFFSET, 0, max_steps=50)
+    games = G.TrainGames(1, seed=3, max_steps=50, reward="env")
+    game = T.TetrisGame(3 + G.TRAIN_SEED_OFFSET, 0, max_steps=50)
     rng = np.random.default_rng(1)
     for _ in range(200):
         mask = games.valid_mask()
@@ -149,7 +152,7 @@ def test_training_games_follow_the_real_game():
 # ------------------------------------------------------------------ target sync, determinism
 def test_sync_target_copies_weights():
     online, target = D.QNetwork(TINY_MODEL), D.QNetwork(TINY_MODEL)
-    D.sync_target(target, online)
+    DT.sync_target(target, online)
     for a, b in zip(online.parameters(), target.parameters(), strict=True):
         assert torch.equal(a, b)
     with torch.no_grad():
@@ -159,9 +162,9 @@ def test_sync_target_copies_weights():
 
 def test_training_syncs_the_target_every_target_sync_updates(monkeypatch):
     calls = []
-    real = D.sync_target
-    monkeypatch.setattr(D, "sync_target", lambda t, o: (calls.append(1), real(t, o)))
-    result = D.train_dqn(tiny_train_config())
+    real = DT.sync_target
+    monkeypatch.setattr(DT, "sync_target", lambda t, o: (calls.append(1), real(t, o)))
+    result = DT.train_dqn(tiny_train_config())
     assert result["updates"] > 10
     assert len(calls) == result["updates"] // 10
 
@@ -176,7 +179,7 @@ def test_training_is_deterministic_for_a_seed(tmp_path):
     paths = []
     for i, seed in enumerate((5, 5, 6)):
         paths.append(tmp_path / f"q{i}.safetensors")
-        D.train_dqn(tiny_train_config(seed=seed, reward="shaped", out=str(paths[-1])))
+        DT.train_dqn(tiny_train_config(seed=seed, reward="shaped", out=str(paths[-1])))
     a, b, c = (_weights(p) for p in paths)
     assert a.keys() == b.keys()
     assert all(torch.equal(a[k], b[k]) for k in a)
@@ -191,7 +194,7 @@ def test_save_load_round_trip(tmp_path):
     D.save_dqn(net, path, train={"steps": 1})
     loaded = D.load_dqn(path)
     assert loaded.config == TINY_MODEL
-    meta = D.read_dqn_metadata(path)
+    meta = read_metadata(path, "dqn")
     assert meta["kind"] == "dqn" and json.loads(meta["train"]) == {"steps": 1}
     rows = np.random.default_rng(0).integers(0, 1 << 10, size=(6, T.ROWS)).astype(np.int32)
     rows[:, :4] = 0

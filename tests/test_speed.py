@@ -22,14 +22,15 @@ import torch
 from difftetris_cli.errors import UserError
 from difftetris_cli.game import engine as T
 from difftetris_cli.planning import diffusion as D
+from difftetris_cli.planning import inference as I
 from difftetris_cli.planning.base import PlanState
 from difftetris_cli.planning.denoiser import (
     ROT_MASK,
     X_MASK,
     DenoiserConfig,
     PlanDenoiser,
-    inference_model,
 )
+from difftetris_cli.planning.inference import inference_model
 
 SMALL = DenoiserConfig(horizon=6, d_model=32, n_layers=2, n_heads=2, d_ff=64, conv_channels=4)
 
@@ -140,7 +141,7 @@ def reference_sample_masked(model: PlanDenoiser, state: PlanState, K: int, H: in
 @pytest.mark.parametrize("position", [0, 3, None])
 @pytest.mark.parametrize("B", [1, 5, 64])
 def test_default_mode_is_bit_identical_to_the_plain_implementation(model, position, B):
-    runner = D.DenoiserRunner(model)
+    runner = I.DenoiserRunner(model)
     state = a_state()
     cond = runner.condition(state.rows, state.piece, state.next_piece)
     for seed in range(3):
@@ -155,22 +156,22 @@ def test_default_mode_is_bit_identical_to_the_plain_implementation(model, positi
 def test_packed_keys_keep_the_row_order_of_unique_axis0():
     """Same distinct rows, same order, same inverse as ``np.unique(axis=0)`` with -1."""
     rng = np.random.default_rng(0)
-    for H in (1, 4, 8, D.MAX_KEY_H):
+    for H in (1, 4, 8, I.MAX_KEY_H):
         actions = rng.integers(40, size=(300, H))
         actions[::3] = actions[0]  # repeats
         known = rng.random((300, H)) < 0.6
         digits = np.where(known, actions + 1, 0)
-        powers = D.KEY_BASE ** np.arange(H - 1, -1, -1, dtype=np.int64)
+        powers = I.KEY_BASE ** np.arange(H - 1, -1, -1, dtype=np.int64)
         _, first, inverse = np.unique(digits @ powers, return_index=True, return_inverse=True)
         ref, ref_inv = np.unique(np.where(known, actions, -1), axis=0, return_inverse=True)
         np.testing.assert_array_equal(np.where(digits[first] > 0, digits[first] - 1, -1), ref)
         np.testing.assert_array_equal(inverse.reshape(-1), ref_inv.reshape(-1))
-    assert D.KEY_BASE ** D.MAX_KEY_H < 2 ** 63 <= D.KEY_BASE ** (D.MAX_KEY_H + 1)
+    assert I.KEY_BASE ** I.MAX_KEY_H < 2 ** 63 <= I.KEY_BASE ** (I.MAX_KEY_H + 1)
 
 
 def test_default_mode_matches_a_full_batch_forward(model):
     """De-duplication and the broadcast condition change nothing but the cost."""
-    runner = D.DenoiserRunner(model)
+    runner = I.DenoiserRunner(model)
     state = a_state(seed=4)
     cond = runner.condition(state.rows, state.piece, state.next_piece)
     for position in (0, 2, 5, None):
@@ -185,7 +186,7 @@ def test_default_mode_matches_a_full_batch_forward(model):
 
 def test_default_sampler_matches_the_plain_sampler(model):
     """The same draws give the same K x H actions as the straightforward sampler."""
-    runner = D.DenoiserRunner(model)
+    runner = I.DenoiserRunner(model)
     K, H = 24, 5
     for seed in range(3):
         state = a_state(seed=seed + 10, placements=6 + 4 * seed)
@@ -198,10 +199,10 @@ def test_default_sampler_matches_the_plain_sampler(model):
 def test_long_rows_fall_back_to_unique_axis0():
     """Rows longer than an int64 key holds still de-duplicate (and the same way)."""
     torch.manual_seed(1)
-    H = D.MAX_KEY_H + 1
+    H = I.MAX_KEY_H + 1
     m = PlanDenoiser(DenoiserConfig(horizon=H, d_model=16, n_layers=1, n_heads=2, d_ff=32,
                                     conv_channels=4)).eval()
-    runner = D.DenoiserRunner(m)
+    runner = I.DenoiserRunner(m)
     state = a_state()
     cond = runner.condition(state.rows, state.piece, state.next_piece)
     actions, known = token_rows(20, H, 4, seed=2)
@@ -226,7 +227,7 @@ def test_encode_at_is_encode_at_one_position(model):
 
 def test_planner_options_and_from_config_defaults(model, tmp_path):
     from difftetris_cli.experiments.bench import BenchConfig
-    from difftetris_cli.experiments.runner import EvalConfig
+    from difftetris_cli.experiments.config import EvalConfig, build_planner
     from difftetris_cli.planning.denoiser import save_denoiser
 
     with pytest.raises(UserError, match="precision"):
@@ -237,11 +238,11 @@ def test_planner_options_and_from_config_defaults(model, tmp_path):
     old = EvalConfig.from_dict({"denoiser": str(path), "rerank": "heuristic", "K": 4, "H": 2,
                                 "S": 2, "tau": 1.0, "constraint": "mask", "alpha": 0.05,
                                 "death_penalty": 100.0, "oracle_pieces": False})
-    p = D.DiffusionPlanner.from_config(old)
+    p = build_planner(old)
     assert p.runner.precision == "fp32" and not p.runner.compiled
     assert (p.K, p.H, p.S, p.death_penalty) == (4, 2, 2, 100.0)
     new = EvalConfig.from_dict({**old.to_dict(), "precision": "bf16"})
-    assert D.DiffusionPlanner.from_config(new).runner.precision == "bf16"
+    assert build_planner(new).runner.precision == "bf16"
     # eval and bench share the planner's fields and defaults, except bench's H=8
     shared = EvalConfig().planner_options()
     assert {**shared, "H": 8} == BenchConfig().planner_options()
@@ -251,8 +252,8 @@ def test_planner_options_and_from_config_defaults(model, tmp_path):
 
 # ---------------------------------------------------------------------------- fast modes
 def test_bf16_runs_close_to_fp32_and_samples_only_feasible_actions(model):
-    bf = D.DenoiserRunner(model, precision="bf16")
-    ref = D.DenoiserRunner(model)
+    bf = I.DenoiserRunner(model, precision="bf16")
+    ref = I.DenoiserRunner(model)
     assert bf.net is not model and bf.dtype == torch.bfloat16
     assert next(model.parameters()).dtype == torch.float32  # the model is not touched
     state = a_state(seed=7)
@@ -293,22 +294,22 @@ def test_bf16_maskgit_runs(model):
 
 
 def test_inference_copies_are_shared_and_refreshed(model):
-    a = D.DenoiserRunner(model, precision="bf16")
-    b = D.DenoiserRunner(model, precision="bf16")
+    a = I.DenoiserRunner(model, precision="bf16")
+    b = I.DenoiserRunner(model, precision="bf16")
     assert a.net is b.net  # one copy per model and mode
     m = PlanDenoiser(SMALL).eval()
-    c = D.DenoiserRunner(m, precision="bf16")
+    c = I.DenoiserRunner(m, precision="bf16")
     with torch.no_grad():
         m.rot_head.bias.add_(1.0)  # modified in place: the copy must not be stale
-    d = D.DenoiserRunner(m, precision="bf16")
+    d = I.DenoiserRunner(m, precision="bf16")
     assert d.net is not c.net
     torch.testing.assert_close(d.net.rot_head.bias, m.rot_head.bias)
 
 
 def test_bucket_sizes():
-    assert [D.bucket_size(n, (1, 8, 16, 32, 64)) for n in (1, 2, 8, 9, 33, 64, 65, 130)] == \
+    assert [I.bucket_size(n, (1, 8, 16, 32, 64)) for n in (1, 2, 8, 9, 33, 64, 65, 130)] == \
         [1, 8, 8, 16, 64, 64, 128, 192]
-    assert [D.bucket_size(n) for n in (5, 16, 17, 33, 48, 49, 64, 65)] == \
+    assert [I.bucket_size(n) for n in (5, 16, 17, 33, 48, 49, 64, 65)] == \
         [16, 16, 32, 48, 48, 64, 64, 128]
 
 
@@ -349,8 +350,8 @@ def test_padding_rows_do_not_change_real_rows(model):
     interact, so the real rows' logits do not depend on what fills the bucket (checked
     here on the eager forward through the same padding code)."""
     net = inference_model(model, "bf16")
-    comp = D.CompiledDenoiser.__new__(D.CompiledDenoiser)
-    comp.fns = {True: D._AtPosition(net), False: D._AllPositions(net)}
+    comp = I.CompiledDenoiser.__new__(I.CompiledDenoiser)
+    comp.fns = {True: I._AtPosition(net), False: I._AllPositions(net)}
     comp.warm, comp.failed, comp.compile_s = set(), False, 0.0
     comp.inductor_config = torch._inductor.config
     comp.dynamo_config = torch._dynamo.config
@@ -375,7 +376,7 @@ def test_compiled_mode_runs_and_padding_is_exact():
     torch.manual_seed(0)
     m = PlanDenoiser(DenoiserConfig(horizon=3, d_model=16, n_layers=1, n_heads=2, d_ff=32,
                                     conv_channels=4)).eval()
-    runner = D.DenoiserRunner(m, compile=True, buckets=(8,))
+    runner = I.DenoiserRunner(m, compile=True, buckets=(8,))
     state = a_state()
     cond = runner.condition(state.rows, state.piece, state.next_piece)
     actions, known = token_rows(5, 3, 1, seed=0)
@@ -387,7 +388,7 @@ def test_compiled_mode_runs_and_padding_is_exact():
                                  torch.cat([xs, (xs[:3] + 1) % 10]), 1, (8,))
     np.testing.assert_array_equal(padded[0].numpy(), other[0][:5].numpy())
     np.testing.assert_array_equal(padded[1].numpy(), other[1][:5].numpy())
-    ref = D.DenoiserRunner(m).logits(cond, actions, known, 1)
+    ref = I.DenoiserRunner(m).logits(cond, actions, known, 1)
     np.testing.assert_allclose(padded[0].numpy(), ref[0], atol=1e-4)
     np.testing.assert_allclose(padded[1].numpy(), ref[1], atol=1e-4)
     assert runner.compiled
@@ -403,7 +404,7 @@ def test_compiled_graphs_are_prepared_before_decisions_and_per_thread_count(mode
         failed, compile_s = False, 0.0
 
         def __call__(self, cond, rot, xs, position, buckets):
-            calls.append((D.bucket_size(len(rot), buckets), torch.get_num_threads()))
+            calls.append((I.bucket_size(len(rot), buckets), torch.get_num_threads()))
             return None  # "not compiled": the runner computes it eager
 
     planner.runner._compiled = Recorder()

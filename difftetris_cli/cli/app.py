@@ -16,7 +16,8 @@ try:  # typer >= 0.20 vendors its own click
 except ImportError:  # pragma: no cover - older typer
     from click import exceptions as click_exc
 
-from ..errors import UserError
+from ..errors import OptionError, UserError
+from ..experiments.registry import DEFAULT_DB  # noqa: F401  (the --db default of every command)
 
 app = typer.Typer(
     name="difftetris",
@@ -28,7 +29,6 @@ app = typer.Typer(
 )
 
 DB_HELP = "Run registry (SQLite). Created if missing."
-DEFAULT_DB = "runs.db"
 
 
 def _check_out_path(out: str) -> Path:
@@ -58,7 +58,10 @@ def main(argv: list[str] | None = None) -> None:
             raise KeyboardInterrupt
         if isinstance(rc, int) and rc:
             sys.exit(rc)
-    except UserError as exc:
+    except OptionError as exc:
+        print(f"Error: {exc.as_flag()}", file=sys.stderr)
+        sys.exit(2)
+    except UserError as exc:  # every layer's one-line errors derive from it
         print(f"Error: {exc}", file=sys.stderr)
         sys.exit(2)
     except click_exc.NoArgsIsHelpError as exc:

@@ -1,4 +1,9 @@
-"""``difftetris eval``: play episodes with a planner, record every decision."""
+"""``difftetris eval``: play episodes with a planner, record every decision.
+
+Every default and choice list is read from where it is defined: ``EvalConfig`` (the
+defaults), ``experiments.config.PLANNERS``, ``planning.diffusion`` (constraints,
+reranks), ``planning.inference`` (precisions), ``game.expert`` (expert evaluations).
+"""
 
 from __future__ import annotations
 
@@ -6,47 +11,59 @@ import json
 
 import typer
 
-from ..game import engine as T
+from ..experiments.config import PLANNERS, EvalConfig
+from ..game.expert import EXPERT_EVALS
+from ..planning.diffusion import CONSTRAINTS, RERANKS
+from ..planning.inference import PRECISIONS
 from .app import DB_HELP, DEFAULT_DB, app
 
+_E = EvalConfig()
 
-# ============================================================================ eval
+
+def _one_of(choices) -> str:
+    return ", ".join(choices)
+
+
 @app.command("eval")
 def eval_cmd(
-    planner: str = typer.Option("diffusion", help="diffusion (the paper's), expert, or dqn "
-                                "(the critic as a greedy policy)."),
-    episodes: int = typer.Option(5, help="Episodes to play."),
-    seed: int = typer.Option(0, help="Run seed: episode i sees the pieces of (seed, i)."),
-    max_steps: int = typer.Option(2000, help="Placement cap per episode."),
-    K: int = typer.Option(64, "--K", help="Candidates per decision."),
-    H: int = typer.Option(4, "--H", help="Planning horizon (<= the denoiser's)."),
-    S: int = typer.Option(8, "--S", help="MaskGIT decoding steps (--constraint none)."),
-    tau: float = typer.Option(1.0, help="Sampling temperature."),
-    constraint: str = typer.Option("mask", help="mask: feasibility-masked autoregressive "
-                                   "sampling; none: MaskGIT parallel decoding."),
-    rerank: str = typer.Option("heuristic", help="heuristic, dqn, or hybrid."),
-    alpha: float = typer.Option(0.05, help="Hybrid weight of the z-scored critic."),
-    death_penalty: float = typer.Option(T.DEFAULT_DEATH_PENALTY,
+    planner: str = typer.Option(_E.planner, help=f"{_one_of(PLANNERS)}: the diffusion planner "
+                                "(the paper's method), the two-piece expert, or the critic as a "
+                                "greedy policy."),
+    episodes: int = typer.Option(_E.episodes, help="Episodes to play."),
+    seed: int = typer.Option(_E.seed, help="Run seed: episode i sees the pieces of (seed, i)."),
+    max_steps: int = typer.Option(_E.max_steps, help="Placement cap per episode."),
+    K: int = typer.Option(_E.K, "--K", help="Candidates per decision."),
+    H: int = typer.Option(_E.H, "--H", help="Planning horizon (<= the denoiser's)."),
+    S: int = typer.Option(_E.S, "--S", help="MaskGIT decoding steps (--constraint none, v1)."),
+    tau: float = typer.Option(_E.tau, help="Sampling temperature."),
+    constraint: str = typer.Option(_E.constraint, help=f"{_one_of(CONSTRAINTS)}: "
+                                   "feasibility-masked autoregressive sampling, or unmasked "
+                                   "decoding (v1: MaskGIT parallel decoding)."),
+    rerank: str = typer.Option(_E.rerank, help=f"{_one_of(RERANKS)}."),
+    alpha: float = typer.Option(_E.alpha, help="Hybrid weight of the z-scored critic."),
+    death_penalty: float = typer.Option(_E.death_penalty,
                                         help="Rollout score cost of an imagined death."),
-    oracle_pieces: bool = typer.Option(False, "--oracle-pieces",
+    oracle_pieces: bool = typer.Option(_E.oracle_pieces, "--oracle-pieces",
                                        help="Ablation: imagine the true future pieces."),
-    expert_eval: str = typer.Option("eltetris", help="Board evaluation of --planner expert."),
-    denoiser: str = typer.Option(None, help="Denoiser checkpoint (default: the shipped one)."),
-    dqn: str = typer.Option(None, help="Critic checkpoint (default: the shipped one)."),
-    precision: str = typer.Option("fp32", help="Denoiser arithmetic: fp32 (the reference) "
-                                  "or bf16 (faster where the CPU has bf16 units; changes play)."),
-    compile: bool = typer.Option(False, "--compile/--no-compile",
+    expert_eval: str = typer.Option(_E.expert_eval, help=f"Board evaluation of --planner expert "
+                                    f"({_one_of(EXPERT_EVALS)})."),
+    denoiser: str = typer.Option(_E.denoiser, help="Denoiser checkpoint: a shipped name (v1, "
+                                 "v2) or a path (default: the shipped default)."),
+    dqn: str = typer.Option(_E.dqn, help="Critic checkpoint: a path (default: the shipped one)."),
+    precision: str = typer.Option(_E.precision, help=f"Denoiser arithmetic "
+                                  f"({_one_of(PRECISIONS)}): fp32 is the reference; bf16 is "
+                                  "faster where the CPU has bf16 units and changes play."),
+    compile: bool = typer.Option(_E.compile, "--compile/--no-compile",
                                  help="torch.compile the denoiser (changes float results)."),
-    label: str = typer.Option(None, help="Label of the run (the report's Configuration)."),
-    workers: int = typer.Option(1, help="Episode processes (0 = all cores)."),
-    threads: int = typer.Option(1, help="Torch threads per process."),
+    label: str = typer.Option(_E.label, help="Label of the run (the report's Configuration)."),
+    workers: int = typer.Option(_E.workers, help="Episode processes (0 = all cores)."),
+    threads: int = typer.Option(_E.threads, help="Torch threads per process."),
     resume: str = typer.Option(None, help="Continue an unfinished run by id (its options are "
                                "taken from the registry)."),
     db: str = typer.Option(DEFAULT_DB, help=DB_HELP),
 ) -> None:
     """Play episodes with a planner and record every decision in the registry."""
-    from ..experiments.evaluate import evaluate
-    from ..experiments.runner import EvalConfig
+    from ..experiments.runner import evaluate
 
     cfg = EvalConfig(planner=planner, episodes=episodes, seed=seed, max_steps=max_steps, K=K,
                      H=H, S=S, tau=tau, constraint=constraint, rerank=rerank, alpha=alpha,
@@ -54,5 +71,4 @@ def eval_cmd(
                      expert_eval=expert_eval, denoiser=denoiser, dqn=dqn,
                      precision=precision, compile=compile, label=label,
                      workers=workers, threads=threads)
-    summary = evaluate(cfg, db, resume=resume)
-    typer.echo(json.dumps(summary))
+    typer.echo(json.dumps(evaluate(cfg, db, resume=resume)))

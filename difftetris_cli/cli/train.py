@@ -1,52 +1,73 @@
-"""``difftetris train-denoiser``: the MaskGIT objective on a teacher dataset."""
+"""``difftetris train-denoiser``: the imitation objective of a denoiser architecture on a
+teacher dataset. Defaults come from ``DenoiserTrainConfig`` and the architecture's own
+config dataclass (v1: ``DenoiserConfig``, v2: ``PlanModelV2Config``)."""
 
 from __future__ import annotations
 
 import json
+from dataclasses import fields
 
 import typer
 
-from ..errors import UserError
-from .app import DB_HELP, DEFAULT_DB, _check_out_path, _positive, app
+from ..experiments.pipelines import ARCHS, MODEL_CONFIGS, DenoiserTrainConfig
+from .app import DB_HELP, DEFAULT_DB, _check_out_path, app
+
+_T = DenoiserTrainConfig()
+ARCH_OPTIONS = {"d_model": "d_model", "layers": "n_layers", "heads": "n_heads", "ff": "d_ff",
+                "dropout": "dropout"}
+"""Command-line name -> architecture config field (left unset: the architecture's default)."""
 
 
-# ============================================================================ train-denoiser
+def _arch_defaults(field: str) -> str:
+    return ", ".join(f"{a} {getattr(MODEL_CONFIGS[a](), field)}" for a in ARCHS
+                     if a in MODEL_CONFIGS)
+
+
 @app.command("train-denoiser")
 def train_denoiser(
-    data: str = typer.Option("data/teacher.npz", help="Dataset from gen-data."),
-    out: str = typer.Option("data/denoiser.safetensors", help="Checkpoint path."),
-    epochs: int = typer.Option(10, help="Training epochs."),
-    batch_size: int = typer.Option(256, help="Batch size."),
-    lr: float = typer.Option(3e-4, help="AdamW learning rate."),
-    weight_decay: float = typer.Option(0.01, help="AdamW weight decay."),
-    grad_clip: float = typer.Option(1.0, help="Gradient-norm clip."),
-    val_frac: float = typer.Option(0.05, help="Held-out fraction (split by episode)."),
-    horizon: int = typer.Option(None, help="Model horizon (default: the dataset's)."),
-    d_model: int = typer.Option(128, help="Transformer width d."),
-    layers: int = typer.Option(4, help="Transformer layers."),
-    heads: int = typer.Option(4, help="Attention heads."),
-    ff: int = typer.Option(512, help="Feed-forward width."),
-    dropout: float = typer.Option(0.1, help="Dropout."),
-    seed: int = typer.Option(0, help="Seed (initialisation, split, masking, batches)."),
-    threads: int = typer.Option(0, help="Torch threads (0 = all cores)."),
-    max_minutes: float = typer.Option(None, help="Stop after this many minutes (whole epochs)."),
-    init: str = typer.Option(None, help="Start from this denoiser checkpoint's weights "
-                             "(same architecture) instead of a fresh initialisation."),
+    data: str = typer.Option(_T.data, help="Dataset from gen-data."),
+    out: str = typer.Option(_T.out, help="Checkpoint path."),
+    arch: str = typer.Option(_T.arch, help="Architecture: v1 (the paper's PlanDenoiser, "
+                             "MaskGIT objective) or v2 (piece-aware causal planner model; "
+                             "needs a dataset with plan pieces)."),
+    epochs: int = typer.Option(_T.epochs, help="Training epochs."),
+    batch_size: int = typer.Option(_T.batch_size, help="Batch size."),
+    lr: float = typer.Option(_T.lr, help="AdamW learning rate."),
+    weight_decay: float = typer.Option(_T.weight_decay, help="AdamW weight decay."),
+    grad_clip: float = typer.Option(_T.grad_clip, help="Gradient-norm clip."),
+    val_frac: float = typer.Option(_T.val_frac, help="Held-out fraction (split by episode)."),
+    warmup_steps: int = typer.Option(_T.warmup_steps, help="Linear learning-rate warm-up "
+                                     "(optimizer steps), then cosine decay."),
+    horizon: int = typer.Option(_T.horizon, help="Model horizon (default: the dataset's)."),
+    d_model: int = typer.Option(None, help=f"Transformer width d ({_arch_defaults('d_model')})."),
+    layers: int = typer.Option(None, help=f"Transformer layers ({_arch_defaults('n_layers')})."),
+    heads: int = typer.Option(None, help=f"Attention heads ({_arch_defaults('n_heads')})."),
+    ff: int = typer.Option(None, help=f"Feed-forward width ({_arch_defaults('d_ff')})."),
+    dropout: float = typer.Option(None, help=f"Dropout ({_arch_defaults('dropout')})."),
+    seed: int = typer.Option(_T.seed, help="Seed (initialisation, split, masking, batches)."),
+    threads: int = typer.Option(_T.threads, help="Torch threads (0 = all cores)."),
+    max_minutes: float = typer.Option(_T.max_minutes, help="Stop after this many minutes "
+                                      "(whole epochs)."),
+    init: str = typer.Option(_T.init, help="Start from this denoiser checkpoint's weights "
+                             "(a shipped name such as v1 or v2, or a path; same "
+                             "architecture) instead of a fresh initialisation."),
     db: str = typer.Option(DEFAULT_DB, help=DB_HELP),
 ) -> None:
-    """Train the PlanDenoiser with the MaskGIT objective (DESIGN §4)."""
-    from ..experiments.pipelines import DenoiserTrainConfig, run_train_denoiser
+    """Train a plan denoiser (v1: the MaskGIT objective of DESIGN §4; v2: teacher forcing)."""
+    from ..errors import check_choice
+    from ..experiments.pipelines import run_train_denoiser
 
-    _positive("--epochs", epochs)
-    _positive("--batch-size", batch_size)
-    if not lr > 0:
-        raise UserError("--lr must be > 0")
-    if not 0 <= val_frac < 1:
-        raise UserError("--val-frac must be in [0, 1)")
+    check_choice("arch", arch, ARCHS)
+    given = {"d_model": d_model, "layers": layers, "heads": heads, "ff": ff, "dropout": dropout}
+    model_cls = MODEL_CONFIGS[arch]
+    known = {f.name for f in fields(model_cls)}
+    model = model_cls(**{ARCH_OPTIONS[k]: v for k, v in given.items()
+                         if v is not None and ARCH_OPTIONS[k] in known})
+    cfg = DenoiserTrainConfig(data=data, out=out, arch=arch, epochs=epochs,
+                              batch_size=batch_size, lr=lr, weight_decay=weight_decay,
+                              grad_clip=grad_clip, val_frac=val_frac, warmup_steps=warmup_steps,
+                              horizon=horizon, seed=seed, threads=threads,
+                              max_minutes=max_minutes, init=init, model=model)
+    cfg.validate()
     _check_out_path(out)
-    cfg = DenoiserTrainConfig(data=data, out=out, epochs=epochs, batch_size=batch_size, lr=lr,
-                              weight_decay=weight_decay, grad_clip=grad_clip, val_frac=val_frac,
-                              horizon=horizon, d_model=d_model, n_layers=layers, n_heads=heads,
-                              d_ff=ff, dropout=dropout, seed=seed, threads=threads,
-                              max_minutes=max_minutes, init=init)
     typer.echo(json.dumps(run_train_denoiser(cfg, db)))

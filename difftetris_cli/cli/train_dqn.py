@@ -10,15 +10,15 @@ reproduces the shipped weights.
 from __future__ import annotations
 
 import json
-import signal
-from pathlib import Path
 
 import typer
 
 from ..errors import UserError
-from ..planning.critic import HEADS, REWARDS, DQNConfig, DQNTrainConfig
+from ..planning.critic import HEADS, DQNConfig
+from ..planning.dqn_training import DQNTrainConfig
 from .app import DB_HELP, DEFAULT_DB, _check_out_path, app
 
+DQN_OUT = "data/dqn.safetensors"
 _D = DQNTrainConfig()
 _M = _D.model
 
@@ -34,19 +34,11 @@ def _parse_channels(text: str) -> tuple[int, ...]:
     return values
 
 
-class _Terminated(BaseException):
-    """SIGTERM, raised in the main thread so the run is marked interrupted."""
-
-
-def _raise_terminated(signum, frame):  # pragma: no cover - signal handler
-    raise _Terminated()
-
-
 @app.command("train-dqn")
 def train_dqn_cmd(
     steps: int = typer.Option(_D.steps, help="Environment transitions (placements, all "
                               "parallel games together) to train for."),
-    out: str = typer.Option("data/dqn.safetensors", help="Checkpoint path (safetensors); a "
+    out: str = typer.Option(DQN_OUT, help="Checkpoint path (safetensors); a "
                             "JSON sidecar with the same stem is written beside it."),
     db: str = typer.Option(DEFAULT_DB, help=DB_HELP),
     seed: int = typer.Option(_D.seed, help="Seed of the weights, exploration, replay "
@@ -92,12 +84,9 @@ def train_dqn_cmd(
     head: str = typer.Option(_M.head, help=f"Q head: {' or '.join(HEADS)}."),
 ) -> None:
     """Train the DQN critic (double DQN, replay, target network; DESIGN §6)."""
-    from ..experiments.progress import make_progress
-    from ..experiments.registry import Registry, check_db_path
-    from ..planning.critic import train_dqn
+    from ..experiments.pipelines import run_train_dqn
 
-    if reward not in REWARDS:
-        raise UserError(f"--reward must be one of {', '.join(REWARDS)} (got {reward!r})")
+
     model = DQNConfig(conv_channels=_parse_channels(conv_channels), row_channels=row_channels,
                       col_channels=col_channels, piece_emb=piece_emb, hidden=hidden, head=head)
     cfg = DQNTrainConfig(
@@ -107,40 +96,5 @@ def train_dqn_cmd(
         train_frequency=train_frequency, target_sync=target_sync, double_dqn=double_dqn,
         huber_delta=huber_delta, grad_clip=grad_clip, reward=reward, max_steps=max_steps,
         seed=seed, threads=threads, metrics_interval=metrics_interval, model=model, out=out)
-    cfg.validate()
-    out_path = _check_out_path(out)
-    sidecar = out_path.with_suffix(".json")
-    if sidecar.is_dir():
-        raise UserError(f"sidecar {sidecar} is a directory; choose another --out")
-    check_db_path(db)
-
-    registry = Registry(db)
-    run_id = registry.start_run("train-dqn", cfg.to_dict(), label="dqn")
-    previous = signal.signal(signal.SIGTERM, _raise_terminated)
-    try:
-        with make_progress() as progress:
-            task = progress.add_task("train-dqn", total=cfg.steps, info="")
-
-            def tick(done: int, info: str) -> None:
-                progress.update(task, completed=done, info=info)
-
-            metrics = train_dqn(cfg, registry, run_id, tick)
-        meta = {"run_id": run_id, "config": cfg.model.to_dict(), "metrics": metrics}
-        digest = registry.add_artifact(out_path, "dqn", run_id, meta)
-        sidecar.write_text(json.dumps({"kind": "dqn", "run_id": run_id, "sha256": digest,
-                                       "checkpoint": Path(out).name, "config": cfg.to_dict(),
-                                       "metrics": metrics}, indent=2, sort_keys=True) + "\n")
-    except (KeyboardInterrupt, _Terminated):
-        registry.set_status(run_id, "interrupted")
-        raise KeyboardInterrupt from None
-    except BaseException as exc:
-        registry.set_status(run_id, "failed", error=f"{type(exc).__name__}: {exc}")
-        raise
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-    registry.set_status(run_id, "complete")
-    summary = {"run_id": run_id, "out": out, "sidecar": str(sidecar), "sha256": digest,
-               "transitions": metrics["transitions"], "updates": metrics["updates"],
-               "episodes": metrics["episodes"], "recent_score": metrics["recent_score"],
-               "recent_length": metrics["recent_length"], "seconds": metrics["seconds"]}
-    typer.echo(json.dumps(summary))
+    _check_out_path(out)
+    typer.echo(json.dumps(run_train_dqn(cfg, db)))

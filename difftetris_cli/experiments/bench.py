@@ -63,13 +63,13 @@ from ..game.expert import expert_scores
 from ..planning import diffusion as D
 from ..planning.base import Decision, PlannerOptions, PlanState, decision_regret
 from ..planning.denoiser import (
-    PRECISIONS,
     ROT_MASK,
     X_MASK,
     DenoiserConfig,
     PlanDenoiser,
     load_denoiser,
 )
+from ..planning.inference import PRECISIONS
 
 CONSTRAINTS = ("mask", "none")
 BENCH_PRECISIONS = PRECISIONS

@@ -1,6 +1,8 @@
-"""Pipelines that produce artifacts: ``gen-data`` and ``train-denoiser``.
+"""Pipelines that produce artifacts: ``gen-data``, ``train-denoiser``, ``train-dqn``.
 
-Each registers a run, writes its artifact, and records the artifact's sha256.
+Each validates its config, registers a run, works inside the one run lifecycle
+(``lifecycle.run_lifecycle``: complete / failed / interrupted on Ctrl-C or SIGTERM),
+writes its artifact, and records the artifact's sha256.
 """
 
 from __future__ import annotations
@@ -9,17 +11,19 @@ import json
 import math
 import os
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ..errors import UserError
-from ..experiments.progress import make_progress
-from ..experiments.registry import Registry
-from ..experiments.runner import resolve_workers
+from ..errors import OptionError, UserError, check_choice, check_float, check_int
 from ..game.dataset import GenDataConfig, assemble, play_teacher_episode, save_dataset
+from ..planning.denoiser import DenoiserConfig
+from .lifecycle import run_lifecycle
+from .progress import make_progress
+from .registry import Registry, check_db_path, sha256_file
+from .runner import resolve_workers
 
 
 def run_gen_data(cfg: GenDataConfig, db: str) -> dict[str, Any]:
@@ -34,7 +38,7 @@ def run_gen_data(cfg: GenDataConfig, db: str) -> dict[str, Any]:
     cfg_dict = asdict(cfg)
     results: list[dict[str, Any]] = []
     t0 = time.perf_counter()
-    with registry.tracked(run_id):
+    with run_lifecycle(registry, run_id):
         with make_progress() as progress:
             task = progress.add_task("teacher episodes", total=cfg.episodes, info="")
 
@@ -67,26 +71,58 @@ def run_gen_data(cfg: GenDataConfig, db: str) -> dict[str, Any]:
 
 
 # ============================================================================ train-denoiser
+ARCHS = ("v1", "v2")
+"""Denoiser architectures ``train-denoiser`` trains: v1 (the paper's PlanDenoiser) and v2."""
+MODEL_CONFIGS: dict[str, type] = {"v1": DenoiserConfig}
+"""The architecture dataclass of each arch (v2's is added by ``planning.denoiser_v2``)."""
+
+
 @dataclass
 class DenoiserTrainConfig:
+    """Every option of ``difftetris train-denoiser`` (the registry stores it whole); the
+    architecture is ``model``, an instance of the arch's own config dataclass."""
+
     data: str = "data/teacher.npz"
     out: str = "data/denoiser.safetensors"
+    arch: str = "v1"
     epochs: int = 10
     batch_size: int = 256
     lr: float = 3e-4
     weight_decay: float = 0.01
     grad_clip: float = 1.0
     val_frac: float = 0.05
-    horizon: int | None = None
-    d_model: int = 128
-    n_layers: int = 4
-    n_heads: int = 4
-    d_ff: int = 512
-    dropout: float = 0.1
+    warmup_steps: int = 200
+    """Linear learning-rate warm-up (optimizer steps), then cosine decay to 0."""
     seed: int = 0
     threads: int = 0
     max_minutes: float | None = None
     init: str | None = None
+    horizon: int | None = None
+    """Model horizon; None: the dataset's window length."""
+    model: Any = field(default_factory=DenoiserConfig)
+
+    def validate(self) -> None:
+        """One ``OptionError`` per bad option (before any file or run row is written)."""
+        check_choice("arch", self.arch, ARCHS)
+        for name in ("epochs", "batch_size"):
+            check_int(name, getattr(self, name), 1, 2**31 - 1)
+        check_int("warmup_steps", self.warmup_steps, 0, 2**31 - 1)
+        check_int("seed", self.seed, 0)
+        check_int("threads", self.threads, 0, 1024)
+        if self.horizon is not None:
+            check_int("horizon", self.horizon, 1, 64)
+        check_float("lr", self.lr, 0.0, lo_open=True)
+        check_float("weight_decay", self.weight_decay, 0.0)
+        check_float("grad_clip", self.grad_clip, 0.0, lo_open=True)
+        check_float("val_frac", self.val_frac, 0.0, 1.0, hi_open=True)
+        if self.max_minutes is not None:
+            check_float("max_minutes", self.max_minutes, 0.0, lo_open=True)
+        m = self.model
+        for name, hi in (("d_model", 4096), ("n_layers", 64), ("n_heads", 64), ("d_ff", 16384)):
+            check_int(name, getattr(m, name), 1, hi)
+        if m.d_model % m.n_heads:
+            raise OptionError("heads", f"{m.n_heads} does not divide d_model {m.d_model}")
+        check_float("dropout", m.dropout, 0.0, 1.0, hi_open=True)
 
 
 def _split_by_episode(episode_ids: np.ndarray, val_frac: float, seed: int):
@@ -148,23 +184,22 @@ def run_train_denoiser(cfg: DenoiserTrainConfig, db: str) -> dict[str, Any]:
     """MaskGIT training (DESIGN §4) with a held-out split by episode; registers the artifact."""
     import torch
 
-    from ..errors import UserError
-    from ..experiments.registry import sha256_file
     from ..game.dataset import load_dataset
     from ..planning.denoiser import (
-        DenoiserConfig,
         PlanDenoiser,
         load_denoiser,
         maskgit_loss,
         save_denoiser,
     )
 
+    cfg.validate()
     arrays, meta = load_dataset(cfg.data)
     horizon = cfg.horizon or int(meta["horizon"])
     if horizon > arrays["actions"].shape[1]:
-        raise UserError(f"--horizon {horizon} exceeds the dataset's window {meta['horizon']}")
-    mcfg = DenoiserConfig(horizon=horizon, d_model=cfg.d_model, n_layers=cfg.n_layers,
-                          n_heads=cfg.n_heads, d_ff=cfg.d_ff, dropout=cfg.dropout)
+        raise OptionError("horizon", f"{horizon} exceeds the dataset's window {meta['horizon']}")
+    if cfg.arch == "v2":
+        return run_train_v2(cfg, db, arrays, meta, horizon)
+    mcfg = replace(cfg.model, horizon=horizon)
     start = None
     if cfg.init:  # checked before anything is registered
         start, _ = load_denoiser(cfg.init)
@@ -191,14 +226,15 @@ def run_train_denoiser(cfg: DenoiserTrainConfig, db: str) -> dict[str, Any]:
     steps_per_epoch = (n + cfg.batch_size - 1) // cfg.batch_size
     total = steps_per_epoch * cfg.epochs
 
-    def lr_factor(s: int) -> float:  # 200-step linear warm-up, then cosine decay to 0
-        return min(1.0, (s + 1) / 200) * 0.5 * (1 + math.cos(math.pi * min(s, total) / total))
+    def lr_factor(s: int) -> float:  # linear warm-up, then cosine decay to 0
+        warm = min(1.0, (s + 1) / max(1, cfg.warmup_steps))
+        return warm * 0.5 * (1 + math.cos(math.pi * min(s, total) / total))
 
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_factor)
     t0 = time.perf_counter()
     history: list[dict[str, float]] = []
     step = 0
-    with registry.tracked(run_id):
+    with run_lifecycle(registry, run_id):
         with make_progress() as progress:
             task = progress.add_task("train-denoiser", total=total, info="")
             for epoch in range(cfg.epochs):
@@ -243,3 +279,36 @@ def run_train_denoiser(cfg: DenoiserTrainConfig, db: str) -> dict[str, Any]:
         sidecar.write_text(json.dumps(train_meta | {"sha256": digest}, indent=2) + "\n")
     return {"run_id": run_id, "out": cfg.out, "sha256": digest, "params": model.n_params(),
             "seconds": train_meta["seconds"], "final": history[-1] if history else {}}
+
+
+# ============================================================================ train-dqn
+def run_train_dqn(cfg, db: str) -> dict[str, Any]:
+    """Train the critic (``planning.dqn_training.train_dqn``) as a registered run; write the
+    checkpoint and its JSON sidecar (options, run id, final metrics)."""
+    from ..planning.dqn_training import train_dqn
+
+    cfg.validate()
+    out_path = Path(cfg.out)
+    sidecar = out_path.with_suffix(".json")
+    if sidecar.is_dir():
+        raise UserError(f"sidecar {sidecar} is a directory; choose another --out")
+    check_db_path(db)
+    registry = Registry(db)
+    run_id = registry.start_run("train-dqn", cfg.to_dict(), label="dqn")
+    with run_lifecycle(registry, run_id):
+        with make_progress() as progress:
+            task = progress.add_task("train-dqn", total=cfg.steps, info="")
+
+            def tick(done: int, info: str) -> None:
+                progress.update(task, completed=done, info=info)
+
+            metrics = train_dqn(cfg, registry, run_id, tick)
+        meta = {"run_id": run_id, "config": cfg.model.to_dict(), "metrics": metrics}
+        digest = registry.add_artifact(out_path, "dqn", run_id, meta)
+        sidecar.write_text(json.dumps({"kind": "dqn", "run_id": run_id, "sha256": digest,
+                                       "checkpoint": out_path.name, "config": cfg.to_dict(),
+                                       "metrics": metrics}, indent=2, sort_keys=True) + "\n")
+    return {"run_id": run_id, "out": cfg.out, "sidecar": str(sidecar), "sha256": digest,
+            "transitions": metrics["transitions"], "updates": metrics["updates"],
+            "episodes": metrics["episodes"], "recent_score": metrics["recent_score"],
+            "recent_length": metrics["recent_length"], "seconds": metrics["seconds"]}

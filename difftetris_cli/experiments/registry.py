@@ -13,7 +13,6 @@ are discarded when the run is resumed.
 
 from __future__ import annotations
 
-import contextlib
 import datetime as _dt
 import hashlib
 import json
@@ -32,6 +31,8 @@ import sqlite_utils
 from .. import __version__
 from ..errors import UserError
 
+DEFAULT_DB = "runs.db"
+"""The registry every command uses without ``--db`` (at the top of the checkout)."""
 SCHEMA_VERSION = "1"
 BUSY_TIMEOUT_S = 60.0
 """How long one statement waits for another process's write lock."""
@@ -316,19 +317,6 @@ class Registry:
         self._write(lambda: self.db.execute(
             "DELETE FROM difftetris_meta WHERE key = ? AND value = ?",
             [f"owner:{run_id}", canonical_json(owner_token())]))
-
-    @contextlib.contextmanager
-    def tracked(self, run_id: str):
-        """Mark ``run_id`` complete when the block ends, interrupted on Ctrl-C, else failed."""
-        try:
-            yield
-        except KeyboardInterrupt:
-            self.set_status(run_id, "interrupted")
-            raise
-        except BaseException as exc:
-            self.set_status(run_id, "failed", error=f"{type(exc).__name__}: {exc}")
-            raise
-        self.set_status(run_id, "complete")
 
     def get_run(self, run_id: str) -> dict[str, Any] | None:
         rows = list(self.db.query("SELECT * FROM runs WHERE run_id = ?", [run_id]))

@@ -1,4 +1,29 @@
-"""The evaluation runner: episodes -> registry rows, in one process or several.
+"""The evaluation runner: ``evaluate`` (validate, register or resume, play) and the
+episodes -> registry rows machinery, in one process or several.
+
+``eval``: validate everything first, then register (or resume) a run and play it.
+
+Nothing is written to the registry until every option is checked and every checkpoint
+is loaded: a bad input is one ``UserError`` (one line, exit 2) and leaves no run row.
+
+Resuming (``--resume RUN_ID``) takes every decision option from the run's stored config
+(only ``--workers`` and ``--threads`` are taken from the command line) and insists on the
+very checkpoints the run started with, by sha256:
+
+* the recorded path (or ``--denoiser``/``--dqn`` if given) must hold a file with the
+  recorded sha256; a different file there is refused, naming both digests;
+* if the recorded file is gone but the shipped checkpoint has the recorded sha256 (the
+  package was reinstalled elsewhere), the run continues with it after a one-line
+  warning on stderr;
+* a shipped checkpoint whose sha256 differs from the recorded one is the same refusal,
+  with a message that says it is the shipped file that changed: a warning and carrying
+  on would mix two models in one run, so no run ever continues on a changed checkpoint.
+
+A run is claimed by the process playing it (``Registry.claim_run``): resuming a run that a
+live process still plays is refused, while a run left ``running`` by a killed process
+is taken over. Ctrl-C and SIGTERM end with one ``Error: interrupted ...`` line naming
+the resume command, and exit status 130.
+
 
 Each episode's generators derive from ``(seed, episode)`` alone, so an episode
 gives the same records whichever process plays it, and a resumed run replays
@@ -18,82 +43,26 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
+import sys
 import time
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 import numpy as np
 
 from ..errors import UserError
-from ..experiments.registry import Registry
 from ..game import engine as T
-from ..planning.base import PlannerOptions, PlanState
+from ..planning.base import PlanState
+from .config import EvalConfig, build_planner, resolve_checkpoints, resume_config, validate, warn
+from .lifecycle import run_lifecycle
+from .progress import EvalProgress, make_progress
+from .registry import Registry, check_db_path
 
-PLANNERS = ("diffusion", "expert", "dqn")
-CONSTRAINTS = ("none", "mask")
-RERANKS = ("heuristic", "dqn", "hybrid")
-EXECUTION_ONLY = ("workers", "threads", "label")
-"""Options that never change a decision: kept in the config, left out of its hash."""
 DECISION_FLUSH_S: float | None = None
 """If set, one process also writes an unfinished episode's decisions this often (seconds)."""
 THREAD_ENV = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS")
-
-
-@dataclass
-class EvalConfig(PlannerOptions):
-    """Every option of ``difftetris eval`` (the registry stores it whole): the planner's
-    (``PlannerOptions``: K, H, S, tau, constraint, rerank, alpha, death_penalty,
-    precision, compile) and these."""
-
-    planner: str = "diffusion"
-    episodes: int = 5
-    seed: int = 0
-    max_steps: int = 2000
-    oracle_pieces: bool = False
-    expert_eval: str = "eltetris"
-    denoiser: str | None = None
-    denoiser_sha256: str | None = None
-    dqn: str | None = None
-    dqn_sha256: str | None = None
-    dataset_sha256: str | None = None  # the denoiser's training data (from its metadata)
-    label: str | None = None
-    workers: int = 1
-    threads: int = 1
-    extra: dict[str, Any] = field(default_factory=dict)
-
-    def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
-
-    def hash_dict(self) -> dict[str, Any]:
-        d = self.to_dict()
-        for k in EXECUTION_ONLY:
-            d.pop(k, None)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> EvalConfig:
-        names = {f.name for f in fields(cls)}
-        return cls(**{k: v for k, v in d.items() if k in names})
-
-
-def build_planner(cfg: EvalConfig):
-    """The planner an eval config describes (checkpoints are loaded here)."""
-    from ..planning.base import ExpertPlanner
-
-    if cfg.planner == "expert":
-        return ExpertPlanner(cfg.expert_eval, cfg.death_penalty)
-    if cfg.planner == "diffusion":
-        from ..planning.diffusion import DiffusionPlanner
-
-        return DiffusionPlanner.from_config(cfg)
-    if cfg.planner == "dqn":
-        from ..planning.critic import DQNPlanner
-
-        return DQNPlanner.from_config(cfg)
-    raise ValueError(f"unknown planner {cfg.planner!r}")
 
 
 def play_episode(
@@ -289,17 +258,9 @@ def run_episodes(
     return total_decisions
 
 
-class _Terminated(BaseException):
-    """SIGTERM, raised in the main thread so the run is marked interrupted."""
-
-
-def _raise_terminated(signum, frame):  # pragma: no cover - signal handler
-    raise _Terminated()
-
-
 def execute_run(cfg: EvalConfig, registry: Registry, run_id: str, progress=None,
                 planner=None) -> dict[str, Any]:
-    """Play every unfinished episode of ``run_id``; keep the run's status true.
+    """Play every unfinished episode of ``run_id`` inside the run lifecycle.
 
     Ctrl-C and SIGTERM mark the run ``interrupted``, an exception ``failed``;
     finished episodes are already in the registry either way, and the decisions of
@@ -308,36 +269,12 @@ def execute_run(cfg: EvalConfig, registry: Registry, run_id: str, progress=None,
     registry.discard_partial(run_id)
     done = registry.finished_episodes(run_id)
     todo = [ep for ep in range(cfg.episodes) if ep not in done]
-    previous = signal.signal(signal.SIGTERM, _raise_terminated)
     registry.set_status(run_id, "running")
-    try:
+    with run_lifecycle(registry, run_id, on_stop=lambda: registry.discard_partial(run_id)):
         if progress is not None:
             progress.progress.update(progress.task, completed=len(done))
         n = run_episodes(cfg, registry, run_id, todo, progress, planner)
-    except (KeyboardInterrupt, _Terminated):
-        _close_unfinished(registry, run_id, "interrupted")
-        raise KeyboardInterrupt from None
-    except BaseException as exc:
-        _close_unfinished(registry, run_id, "failed", f"{type(exc).__name__}: {exc}")
-        raise
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-    registry.set_status(run_id, "complete")
     return {"run_id": run_id, "played": len(todo), "decisions": n}
-
-
-def _close_unfinished(registry: Registry, run_id: str, status: str,
-                      error: str | None = None) -> None:
-    """Mark the run and drop partial episodes; a second signal here must not stop it."""
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
-    term = signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    try:
-        with contextlib.suppress(Exception):
-            registry.discard_partial(run_id)
-        registry.set_status(run_id, status, error=error)
-    finally:
-        signal.signal(signal.SIGINT, previous)
-        signal.signal(signal.SIGTERM, term)
 
 
 def summarize_run(registry: Registry, run_id: str) -> dict[str, Any]:
@@ -357,3 +294,67 @@ def summarize_run(registry: Registry, run_id: str) -> dict[str, Any]:
         "at_cap": int(sum(r["termination"] == "max_steps" for r in rows)),
         "ms_per_decision": float(lat["ms"] or 0.0), "mask_pct": 100 * float(lat["mask"] or 0.0),
     }
+
+
+# ---------------------------------------------------------------------------- eval
+def evaluate(cfg: EvalConfig, db: str, resume: str | None = None) -> dict[str, Any]:
+    """Validate, register (or resume) and play an eval run; return its summary."""
+    check_db_path(db)
+    validate(cfg)
+    if resume is not None:
+        registry = Registry(db, create=False)
+        try:
+            cfg = resume_config(registry, resume, cfg)
+            planner = build_planner(cfg)  # every checkpoint loads before anything is written
+        except BaseException:
+            registry.close()
+            raise
+        run_id = resume
+    else:
+        resolve_checkpoints(cfg)
+        planner = build_planner(cfg)  # loads and checks every checkpoint before any write
+        registry = Registry(db)
+        run_id = None
+    try:
+        if run_id is None:
+            run_id = registry.start_run("eval", cfg.to_dict(), cfg.label, cfg.hash_dict())
+        # a resume refuses here, before any write, if a live process still plays the run
+        elsewhere = registry.claim_run(run_id)
+        if elsewhere is not None:
+            warn(f"run {run_id} was last played by process {elsewhere.get('pid')} on host "
+                 f"{elsewhere.get('host')}; make sure it has stopped")
+        _warn_oversubscribed(cfg)
+        print(f"eval run {run_id} ({'resumed' if resume else 'new'}) -> {db}", file=sys.stderr)
+        try:
+            with make_progress() as progress:
+                bar = EvalProgress(progress, cfg.episodes, cfg.max_steps,
+                                   description=cfg.label or cfg.planner)
+                # with several workers, each builds its own planner
+                one = resolve_workers(cfg.workers) == 1
+                execute_run(cfg, registry, run_id, bar, planner if one else None)
+        except KeyboardInterrupt:  # Ctrl-C or SIGTERM: the run is marked interrupted
+            done = len(registry.finished_episodes(run_id))
+            print(f"Error: interrupted; run {run_id} has {done} of {cfg.episodes} episodes "
+                  f"recorded; continue with `difftetris eval --resume {run_id} --db {db}`",
+                  file=sys.stderr)
+            # SystemExit, not KeyboardInterrupt: typer turns the latter into a return
+            # value that the entry point would drop, ending with exit status 0.
+            raise SystemExit(130) from None
+        except WorkerDied as exc:
+            done = len(registry.finished_episodes(run_id))
+            raise UserError(f"{exc}; run {run_id} is marked failed with {done} of "
+                            f"{cfg.episodes} episodes recorded; continue with "
+                            f"`difftetris eval --resume {run_id} --db {db}`") from None
+        finally:
+            with contextlib.suppress(Exception):  # a stale claim of a dead pid is harmless
+                registry.release_run(run_id)
+        return summarize_run(registry, run_id)
+    finally:
+        registry.close()
+
+
+def _warn_oversubscribed(cfg: EvalConfig) -> None:
+    workers, cores = resolve_workers(cfg.workers), available_cores()
+    if cfg.episodes > 1 and workers * cfg.threads > cores:
+        warn(f"--workers {workers} x --threads {cfg.threads} exceeds the {cores} available "
+             "cores; processes will compete for them")

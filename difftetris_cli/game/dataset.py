@@ -17,15 +17,25 @@ from typing import Any
 
 import numpy as np
 
-from ..game import engine as T
-from ..game.expert import expert_scores
+from ..errors import UserError, check_choice, check_float, check_int
+from . import engine as T
+from .expert import EXPERT_EVALS, expert_scores
 
 DATASET_FORMAT = "difftetris-dataset-v2"
 """v2 adds ``plan_pieces``; ``DATASET_FORMATS`` lists every format that loads."""
 DATASET_FORMATS = ("difftetris-dataset-v1", DATASET_FORMAT)
 
+MAX_EPISODES = 1_000_000
+MAX_STEPS = 10_000_000
+MAX_HORIZON = 64
+"""Caps of gen-data's integer options (far above any sensible run)."""
+
 VARIANTS = {"loose": (20.0, False), "strict": (10.0, True)}
 """variant -> (top percent of episodes kept, keep only windows that add no hole)."""
+
+
+class DatasetError(UserError):
+    """A teacher dataset that is missing, corrupt, foreign or lacks what is asked of it."""
 
 
 @dataclass
@@ -41,6 +51,19 @@ class GenDataConfig:
     death_penalty: float = T.DEFAULT_DEATH_PENALTY
     workers: int = 1
     out: str = "data/teacher.npz"
+
+    def validate(self) -> None:
+        """One ``OptionError`` per bad option (before any file or run row is written)."""
+        check_int("episodes", self.episodes, 1, MAX_EPISODES)
+        check_int("max_steps", self.max_steps, 1, MAX_STEPS)
+        check_int("horizon", self.horizon, 1, MAX_HORIZON)
+        check_int("seed", self.seed, 0)
+        check_int("workers", self.workers, 0, 1024)
+        check_choice("variant", self.variant, VARIANTS)
+        check_choice("expert_eval", self.expert_eval, EXPERT_EVALS)
+        check_float("death_penalty", self.death_penalty, 0.0)
+        if self.top_pct is not None:
+            check_float("top_pct", self.top_pct, 0.0, 100.0, lo_open=True)
 
     def resolved(self) -> tuple[float, bool]:
         top, health = VARIANTS[self.variant]
@@ -136,20 +159,18 @@ def save_dataset(path: str, arrays: dict[str, np.ndarray], meta: dict[str, Any])
 
 
 def load_dataset(path: str) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    """Read a dataset written by ``save_dataset``; raises UserError on a bad file."""
-    from ..errors import UserError
-
+    """Read a dataset written by ``save_dataset``; ``DatasetError`` (one line) on a bad file."""
     try:
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files if k != "meta"}
             meta = json.loads(str(z["meta"]))
     except FileNotFoundError:
-        raise UserError(f"dataset {path} does not exist; make one with `difftetris gen-data`") \
+        raise DatasetError(f"dataset {path} does not exist; make one with `difftetris gen-data`") \
             from None
     except Exception as exc:  # zipfile/np errors: corrupt or foreign
-        raise UserError(f"dataset {path} is not a DiffTetris dataset ({type(exc).__name__})") \
+        raise DatasetError(f"dataset {path} is not a DiffTetris dataset ({type(exc).__name__})") \
             from None
     need = {"boards", "pieces", "next_pieces", "actions", "valid"}
     if meta.get("format") not in DATASET_FORMATS or not need <= set(arrays):
-        raise UserError(f"dataset {path} is not a DiffTetris dataset")
+        raise DatasetError(f"dataset {path} is not a DiffTetris dataset")
     return arrays, meta

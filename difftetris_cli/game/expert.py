@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..game import engine as T
+from . import engine as T
 
 ELTETRIS_WEIGHTS = {
     "landing_height": -4.500158825082766,

@@ -15,8 +15,13 @@ from typing import Any
 
 import numpy as np
 
+from ..errors import UserError
 from ..game import engine as T
 from ..game.expert import expert_scores
+
+
+class PlanningError(UserError):
+    """A planner or network that cannot be built or run as asked (one line for the user)."""
 
 
 @dataclass

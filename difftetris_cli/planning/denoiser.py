@@ -14,10 +14,8 @@ model from the file alone (nanoGPT's ``model_args`` idea, without pickle).
 
 from __future__ import annotations
 
-import copy
-import json
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +23,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..errors import UserError
+from .base import PlanningError
+from .checkpoints import check_format, load_weights, parse_config, read_metadata, save_checkpoint
 
 ROT_MASK = 4
 X_MASK = 10
@@ -187,39 +186,13 @@ class PlanDenoiser(nn.Module):
                 ) -> tuple[torch.Tensor, torch.Tensor]:
         """Logits ``(B,H,4)`` and ``(B,H,10)``. ``H`` may be below the trained horizon."""
         if rot_tokens.shape[1] > self.cfg.horizon:
-            raise UserError(f"horizon {rot_tokens.shape[1]} exceeds the denoiser's "
+            raise PlanningError(f"horizon {rot_tokens.shape[1]} exceeds the denoiser's "
                             f"trained horizon {self.cfg.horizon}")
         z = self.encode(self.condition(boards, pieces, next_pieces), rot_tokens, x_tokens)
         return self.rot_head(z), self.x_head(z)
 
     def n_params(self) -> int:
         return sum(p.numel() for p in self.parameters())
-
-
-# ---------------------------------------------------------------------------- inference copies
-PRECISIONS = ("fp32", "bf16")
-"""Arithmetic of the planner's forward passes: fp32 (the reference) or bf16."""
-FP32_IN_BF16 = ("ln_f.", "rot_head.", "x_head.")
-"""Parameters a bf16 inference copy keeps in fp32 (the logits keep fp32 resolution)."""
-
-
-def inference_model(model: PlanDenoiser, precision: str = "fp32") -> PlanDenoiser:
-    """The model to run the planner's passes with, in eval mode.
-
-    ``fp32``: ``model`` itself. ``bf16``: a copy whose parameters are bfloat16 (the
-    matrix products run on the CPU's bf16 units where it has them), except the final
-    LayerNorm and the two heads, which stay fp32 so the logits keep fp32 resolution.
-    The original model is never modified.
-    """
-    if precision not in PRECISIONS:
-        raise UserError(f"precision must be one of {', '.join(PRECISIONS)} (got {precision!r})")
-    if precision == "fp32":
-        return model.eval()
-    net = copy.deepcopy(model).eval()
-    for name, p in net.named_parameters():
-        if not name.startswith(FP32_IN_BF16):
-            p.data = p.data.to(torch.bfloat16)
-    return net
 
 
 # ---------------------------------------------------------------------------- training loss
@@ -255,55 +228,21 @@ def maskgit_loss(model: PlanDenoiser, boards, pieces, next_pieces, actions, vali
 
 
 # ---------------------------------------------------------------------------- checkpoints
+ARCHITECTURE = "PlanDenoiser"
+
+
 def save_denoiser(model: PlanDenoiser, path: str | Path, train: dict[str, Any],
                   dataset_sha256: str | None) -> None:
-    from safetensors.torch import save_file
-
-    meta = {
-        "kind": "denoiser", "format": CHECKPOINT_FORMAT,
-        "config": json.dumps(asdict(model.cfg)), "train": json.dumps(train, default=str),
-        "dataset_sha256": dataset_sha256 or "", "horizon": str(model.cfg.horizon),
-    }
-    state = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
-    save_file(state, str(path), metadata=meta)
-
-
-def read_metadata(path: str | Path, what: str = "denoiser") -> dict[str, str]:
-    """The safetensors header metadata, or a one-line UserError for a bad file."""
-    from safetensors import safe_open
-
-    p = Path(path)
-    if not p.is_file():
-        raise UserError(f"{what} checkpoint {p} does not exist")
-    try:
-        with safe_open(str(p), framework="pt") as f:
-            return dict(f.metadata() or {})
-    except Exception as exc:
-        raise UserError(f"{what} checkpoint {p} is corrupt or not a safetensors file "
-                        f"({type(exc).__name__})") from None
+    """Write the checkpoint (``checkpoints.save_checkpoint``: atomic, canonical header)."""
+    save_checkpoint(model, path, "denoiser", CHECKPOINT_FORMAT, asdict(model.cfg), train,
+                    extra={"dataset_sha256": dataset_sha256 or "",
+                           "horizon": str(model.cfg.horizon)})
 
 
 def load_denoiser(path: str | Path) -> tuple[PlanDenoiser, dict[str, str]]:
-    """Rebuild the model from the file alone; refuse anything that is not ours."""
-    from safetensors.torch import load_file
-
-    meta = read_metadata(path)
-    if meta.get("kind") != "denoiser" or meta.get("format") != CHECKPOINT_FORMAT:
-        kind = meta.get("kind") or "unknown"
-        raise UserError(f"{path} is not a DiffTetris denoiser checkpoint (kind: {kind})")
-    try:
-        raw = json.loads(meta["config"])
-        known = {f.name for f in fields(DenoiserConfig)}
-        cfg = DenoiserConfig(**{k: v for k, v in raw.items() if k in known})
-    except (KeyError, TypeError, ValueError):
-        raise UserError(f"{path}: denoiser metadata has no valid config") from None
-    model = PlanDenoiser(cfg)
-    try:
-        state = load_file(str(path))
-        model.load_state_dict(state, strict=True)
-    except Exception as exc:
-        msg = str(exc).strip().splitlines()[0][:160]
-        raise UserError(f"{path}: weights do not match the PlanDenoiser architecture "
-                        f"({type(exc).__name__}: {msg})") from None
-    model.eval()
+    """Rebuild the model from the file alone; refuse anything that is not a v1 denoiser."""
+    meta = read_metadata(path, "denoiser")
+    check_format(meta, path, "denoiser", {CHECKPOINT_FORMAT: "v1 (PlanDenoiser)"})
+    cfg = parse_config(DenoiserConfig, meta, path, "denoiser")
+    model = load_weights(PlanDenoiser(cfg), path, "denoiser", ARCHITECTURE)
     return model, meta

@@ -1,17 +1,63 @@
-"""Shipped default checkpoints (trained by ``make denoiser dqn``) and their metadata."""
+"""Shipped checkpoints (trained by ``make denoiser dqn``) and how names resolve to them.
+
+``--denoiser`` and ``--dqn`` take a shipped name or a path: ``v1`` is the paper's
+PlanDenoiser (``denoiser.safetensors``), ``v2`` the piece-aware causal planner model
+(``denoiser_v2.safetensors``), ``dqn`` the critic. Every file has a JSON sidecar (same
+stem) with its training options, run id and dataset sha256.
+"""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-DENOISER = HERE / "denoiser.safetensors"
-DQN = HERE / "dqn.safetensors"
+DENOISERS = {"v1": HERE / "denoiser.safetensors", "v2": HERE / "denoiser_v2.safetensors"}
+CRITICS = {"dqn": HERE / "dqn.safetensors"}
+DEFAULT_DENOISER = "v1"
+"""The denoiser ``eval`` and ``bench`` use without ``--denoiser``."""
+DEFAULT_DQN = "dqn"
+DENOISER = DENOISERS["v1"]
+DQN = CRITICS["dqn"]
+
+
+def _table(kind: str) -> dict[str, Path]:
+    return DENOISERS if kind == "denoiser" else CRITICS
+
+
+def resolve(name_or_path: str | None, kind: str) -> str:
+    """The file of a shipped name (or the default when None), else the path itself."""
+    table = _table(kind)
+    if name_or_path is None:
+        name_or_path = DEFAULT_DENOISER if kind == "denoiser" else DEFAULT_DQN
+    if name_or_path in table:
+        return str(table[name_or_path])
+    return str(name_or_path)
+
+
+def shipped_path(name_or_path: str, kind: str) -> bool:
+    """Whether ``name_or_path`` is one of the shipped checkpoints (by name or location)."""
+    if name_or_path in _table(kind):
+        return True
+    try:
+        here = Path(name_or_path).resolve()
+    except (OSError, ValueError):
+        return False
+    return any(here == p for p in _table(kind).values())
+
+
+def shipped_with_sha256(digest: str | None, kind: str,
+                        sha256: Callable[[str], str]) -> str | None:
+    """The shipped name whose file has ``digest``, if any."""
+    for name, path in _table(kind).items():
+        if digest and path.is_file() and sha256(str(path)) == digest:
+            return name
+    return None
 
 
 def default_denoiser_path() -> str:
-    return str(DENOISER)
+    return resolve(None, "denoiser")
 
 
 def default_dqn_path() -> str:
-    return str(DQN)
+    return resolve(None, "dqn")

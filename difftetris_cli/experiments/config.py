@@ -1,0 +1,262 @@
+"""The evaluation config's one home: its fields, validation, hash, checkpoints and resume.
+
+``EvalConfig`` is every option of ``difftetris eval`` (the registry stores it whole).
+``validate`` checks every option before anything is written (one line, exit 2);
+``resolve_checkpoints`` turns ``--denoiser``/``--dqn`` (a shipped name such as ``v1``, or
+a path) into files and their sha256; ``resume_config`` rebuilds a stored run's config and
+insists on the very checkpoints it started with; ``build_planner`` loads the checkpoints
+and builds the planner from its own options.
+
+The config hash leaves out what never changes a decision (``EXECUTION_ONLY``) and where
+the checkpoints lie (``LOCATION_ONLY``): two clones of one experiment hash the same,
+because the checkpoints enter the hash by their sha256.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any
+
+from .. import weights
+from ..errors import UserError, check_choice, check_float, check_int
+from ..game.engine import DEFAULT_DEATH_PENALTY
+from ..game.expert import EXPERT_EVALS
+from ..planning.base import PlannerOptions
+from ..planning.checkpoints import HINTS, WHAT, read_metadata
+from ..planning.diffusion import CONSTRAINTS, RERANKS
+from ..planning.inference import PRECISIONS
+from .registry import Registry, sha256_file
+
+PLANNERS = ("diffusion", "expert", "dqn")
+"""``--planner``: the diffusion planner (the paper's method), the teacher, the critic."""
+EXECUTION_ONLY = ("workers", "threads", "label")
+"""Options that never change a decision: kept in the config, left out of its hash."""
+LOCATION_ONLY = ("denoiser", "dqn")
+"""Where the checkpoints are (a name or a path): kept for information, left out of the
+hash, where their sha256 stands for them."""
+RETIRED_KEYS = {"extra": {}}
+"""Keys older versions stored, with the only value they ever had: read and dropped."""
+LIMITS = {"episodes": 1_000_000, "max_steps": 10_000_000, "K": 65_536, "H": 64, "S": 64,
+          "workers": 1024, "threads": 1024}
+"""Upper bounds of the integer options (far above any sensible run; they keep a typo from
+allocating the machine away)."""
+RESUME_KEEPS = ("denoiser_sha256", "dqn_sha256", "dataset_sha256")
+"""Config entries no command-line option sets (never reported as ignored on resume)."""
+
+
+def warn(message: str) -> None:
+    print(f"Warning: {message}", file=sys.stderr)
+
+
+@dataclass
+class EvalConfig(PlannerOptions):
+    """Every option of ``difftetris eval``: the planner's (``PlannerOptions``: K, H, S, tau,
+    constraint, rerank, alpha, death_penalty, precision, compile) and these."""
+
+    planner: str = "diffusion"
+    episodes: int = 5
+    seed: int = 0
+    max_steps: int = 2000
+    oracle_pieces: bool = False
+    expert_eval: str = "eltetris"
+    denoiser: str | None = None
+    denoiser_sha256: str | None = None
+    dqn: str | None = None
+    dqn_sha256: str | None = None
+    dataset_sha256: str | None = None  # the denoiser's training data (from its metadata)
+    label: str | None = None
+    workers: int = 1
+    threads: int = 1
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    def hash_dict(self) -> dict[str, Any]:
+        """What the config hash covers: every decision option, checkpoints by sha256."""
+        d = self.to_dict()
+        for k in EXECUTION_ONLY + LOCATION_ONLY:
+            d.pop(k, None)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> EvalConfig:
+        """The config a stored dict describes; a key this version does not know is refused."""
+        if not isinstance(d, dict):
+            raise UserError("a stored eval config is not a JSON object")
+        names = {f.name for f in fields(cls)}
+        d = {k: v for k, v in d.items() if not (k in RETIRED_KEYS and v == RETIRED_KEYS[k])}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise UserError(f"the stored eval config has options this version does not know: "
+                            f"{', '.join(unknown)} (written by a newer version?)")
+        return cls(**d)
+
+
+def validate(cfg: EvalConfig) -> None:
+    """Every check that needs no file: one ``OptionError`` per bad option, before any write."""
+    for name in ("episodes", "max_steps", "K", "H", "S"):
+        check_int(name, getattr(cfg, name), 1, LIMITS[name])
+    check_int("seed", cfg.seed, 0)
+    check_int("workers", cfg.workers, 0, LIMITS["workers"])
+    check_int("threads", cfg.threads, 1, LIMITS["threads"])
+    check_choice("planner", cfg.planner, PLANNERS)
+    check_choice("constraint", cfg.constraint, CONSTRAINTS)
+    check_choice("rerank", cfg.rerank, RERANKS)
+    check_choice("expert_eval", cfg.expert_eval, EXPERT_EVALS)
+    check_choice("precision", cfg.precision, PRECISIONS)
+    check_float("tau", cfg.tau, 0.0, lo_open=True)
+    check_float("alpha", cfg.alpha)
+    check_float("death_penalty", cfg.death_penalty, 0.0)
+
+
+def needs(cfg: EvalConfig) -> tuple[bool, bool]:
+    """(needs a denoiser, needs a critic) for this config."""
+    needs_denoiser = cfg.planner == "diffusion"
+    needs_dqn = cfg.planner == "dqn" or (cfg.planner == "diffusion" and cfg.rerank != "heuristic")
+    return needs_denoiser, needs_dqn
+
+
+def checkpoint_path(name_or_path: str | None, kind: str) -> str:
+    """The file of a shipped checkpoint name (``v1``, ``v2``, ``dqn``) or of a path."""
+    return weights.resolve(name_or_path, kind)
+
+
+def resolve_checkpoints(cfg: EvalConfig) -> None:
+    """Fill in the checkpoints' names, sha256 and the denoiser's dataset sha256.
+
+    Only existence and the header are checked here; ``build_planner`` loads the files.
+    """
+    needs_denoiser, needs_dqn = needs(cfg)
+    cfg.dataset_sha256 = None
+    if needs_denoiser:
+        cfg.denoiser = cfg.denoiser or weights.DEFAULT_DENOISER
+        path = checkpoint_path(cfg.denoiser, "denoiser")
+        meta = read_metadata(path, "denoiser")
+        cfg.denoiser_sha256 = sha256_file(path)
+        cfg.dataset_sha256 = meta.get("dataset_sha256") or None
+    else:
+        cfg.denoiser, cfg.denoiser_sha256 = None, None
+    if needs_dqn:
+        cfg.dqn = cfg.dqn or weights.DEFAULT_DQN
+        path = checkpoint_path(cfg.dqn, "dqn")
+        read_metadata(path, "dqn")
+        cfg.dqn_sha256 = sha256_file(path)
+    else:
+        cfg.dqn, cfg.dqn_sha256 = None, None
+
+
+def _exists(path: str, kind: str) -> None:
+    p, what = Path(path), WHAT[kind]
+    if p.is_dir():
+        raise UserError(f"{what} checkpoint {path} is a directory, not a checkpoint file")
+    if not p.is_file():
+        raise UserError(f"{what} checkpoint {path} does not exist ({HINTS[kind]})")
+
+
+def _resume_checkpoint(run_id: str, kind: str, recorded: str, digest: str | None,
+                       given: str | None) -> str:
+    """The checkpoint (name or path) to use for a resumed run (same sha256), or refuse."""
+    what = WHAT[kind]
+    short = (digest or "none")[:12]
+    if given is not None:
+        path = checkpoint_path(given, kind)
+        _exists(path, kind)
+        now = sha256_file(path)
+        if now != digest:
+            raise UserError(f"{what} checkpoint {given} (sha256 {now[:12]}) is not the one run "
+                            f"{run_id} used (sha256 {short}); refusing to resume")
+        return given
+    shipped = weights.shipped_path(recorded, kind)
+    path = checkpoint_path(recorded, kind) if recorded else ""
+    if path and Path(path).is_file():
+        now = sha256_file(path)
+        if now == digest:
+            return recorded
+        which = "the shipped " if shipped else ""
+        raise UserError(f"{which}{what} checkpoint {recorded} changed since run {run_id} "
+                        f"started (sha256 {now[:12]}, the run used {short}); refusing to resume "
+                        "(restore that file, pass a copy of it, or start a new run)")
+    same = weights.shipped_with_sha256(digest, kind, sha256_file)
+    if same is not None:
+        warn(f"{what} checkpoint {recorded} of run {run_id} is gone; continuing with the "
+             f"shipped {same} ({checkpoint_path(same, kind)}), which has the same sha256 "
+             f"{short}")
+        return same
+    flag = "--denoiser" if kind == "denoiser" else "--dqn"
+    raise UserError(f"{what} checkpoint {recorded} used by run {run_id} no longer exists; "
+                    f"pass {flag} PATH to a copy with sha256 {short}")
+
+
+def _ignored_options(given: EvalConfig, stored: EvalConfig) -> list[str]:
+    """Decision options set on the command line (not defaults) that the resume overrides."""
+    default = EvalConfig()
+    out = []
+    for f in fields(EvalConfig):
+        if f.name in ("workers", "threads", "denoiser", "dqn") or f.name in RESUME_KEEPS:
+            continue
+        value = getattr(given, f.name)
+        if value != getattr(default, f.name) and value != getattr(stored, f.name):
+            out.append(f"--{f.name.replace('_', '-')}")
+    return out
+
+
+def resume_config(registry: Registry, run_id: str, given: EvalConfig) -> EvalConfig:
+    """The stored config of an unfinished eval run, checkpoints checked by sha256;
+    ``--workers`` and ``--threads`` come from ``given``."""
+    row = registry.get_run(run_id)
+    if row is None:
+        raise UserError(f"no eval run with id {run_id!r} in {registry.path}")
+    if row["command"] != "eval":
+        raise UserError(f"run {run_id} is a {row['command']} run, not an eval run; "
+                        "nothing to resume")
+    if row["status"] == "complete":
+        raise UserError(f"run {run_id} is already complete; nothing to resume")
+    try:
+        stored = EvalConfig.from_dict(json.loads(row["config"]))
+    except (TypeError, ValueError):
+        raise UserError(f"run {run_id} has an unreadable config; start a new run") from None
+    validate(stored)
+    needs_denoiser, needs_dqn = needs(stored)
+    if needs_denoiser:
+        stored.denoiser = _resume_checkpoint(run_id, "denoiser", stored.denoiser or "",
+                                             stored.denoiser_sha256, given.denoiser)
+    if needs_dqn:
+        stored.dqn = _resume_checkpoint(run_id, "dqn", stored.dqn or "", stored.dqn_sha256,
+                                        given.dqn)
+    ignored = _ignored_options(given, stored)
+    if ignored:
+        warn(f"--resume continues run {run_id} with its recorded options; ignoring "
+             f"{', '.join(ignored)}")
+    stored.workers, stored.threads = given.workers, given.threads
+    validate(stored)
+    return stored
+
+
+def build_planner(cfg: EvalConfig):
+    """The planner an eval config describes (checkpoints are loaded here, each planner
+    built from its own options)."""
+    from ..planning.base import ExpertPlanner
+
+    if cfg.planner == "expert":
+        return ExpertPlanner(cfg.expert_eval, cfg.death_penalty)
+    from ..planning.critic import DQNCritic, DQNPlanner, load_dqn
+
+    if cfg.planner == "dqn":
+        return DQNPlanner(DQNCritic(load_dqn(checkpoint_path(cfg.dqn, "dqn"))),
+                          cfg.death_penalty)
+    from ..planning.denoiser import load_denoiser
+    from ..planning.diffusion import DiffusionPlanner
+
+    critic = None
+    if cfg.rerank != "heuristic":
+        critic = DQNCritic(load_dqn(checkpoint_path(cfg.dqn, "dqn")))
+    model, _ = load_denoiser(checkpoint_path(cfg.denoiser, "denoiser"))
+    return DiffusionPlanner(model, oracle_pieces=cfg.oracle_pieces, critic=critic,
+                            **cfg.planner_options())
+
+
+__all__ = ["DEFAULT_DEATH_PENALTY", "EvalConfig", "build_planner", "needs", "resolve_checkpoints",
+           "resume_config", "validate"]

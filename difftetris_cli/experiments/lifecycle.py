@@ -1,0 +1,75 @@
+"""The one run lifecycle every registering command goes through.
+
+``running`` (set by ``Registry.start_run``) ends as ``complete`` when the block finishes,
+``interrupted`` on Ctrl-C or SIGTERM, and ``failed`` (with the error) on any other
+exception. SIGTERM is turned into ``Terminated`` (a ``KeyboardInterrupt``) in the main
+thread for the block's duration, so a ``kill`` is recorded like a Ctrl-C. While the
+final status is written, further SIGINT/SIGTERM are ignored, so a second signal cannot
+leave the run ``running``. Used by ``eval``, ``gen-data``, ``train-denoiser`` and
+``train-dqn``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+import threading
+from collections.abc import Callable, Iterator
+
+from .registry import Registry
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread so the run is marked interrupted."""
+
+
+def _raise_terminated(signum, frame):  # pragma: no cover - signal handler
+    raise Terminated()
+
+
+@contextlib.contextmanager
+def shielded() -> Iterator[None]:
+    """Ignore SIGINT and SIGTERM inside (the main thread only; elsewhere a no-op)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    term = signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        signal.signal(signal.SIGTERM, term)
+
+
+@contextlib.contextmanager
+def run_lifecycle(registry: Registry, run_id: str,
+                  on_stop: Callable[[], None] | None = None) -> Iterator[None]:
+    """Keep ``run_id``'s status true around the block (see the module docstring).
+
+    ``on_stop()`` runs (shielded, errors suppressed) before an ``interrupted`` or
+    ``failed`` status is written: the eval runner drops unfinished episodes there.
+    A ``KeyboardInterrupt`` (Ctrl-C or SIGTERM) is re-raised as ``KeyboardInterrupt``.
+    """
+    main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _raise_terminated) if main else None
+
+    def close(status: str, error: str | None = None) -> None:
+        with shielded():
+            if on_stop is not None:
+                with contextlib.suppress(Exception):
+                    on_stop()
+            registry.set_status(run_id, status, error=error)
+
+    try:
+        yield
+    except KeyboardInterrupt:
+        close("interrupted")
+        raise KeyboardInterrupt from None
+    except BaseException as exc:
+        close("failed", f"{type(exc).__name__}: {exc}")
+        raise
+    finally:
+        if main:
+            signal.signal(signal.SIGTERM, previous)
+    registry.set_status(run_id, "complete")

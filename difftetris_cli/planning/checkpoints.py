@@ -1,0 +1,158 @@
+"""One checkpoint format for every network of the planner (the denoisers and the critic).
+
+A checkpoint is a safetensors file whose header metadata describes it (nanoGPT's
+``model_args`` idea, without pickle): ``kind`` (``denoiser`` or ``dqn``), ``format`` (the
+architecture's format tag), ``config`` (the architecture dataclass as JSON) and ``train``
+(the training options). ``load_*`` rebuild the network from the file alone.
+
+Writes are atomic (a temporary file, then ``os.replace``) and canonical (the header's
+keys sorted), so the same weights and options always give the same bytes and sha256.
+Reads refuse, with one line, a missing or corrupt file, a file of another kind or
+format, a config with keys the dataclass does not know, and weights that do not fit.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import fields
+from pathlib import Path
+from typing import Any, TypeVar
+
+from torch import nn
+
+from .base import PlanningError
+
+KIND_TITLES = {"denoiser": "DiffTetris denoiser", "dqn": "DQN critic"}
+"""How a refusal names the kind of checkpoint that was expected."""
+HINTS = {"denoiser": "train one with `difftetris train-denoiser` or pass --denoiser PATH",
+         "dqn": "train one with `difftetris train-dqn` or pass --dqn PATH"}
+WHAT = {"denoiser": "denoiser", "dqn": "critic"}
+"""How messages name a checkpoint of each kind."""
+
+C = TypeVar("C")
+
+
+class CheckpointError(PlanningError):
+    """A checkpoint that cannot be used: missing, corrupt, foreign or mismatched."""
+
+
+def canonical_header(blob: bytes) -> bytes:
+    """Rewrite a safetensors blob's header with sorted keys: the library writes the
+    metadata in hash order, which would give the same weights another sha256 each save."""
+    n = int.from_bytes(blob[:8], "little")
+    header = json.loads(blob[8:8 + n])
+    text = json.dumps(header, sort_keys=True, separators=(",", ":")).encode()
+    text += b" " * (-len(text) % 8)  # the format aligns the data section to 8 bytes
+    return len(text).to_bytes(8, "little") + text + blob[8 + n:]
+
+
+def save_checkpoint(module: nn.Module, path: str | os.PathLike, kind: str, fmt: str,
+                    config: dict[str, Any], train: dict[str, Any] | None = None,
+                    extra: dict[str, str] | None = None) -> None:
+    """Write ``module``'s weights with their description, atomically and canonically."""
+    from safetensors.torch import save
+
+    path = Path(path)
+    meta = {"kind": kind, "format": fmt, "config": json.dumps(config, sort_keys=True),
+            "train": json.dumps(train or {}, sort_keys=True, default=str)} | (extra or {})
+    tensors = {k: v.detach().contiguous().cpu() for k, v in module.state_dict().items()}
+    blob = canonical_header(save(tensors, metadata=meta))
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(blob)
+    os.replace(tmp, path)
+
+
+def read_metadata(path: str | os.PathLike, kind: str) -> dict[str, str]:
+    """The header metadata of a ``kind`` checkpoint, or a one-line ``CheckpointError``."""
+    from safetensors import safe_open
+
+    p, what = Path(path), WHAT[kind]
+    if p.is_dir():
+        raise CheckpointError(f"{what} checkpoint {p} is a directory, not a checkpoint file")
+    if not p.is_file():
+        raise CheckpointError(f"{what} checkpoint {p} does not exist ({HINTS[kind]})")
+    try:
+        with safe_open(str(p), framework="pt") as f:
+            meta = dict(f.metadata() or {})
+    except Exception as exc:  # safetensors raises several types for a bad header
+        raise CheckpointError(f"{what} checkpoint {p} is truncated or corrupt, or not a "
+                              f"safetensors file ({_first_line(exc)})") from None
+    found = meta.get("kind")
+    if found != kind:
+        was = f"a {found!r} checkpoint" if found else "a safetensors file without a 'kind'"
+        raise CheckpointError(f"{what} checkpoint {p} is {was}, not a {KIND_TITLES[kind]} "
+                              f"(kind: {found or 'none'}); {HINTS[kind]}")
+    return meta
+
+
+def check_format(meta: dict[str, str], path: str | os.PathLike, kind: str,
+                 formats: dict[str, str], unstated: str | None = None) -> str:
+    """The architecture name of ``meta``'s format among ``formats`` (format -> name).
+
+    ``unstated``: the format a file without a ``format`` entry is read as (the critic's
+    files had one format before the entry existed), else such a file is refused."""
+    fmt = meta.get("format", unstated)
+    if fmt not in formats:
+        names = ", ".join(f"{name} ({f})" for f, name in formats.items())
+        raise CheckpointError(f"{WHAT[kind]} checkpoint {path} has format {fmt!r}; this "
+                              f"version reads {names}")
+    return formats[fmt]
+
+
+def parse_config(cls: type[C], meta: dict[str, str], path: str | os.PathLike,
+                 kind: str) -> C:
+    """The architecture dataclass ``cls`` from ``meta['config']``; unknown keys refused."""
+    what = WHAT[kind]
+    try:
+        raw = json.loads(meta["config"])
+    except (KeyError, TypeError, ValueError):
+        raise CheckpointError(f"{what} checkpoint {path} has no readable config in its "
+                              "metadata") from None
+    if not isinstance(raw, dict):
+        raise CheckpointError(f"{what} checkpoint {path} has a config that is not an object")
+    known = {f.name for f in fields(cls)}
+    unknown = sorted(set(raw) - known)
+    if unknown:
+        raise CheckpointError(f"{what} checkpoint {path} has config keys this version does "
+                              f"not know: {', '.join(unknown)} (written by a newer version?)")
+    from_dict = getattr(cls, "from_dict", None)
+    try:
+        return from_dict(raw) if from_dict is not None else cls(**raw)
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(f"{what} checkpoint {path} has an unusable architecture in its "
+                              f"metadata ({_first_line(exc)})") from None
+
+
+def load_weights(module: nn.Module, path: str | os.PathLike, kind: str, arch: str) -> nn.Module:
+    """Load the file's tensors into ``module`` (strict), eval mode; one line on mismatch."""
+    from safetensors.torch import load_file
+
+    what = WHAT[kind]
+    try:
+        state = load_file(str(path))
+    except Exception as exc:
+        raise CheckpointError(f"{what} checkpoint {path} is truncated or corrupt "
+                              f"({_first_line(exc)})") from None
+    try:
+        module.load_state_dict(state, strict=True)
+    except RuntimeError as exc:
+        first = str(exc).replace("\n", " ").replace("\t", "")[:160]
+        raise CheckpointError(f"{what} checkpoint {path} does not match its architecture: "
+                              f"the weights do not match the {arch} architecture its config "
+                              f"describes ({first})") from None
+    return module.eval()
+
+
+def train_metadata(meta: dict[str, str]) -> dict[str, Any]:
+    """The ``train`` entry of a checkpoint's metadata as a dict ({} when unreadable)."""
+    try:
+        out = json.loads(meta.get("train") or "{}")
+    except ValueError:
+        return {}
+    return out if isinstance(out, dict) else {}
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0][:120]}" if text else type(exc).__name__
