@@ -14,8 +14,11 @@ from helpers import run_cli
 
 from difftetris_cli.experiments import bench as B
 from difftetris_cli.game import engine as T
+from difftetris_cli.game.states import HEIGHT_BINS, max_height
 from difftetris_cli.planning import diffusion as D
 from difftetris_cli.planning.denoiser import DenoiserConfig, PlanDenoiser, save_denoiser
+from difftetris_cli.planning.sequential import SequentialReference
+from difftetris_cli.planning.timing import NO_TIMER, StageTimer
 
 KEYS = {"K", "H", "constraint", "rerank", "batched_ms", "sequential_ms", "forward_ms",
         "speedup", "overhead", "breakdown", "decisions", "threads", "torch", "cpu_count"}
@@ -88,7 +91,7 @@ def test_bench_table_output(tiny_path, capsys):
 
 def test_sequential_reference_only_feasible_actions(tiny_model):
     """Replay every candidate of the one-at-a-time reference: each action is feasible."""
-    ref = B.SequentialReference(tiny_model, K=6, H=4)
+    ref = SequentialReference(tiny_model, K=6, H=4)
     for i, state in enumerate(B.realistic_states(6)):
         ref.start_episode(0, i)
         pieces = np.concatenate([[state.piece, state.next_piece], [i % 7, (i + 3) % 7]])
@@ -110,35 +113,36 @@ def test_sequential_reference_only_feasible_actions(tiny_model):
         assert T.valid_mask_rows(state.rows, np.array([state.piece]))[0, d.action]
 
 
-def test_shims_are_removed_and_decisions_unchanged(tiny_model):
-    """The breakdown's timers leave diffusion/tetris as they found them."""
-    before = (T.valid_mask_rows, T.place_rows, D.rollout_scores, D.rerank,
-              D.sample_categorical, D.DenoiserRunner.logits)
+def test_stage_timers_time_every_stage_and_leave_decisions_unchanged(tiny_model):
+    """The breakdown reads the planner's own timers: same decisions with and without."""
     states = B.realistic_states(3)
     planner = D.DiffusionPlanner(tiny_model, K=8, H=4)
     plain = []
     for i, s in enumerate(states):
         planner.start_episode(0, i)
         plain.append(planner.plan(s).action)
-    clock = B._Clock()
-    with B.breakdown_shims(planner, clock):
-        timed = []
-        for i, s in enumerate(states):
-            planner.start_episode(0, i)
-            timed.append(planner.plan(s).action)
+    timer = StageTimer()
+    planner.timer = timer
+    timed = []
+    for i, s in enumerate(states):
+        planner.start_episode(0, i)
+        timed.append(planner.plan(s).action)
+    planner.timer = NO_TIMER
     assert timed == plain
-    assert clock.totals["forward"] > 0 and clock.totals["masks"] > 0
-    after = (T.valid_mask_rows, T.place_rows, D.rollout_scores, D.rerank,
-             D.sample_categorical, D.DenoiserRunner.logits)
-    assert after == before
-    assert "encode" not in vars(tiny_model) and "forward" not in vars(tiny_model.rot_head)
+    for stage in ("forward", "masks", "simulation", "scoring"):
+        assert timer.stages[stage] > 0, stage
+    assert timer.details["runner_logits"] > 0 and timer.details["sampling"] > 0
+    before = dict(timer.stages)  # detached: a later decision adds nothing to it
+    planner.start_episode(0, 0)
+    planner.plan(states[0])
+    assert timer.stages == before and planner.runner.timer is NO_TIMER
 
 
 def test_realistic_states_are_deterministic_and_spread():
     a, b = B.realistic_states(6), B.realistic_states(6, seed=0)
     assert all((x.rows == y.rows).all() and x.piece == y.piece for x, y in zip(a, b, strict=True))
-    heights = [B.max_height(s.rows) for s in a]
-    for (lo, hi), h in zip(B.HEIGHT_BINS, heights[:3], strict=True):
+    heights = [max_height(s.rows) for s in a]
+    for (lo, hi), h in zip(HEIGHT_BINS, heights[:3], strict=True):
         assert lo <= h <= hi
 
 
@@ -166,7 +170,7 @@ def test_bench_bad_input_exits_2(tiny_path, capsys, argv, needle):
 def test_sequential_reference_maskgit_runs(tiny_model):
     """Under --constraint none the reference may pick an infeasible action (the planner
     fails); it still returns one decision over K candidates."""
-    ref = B.SequentialReference(tiny_model, K=4, H=3, S=4, constraint="none")
+    ref = SequentialReference(tiny_model, K=4, H=3, S=4, constraint="none")
     ref.start_episode(0, 0)
     d = ref.plan(B.realistic_states(1)[0])
     assert d.rollout_scores.shape == (4,) and 0 <= d.chosen < 4

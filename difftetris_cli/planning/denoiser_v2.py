@@ -63,41 +63,69 @@ class PlanModelV2Config:
 class KVCache:
     """Keys and values of the tokens appended so far, for B rows of one decision.
 
-    ``kv (T_max, n_layers, 2, B, d)`` float32, preallocated (``T_max`` = the longest
-    sequence this cache will hold, at most ``horizon + 1``); ``kv[t, l, 0]`` are the keys
-    and ``kv[t, l, 1]`` the values of token t at layer l (heads side by side in d).
-    Positions ``>= length`` are unwritten. Time is the outer axis so that the filled part
-    ``kv[:length]`` is one contiguous block: ``select`` copies only that block, and
-    appending a token writes one contiguous slice per layer. All rows have the same
-    length (one token per row per ``step``).
+    Two parts, each ``(positions, n_layers, batch, 2d)`` float32, keys in ``[..., :d]``
+    and values in ``[..., d:]`` (heads side by side):
+
+    * ``shared (S, L, 1, 2d)``: positions ``0..S-1``, the same for every row (or None,
+      S = 0). ``expand`` of a one-row cache moves its positions here instead of copying
+      them B times: in a decision, the condition token and the first placement's token
+      are common to all candidates, so the tail's rows never store or gather them, and
+      attention reads them once for all rows.
+    * ``rows (T_max - S, L, B, 2d)``: positions ``S..``, one per row, preallocated up to
+      the cache's capacity (at most ``horizon + 1``); positions ``>= length`` unwritten.
+      Time is the outer axis so the filled part ``rows[:length - S]`` is one contiguous
+      block, the only part ``select`` copies.
+
+    All rows have the same length (one token per row per ``step``). ``weights`` are the
+    model's parameter tensors (references, not copies) gathered once by ``start``, so that
+    a ``step`` does no module attribute look-ups.
     """
 
-    __slots__ = ("kv", "length")
+    __slots__ = ("shared", "rows", "length", "weights")
 
-    def __init__(self, kv: torch.Tensor, length: int):
-        self.kv = kv
+    def __init__(self, shared: torch.Tensor | None, rows: torch.Tensor, length: int,
+                 weights: tuple):
+        self.shared = shared
+        self.rows = rows
         self.length = length
+        self.weights = weights
+
+    @property
+    def n_shared(self) -> int:
+        return 0 if self.shared is None else self.shared.shape[0]
 
     @property
     def batch(self) -> int:
-        return self.kv.shape[3]
+        return self.rows.shape[2]
 
     @property
     def capacity(self) -> int:
-        return self.kv.shape[0]
+        return self.n_shared + self.rows.shape[0]
 
     @torch.inference_mode()
     def select(self, index: torch.Tensor | np.ndarray) -> KVCache:
-        """A new cache of the rows ``index (B',)`` (long; repeats allowed), in that order."""
+        """A new cache of the rows ``index (B',)`` (long; repeats allowed), in that order.
+        Copies the filled per-row positions only; the shared part is shared."""
         index = torch.as_tensor(index, dtype=torch.long)
-        kv = self.kv.new_empty(self.kv.shape[:3] + (index.numel(),) + self.kv.shape[4:])
-        torch.index_select(self.kv[: self.length], 3, index, out=kv[: self.length])
-        return KVCache(kv, self.length)
+        n = self.length - self.n_shared
+        shape = self.rows.shape
+        rows = self.rows.new_empty((shape[0], shape[1], index.numel(), shape[3]))
+        if n:
+            torch.index_select(self.rows[:n], 2, index, out=rows[:n])
+        return KVCache(self.shared, rows, self.length, self.weights)
 
+    @torch.inference_mode()
     def expand(self, n: int) -> KVCache:
         """A new cache with every row repeated ``n`` times, consecutively (row b becomes rows
-        ``b*n .. b*n+n-1``); from a one-row cache, ``n`` copies of it."""
-        return self.select(torch.arange(self.batch).repeat_interleave(n))
+        ``b*n .. b*n+n-1``). From a one-row cache, the n copies share its positions
+        (no copy: they become the shared part) and get fresh per-row storage."""
+        if self.batch != 1:
+            return self.select(torch.arange(self.batch).repeat_interleave(n))
+        filled = self.rows[: self.length - self.n_shared]
+        shared = filled if self.shared is None else torch.cat([self.shared, filled])
+        shape = self.rows.shape
+        rows = self.rows.new_empty((self.capacity - self.length, shape[1], n, shape[3]))
+        return KVCache(shared, rows, self.length, self.weights)
 
 
 # ---------------------------------------------------------------------------- the model
@@ -128,29 +156,45 @@ class CausalBlock(nn.Module):
         x = x + self.drop(self.proj(att.transpose(1, 2).reshape(b, t, d)))
         return x + self.drop(self.fc2(self.drop(F.gelu(self.fc1(self.ln2(x))))))
 
-    def step(self, x: torch.Tensor, kv: torch.Tensor, t: int) -> torch.Tensor:
+    def step_weights(self) -> tuple:
+        """This layer's parameters in the order ``step`` takes them (matrices transposed
+        as views, so in-place updates of the parameters stay visible)."""
+        return (self.ln1.weight, self.ln1.bias, self.ln1.eps, self.qkv.weight.t(),
+                self.qkv.bias, self.proj.weight.t(), self.proj.bias, self.ln2.weight,
+                self.ln2.bias, self.ln2.eps, self.fc1.weight.t(), self.fc1.bias,
+                self.fc2.weight.t(), self.fc2.bias)
+
+    def step(self, x: torch.Tensor, shared: torch.Tensor | None, rows: torch.Tensor, t: int,
+             w: tuple) -> torch.Tensor:
         """One new token per row at position ``t``: ``x (B, d)`` -> ``(B, d)``, no dropout.
 
-        ``kv (T_max, 2, B, d)`` is this layer's slice of the cache; the token's key and
-        value are written at ``kv[t]`` and its query attends to ``kv[:t+1]``. Written with
-        functional calls (no module dispatch) and broadcast products for the attention:
-        with at most 9 keys per row, a (B*heads)-batch of tiny matrix products (SDPA, bmm)
-        cost 2-3x more on this CPU than one elementwise product and a sum.
+        ``shared (S, 1, 2d)`` or None and ``rows (T_r, B, 2d)`` are this layer's slices of
+        the cache (``KVCache``), ``w`` its ``step_weights()``. The token's key and value
+        are written at ``rows[t - S]`` and its query attends to positions ``0..t``.
+        Functional calls only (no module dispatch), and the attention as broadcast
+        products: with at most 9 keys per row, a (B*heads)-batch of tiny matrix products
+        (SDPA, bmm) cost 2-3x more on this CPU than one elementwise product and a sum.
         """
+        l1w, l1b, l1e, qkv_w, qkv_b, proj_w, proj_b, l2w, l2b, l2e, fc1_w, fc1_b, fc2_w, fc2_b = w
         b, d = x.shape
-        h = F.layer_norm(x, (d,), self.ln1.weight, self.ln1.bias, self.ln1.eps)
-        qkv = F.linear(h, self.qkv.weight, self.qkv.bias)  # (B, 3d)
-        kv[t].copy_(qkv[:, d:].view(b, 2, d).transpose(0, 1))
-        q = qkv[:, :d].view(b, self.n_heads, self.hd)
-        keys = kv[: t + 1, 0].view(t + 1, b, self.n_heads, self.hd)
-        values = kv[: t + 1, 1].view(t + 1, b, self.n_heads, self.hd)
-        scores = (keys * q).sum(-1) * (1.0 / math.sqrt(self.hd))  # (t+1, B, heads)
-        p = torch.softmax(scores, dim=0)
-        att = (p.unsqueeze(-1) * values).sum(0).view(b, d)
-        x = x + F.linear(att, self.proj.weight, self.proj.bias)
-        h = F.layer_norm(x, (d,), self.ln2.weight, self.ln2.bias, self.ln2.eps)
-        h = F.gelu(F.linear(h, self.fc1.weight, self.fc1.bias))
-        return x + F.linear(h, self.fc2.weight, self.fc2.bias)
+        nh, hd = self.n_heads, self.hd
+        n_sh = 0 if shared is None else shared.shape[0]
+        qkv = torch.addmm(qkv_b, torch.layer_norm(x, (d,), l1w, l1b, l1e), qkv_w)  # (B, 3d)
+        r = t - n_sh + 1  # per-row positions after this token
+        rows[r - 1].copy_(qkv[:, d:])
+        q = qkv[:, :d].view(b, nh, hd)
+        kv = rows[:r]
+        scores = (kv[..., :d].view(r, b, nh, hd) * q).sum(-1)  # (r, B, heads)
+        if n_sh:
+            s_sh = (shared[..., :d].view(n_sh, 1, nh, hd) * q).sum(-1)  # (S, B, heads)
+            scores = torch.cat([s_sh, scores])
+        p = torch.softmax(scores.mul_(1.0 / math.sqrt(hd)), dim=0).unsqueeze(-1)
+        att = (p[n_sh:] * kv[..., d:].view(r, b, nh, hd)).sum(0)
+        if n_sh:
+            att += (p[:n_sh] * shared[..., d:].view(n_sh, 1, nh, hd)).sum(0)
+        x = torch.addmm(proj_b, att.view(b, d), proj_w).add_(x)
+        h = F.gelu(torch.addmm(fc1_b, torch.layer_norm(x, (d,), l2w, l2b, l2e), fc1_w))
+        return torch.addmm(fc2_b, h, fc2_w).add_(x)
 
 
 class PlanModelV2(nn.Module):
@@ -243,11 +287,15 @@ class PlanModelV2(nn.Module):
         if not 1 <= cap <= self.cfg.horizon + 1:
             raise ValueError(f"cache capacity {cap} must be in 1..{self.cfg.horizon + 1} "
                              f"(horizon {self.cfg.horizon} + the condition token)")
-        kv = torch.empty((cap, len(self.blocks), 2, b, self.cfg.d_model))
+        weights = (tuple(blk.step_weights() for blk in self.blocks),
+                   self.piece_emb.weight, self.prev_emb.weight, self.pos_emb,
+                   self.ln_f.weight, self.ln_f.bias, self.ln_f.eps, self.head.weight.t(),
+                   self.head.bias)
+        rows = torch.empty((cap, len(self.blocks), b, 2 * self.cfg.d_model))
         x = self.condition(board, pieces, nexts) + self.pos_emb[0]
         for i, blk in enumerate(self.blocks):
-            x = blk.step(x, kv[:, i], 0)
-        return KVCache(kv, 1)
+            x = blk.step(x, None, rows[:, i], 0, weights[0][i])
+        return KVCache(None, rows, 1, weights)
 
     @torch.inference_mode()
     def step(self, cache: KVCache, pieces: torch.Tensor | np.ndarray,
@@ -259,23 +307,23 @@ class PlanModelV2(nn.Module):
         piece placed at h, ``prev_actions (B,)`` the action a_{h-1} (``BOS`` at h = 1).
         ``cache`` is extended in place (its length grows by one). Only the new token's
         projections and MLP are computed; the logits equal ``forward``'s at h (fp32,
-        within float rounding).
+        within float rounding). The parameters are those ``start`` gathered (the same
+        tensors as the model's unless a module was replaced since).
         """
         t = cache.length
         if t >= cache.capacity:
             raise ValueError(f"cache is full ({cache.capacity} tokens: plan length "
                              f"{cache.capacity - 1})")
+        blocks_w, piece_w, prev_w, pos, lnw, lnb, lne, head_w, head_b = cache.weights
         pieces = torch.as_tensor(pieces, dtype=torch.long)
         prev = torch.as_tensor(prev_actions, dtype=torch.long)
-        x = F.embedding(pieces, self.piece_emb.weight) + F.embedding(prev, self.prev_emb.weight)
-        x = x + self.pos_emb[t]
-        kv = cache.kv
+        x = torch.embedding(piece_w, pieces).add_(torch.embedding(prev_w, prev)).add_(pos[t])
+        shared, rows = cache.shared, cache.rows
         for i, blk in enumerate(self.blocks):
-            x = blk.step(x, kv[:, i], t)
+            x = blk.step(x, None if shared is None else shared[:, i], rows[:, i], t, blocks_w[i])
         cache.length = t + 1
-        d = x.shape[1]
-        x = F.layer_norm(x, (d,), self.ln_f.weight, self.ln_f.bias, self.ln_f.eps)
-        return F.linear(x, self.head.weight, self.head.bias)
+        x = torch.layer_norm(x, (x.shape[1],), lnw, lnb, lne)
+        return torch.addmm(head_b, x, head_w)
 
 
 # ---------------------------------------------------------------------------- training

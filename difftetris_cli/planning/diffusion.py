@@ -38,6 +38,7 @@ from ..game import engine as T
 from ..planning.base import Decision, PlanState, decision_regret
 from .denoiser import PlanDenoiser
 from .inference import DenoiserRunner
+from .timing import NO_TIMER, NullTimer, StageTimer
 
 CONSTRAINTS = ("mask", "none")
 """``mask``: feasibility-masked autoregressive sampling; ``none``: MaskGIT decoding."""
@@ -86,14 +87,16 @@ def _imagined_pieces(state: PlanState, rng: np.random.Generator, horizon: int,
 
 
 def sample_masked(runner: DenoiserRunner, state: PlanState, K: int, H: int, tau: float,
-                  rng: np.random.Generator, pieces: np.ndarray) -> Candidates:
+                  rng: np.random.Generator, pieces: np.ndarray,
+                  timer: NullTimer | StageTimer = NO_TIMER) -> Candidates:
     """Feasibility-masked autoregressive sampling of K plans, batched over K."""
     cond = runner.condition(state.rows, state.piece, state.next_piece)
     rows = np.repeat(state.rows, K, axis=0)
     actions = np.zeros((K, H), dtype=np.int64)
     lines = np.zeros(K, dtype=np.int64)
     dead = np.zeros(K, dtype=bool)
-    feas = np.repeat(T.valid_mask_rows(state.rows, pieces[:1]), K, axis=0)  # (K, 40)
+    with timer.stage("masks"):
+        feas = np.repeat(T.valid_mask_rows(state.rows, pieces[:1]), K, axis=0)  # (K, 40)
     dead |= ~feas.any(axis=1)
     masked_sum, masked_n = 0, 0
     known = np.zeros((K, H), dtype=bool)
@@ -107,13 +110,16 @@ def sample_masked(runner: DenoiserRunner, state: PlanState, K: int, H: int, tau:
         joint = np.where(f, joint[inverse], NEG)
         masked_sum += int((~f).sum())
         masked_n += f.size
-        a = sample_categorical(joint, rng.random(live.size))
-        new_rows, n_lines, over = T.place_rows(rows[live], np.full(live.size, pieces[h]), a)
+        with timer.detail("sampling"):
+            a = sample_categorical(joint, rng.random(live.size))
+        with timer.stage("simulation"):
+            new_rows, n_lines, over = T.place_rows(rows[live], np.full(live.size, pieces[h]), a)
         rows[live] = new_rows
         lines[live] += n_lines
         actions[live, h] = a
         known[live, h] = True
-        nxt = T.valid_mask_rows(new_rows, np.full(live.size, pieces[h + 1]))
+        with timer.stage("masks"):
+            nxt = T.valid_mask_rows(new_rows, np.full(live.size, pieces[h + 1]))
         feas[live] = nxt
         dead[live] = over | ~nxt.any(axis=1)
     return Candidates(actions, rows, lines, dead, np.ones(K, dtype=bool), pieces,
@@ -132,7 +138,8 @@ def maskgit_schedule(H: int, S: int) -> list[int]:
 
 
 def sample_maskgit(runner: DenoiserRunner, state: PlanState, K: int, H: int, S: int,
-                   tau: float, rng: np.random.Generator) -> np.ndarray:
+                   tau: float, rng: np.random.Generator,
+                   timer: NullTimer | StageTimer = NO_TIMER) -> np.ndarray:
     """MaskGIT parallel decoding of K plans (no feasibility constraint), ``(K, H)`` ids."""
     cond = runner.condition(state.rows, state.piece, state.next_piece)
     actions = np.zeros((K, H), dtype=np.int64)
@@ -143,8 +150,9 @@ def sample_maskgit(runner: DenoiserRunner, state: PlanState, K: int, H: int, S: 
         l_rot, l_x, inverse = runner.unique_logits(cond, actions, known, position=None)
         lr = log_softmax_np(l_rot / tau)[inverse].reshape(K * H, 4)
         lx = log_softmax_np(l_x / tau)[inverse].reshape(K * H, 10)
-        r = sample_categorical(lr, rng.random(K * H))
-        x = sample_categorical(lx, rng.random(K * H))
+        with timer.detail("sampling"):
+            r = sample_categorical(lr, rng.random(K * H))
+            x = sample_categorical(lx, rng.random(K * H))
         conf = (lr[np.arange(K * H), r] + lx[np.arange(K * H), x]).reshape(K, H)
         conf = np.where(known, np.inf, conf)
         order = np.argsort(conf, axis=1, kind="stable")  # least confident first
@@ -156,14 +164,16 @@ def sample_maskgit(runner: DenoiserRunner, state: PlanState, K: int, H: int, S: 
     return actions
 
 
-def simulate(state: PlanState, actions: np.ndarray, pieces: np.ndarray) -> Candidates:
+def simulate(state: PlanState, actions: np.ndarray, pieces: np.ndarray,
+             timer: NullTimer | StageTimer = NO_TIMER) -> Candidates:
     """Play K given plans on copies of the board; an infeasible action makes a plan unusable."""
     K, H = actions.shape
     rows = np.repeat(state.rows, K, axis=0)
     lines = np.zeros(K, dtype=np.int64)
     dead = np.zeros(K, dtype=bool)
     usable = np.ones(K, dtype=bool)
-    feas = np.repeat(T.valid_mask_rows(state.rows, pieces[:1]), K, axis=0)
+    with timer.stage("masks"):
+        feas = np.repeat(T.valid_mask_rows(state.rows, pieces[:1]), K, axis=0)
     dead |= ~feas.any(axis=1)
     for h in range(H):
         live = np.flatnonzero(~dead & usable)
@@ -173,10 +183,12 @@ def simulate(state: PlanState, actions: np.ndarray, pieces: np.ndarray) -> Candi
         ok = feas[live, a]
         usable[live[~ok]] = False
         live, a = live[ok], a[ok]
-        new_rows, n_lines, over = T.place_rows(rows[live], np.full(live.size, pieces[h]), a)
+        with timer.stage("simulation"):
+            new_rows, n_lines, over = T.place_rows(rows[live], np.full(live.size, pieces[h]), a)
         rows[live] = new_rows
         lines[live] += n_lines
-        nxt = T.valid_mask_rows(new_rows, np.full(live.size, pieces[h + 1]))
+        with timer.stage("masks"):
+            nxt = T.valid_mask_rows(new_rows, np.full(live.size, pieces[h + 1]))
         feas[live] = nxt
         dead[live] = over | ~nxt.any(axis=1)
     return Candidates(actions, rows, lines, dead, usable, pieces, 0.0)
@@ -243,16 +255,21 @@ class DiffusionPlanner:
         self.critic = critic
         self.seed_salt = seed_salt
         self.rng = np.random.default_rng(0)
+        self.timer: NullTimer | StageTimer = NO_TIMER
+        """Stage timers of ``plan`` (``bench``'s breakdown); ``NO_TIMER`` times nothing."""
 
     def start_episode(self, seed: int, episode: int) -> None:
         self.rng = np.random.default_rng([int(seed), int(episode), self.seed_salt])
 
     def sample(self, state: PlanState) -> Candidates:
         pieces = _imagined_pieces(state, self.rng, self.H, self.oracle)
+        timer = self.runner.timer = self.timer
         if self.constraint == "mask":
-            return sample_masked(self.runner, state, self.K, self.H, self.tau, self.rng, pieces)
-        actions = sample_maskgit(self.runner, state, self.K, self.H, self.S, self.tau, self.rng)
-        return simulate(state, actions, pieces)
+            return sample_masked(self.runner, state, self.K, self.H, self.tau, self.rng, pieces,
+                                 timer)
+        actions = sample_maskgit(self.runner, state, self.K, self.H, self.S, self.tau, self.rng,
+                                 timer)
+        return simulate(state, actions, pieces, timer)
 
     def prepare(self) -> None:
         """Compile the denoiser's graphs now (``compile=True``; else a no-op). ``plan``
@@ -264,14 +281,15 @@ class DiffusionPlanner:
         self.prepare()
         t0 = time.perf_counter()
         cands = self.sample(state)
-        rollout = rollout_scores(cands, self.death_penalty)
-        dqn = None
-        if self.critic is not None:
-            K = self.K
-            values = self.critic.values(cands.rows, np.full(K, cands.pieces[self.H]),
-                                        np.full(K, cands.pieces[self.H + 1]))
-            dqn = np.where(cands.usable, values.astype(np.float64), -np.inf)
-        chosen = rerank(rollout, dqn, cands, self.rerank_mode, self.alpha)
+        with self.timer.stage("scoring"):
+            rollout = rollout_scores(cands, self.death_penalty)
+            dqn = None
+            if self.critic is not None:
+                K = self.K
+                values = self.critic.values(cands.rows, np.full(K, cands.pieces[self.H]),
+                                            np.full(K, cands.pieces[self.H + 1]))
+                dqn = np.where(cands.usable, values.astype(np.float64), -np.inf)
+            chosen = rerank(rollout, dqn, cands, self.rerank_mode, self.alpha)
         latency = (time.perf_counter() - t0) * 1e3
         return Decision(
             action=int(cands.actions[chosen, 0]), chosen=chosen,

@@ -29,6 +29,7 @@ from torch import nn
 from ..game import engine as T
 from .base import PlanningError
 from .denoiser import ROT_MASK, X_MASK, PlanDenoiser
+from .timing import NO_TIMER, NullTimer, StageTimer
 
 # ---------------------------------------------------------------------------- inference copies
 PRECISIONS = ("fp32", "bf16")
@@ -147,6 +148,8 @@ class DenoiserRunner:
         self.buckets = tuple(buckets)
         self.forward_calls = 0
         self.forward_rows = 0
+        self.timer: NullTimer | StageTimer = NO_TIMER
+        """Stage timers (set by the planner for ``bench``): every pass is ``forward``."""
         self._warmed: tuple[int, int, bool, int] | None = None
 
     @property
@@ -166,8 +169,10 @@ class DenoiserRunner:
 
         Always fp32 (the reference model: one board, nothing to gain); the passes cast it
         to their own precision."""
-        board = torch.from_numpy(T.unpack_rows(rows).astype(np.float32))
-        return self.model.condition(board, torch.tensor([piece]), torch.tensor([next_piece]))
+        with self.timer.stage("forward"):
+            board = torch.from_numpy(T.unpack_rows(rows).astype(np.float32))
+            return self.model.condition(board, torch.tensor([piece]),
+                                        torch.tensor([next_piece]))
 
     # ------------------------------------------------------------------ the bare pass
     @torch.inference_mode()
@@ -175,6 +180,11 @@ class DenoiserRunner:
                 position: int | None) -> tuple[torch.Tensor, torch.Tensor]:
         """Float32 logits of token rows ``rot, xs (B,H)``: at ``position`` ``(B,4)``,
         ``(B,10)``, else ``(B,H,4)``, ``(B,H,10)``. The model's cost, nothing else."""
+        with self.timer.stage("forward"):
+            return self._forward(cond, rot, xs, position)
+
+    def _forward(self, cond: torch.Tensor, rot: torch.Tensor, xs: torch.Tensor,
+                 position: int | None) -> tuple[torch.Tensor, torch.Tensor]:
         fast = rot.shape[0] > REFERENCE_ROWS
         if self.compiled and fast:
             out = self._compiled(cond.to(self.dtype), rot, xs, position, self.buckets)
@@ -226,6 +236,11 @@ class DenoiserRunner:
         ``position`` given: ``(U,4)`` and ``(U,10)`` at that position; else ``(U,H,4)``
         and ``(U,H,10)``.
         """
+        with self.timer.detail("runner_logits"):
+            return self._unique_logits(cond, actions, known, position)
+
+    def _unique_logits(self, cond: torch.Tensor, actions: np.ndarray, known: np.ndarray,
+                       position: int | None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         B, H = actions.shape
         digits = np.where(known, actions + 1, 0)
         if H <= MAX_KEY_H:
