@@ -21,7 +21,9 @@ import sys
 from pathlib import Path
 
 from difftetris_cli.errors import UserError
-from difftetris_cli.experiments import report as R
+from difftetris_cli.experiments import formats as FM
+from difftetris_cli.experiments import statistics as ST
+from difftetris_cli.experiments import table as TB
 from difftetris_cli.experiments.registry import Registry, git_commit
 
 
@@ -60,7 +62,7 @@ def runs_table(runs: list[dict]) -> str:
     cells = []
     for run in runs:
         commit = (run["git_commit"] or "unknown")[:12]
-        cells.append([R.display_name(run), f"`{run['run_id']}`", run["status"],
+        cells.append([FM.display_name(run), f"`{run['run_id']}`", run["status"],
                       run["started_at"] or "—", run["finished_at"] or "—", f"`{commit}`",
                       f"`{eval_command(run)}`"])
     headers = ("Configuration", "Run", "Status", "Started (UTC)", "Finished (UTC)", "Commit",
@@ -86,9 +88,9 @@ def figures_section(out: Path) -> list[str]:
 def render(db: str, argv: list[str], out: Path | None = None) -> str:
     registry = Registry(db, create=False)
     try:
-        runs = R.select_runs(registry)
-        rows = R.table_rows(registry, runs)
-        regret = [R.regret_row(registry, r) for r in runs]
+        runs = TB.select_runs(registry)
+        rows = TB.table_rows(registry, runs)
+        regret = [TB.regret_row(registry, r) for r in runs]
     finally:
         registry.close()
     now = dt.datetime.now(dt.UTC).isoformat(timespec="seconds").replace("+00:00", "Z")
@@ -109,17 +111,17 @@ def render(db: str, argv: list[str], out: Path | None = None) -> str:
         "Rows marked *(paper)* are the paper's published Table 1 (hard-coded reference data, "
         "not measured here; its Regret>10 % is quoted from the paper's §5.3 text and its "
         "Lat-norm derived from its Mean and ms/dec). 95% CI: percentile bootstrap of the "
-        f"mean over episodes, {R.BOOTSTRAP_RESAMPLES} resamples, seed {R.BOOTSTRAP_SEED}. "
+        f"mean over episodes, {ST.BOOTSTRAP_RESAMPLES} resamples, seed {ST.BOOTSTRAP_SEED}. "
         "IQM: mean of the scores left after dropping floor(n/4) from each end.",
         "",
-        R.format_table(rows, "markdown", compare_paper=True),
+        FM.format_table(rows, "markdown", compare_paper=True),
         "## Decision regret (paper §5.3)",
         "",
         "Regret = max rollout score over usable candidates minus the chosen one's. Q1-Q4: "
         "mean regret by episode-progress quartile; Spearman: mean rank correlation between "
         "critic values and rollout scores over each decision's candidates.",
         "",
-        R.format_regret(regret, "markdown"),
+        FM.format_regret(regret, "markdown"),
         *(figures_section(out) if out is not None else []),
         "## Runs",
         "",

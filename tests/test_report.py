@@ -16,7 +16,9 @@ import pandas as pd
 import pytest
 
 from difftetris_cli.cli import main
-from difftetris_cli.experiments import report as R
+from difftetris_cli.experiments import formats as FM
+from difftetris_cli.experiments import statistics as ST
+from difftetris_cli.experiments import table as TB
 from difftetris_cli.experiments.registry import Registry
 from difftetris_cli.game import engine as T
 
@@ -272,7 +274,7 @@ def test_report_json_matches_hand(db, capsys):
     assert ids["heur_old"] not in by_id and ids["heur_unfinished"] not in by_id
     for key in ("heur", "dqn", "nomask", "expert"):
         row = by_id[ids[key]]
-        assert tuple(row) == R.ROW_KEYS
+        assert tuple(row) == TB.ROW_KEYS
         assert_close(row, hand_row(key))
     assert by_id[ids["dqn"]]["iqm"] == pytest.approx(1.0)  # (0, 0, 0) of (0, 0, 0, 3, 60)
     heur = by_id[ids["heur"]]
@@ -304,12 +306,12 @@ def test_report_formats_parse(db, capsys, tmp_path):
     code, out, _ = run_cli(capsys, "report", "--db", path, "--format", "csv")
     assert code == 0
     frame = pd.read_csv(io.StringIO(out))
-    assert list(frame.columns) == list(R.ROW_KEYS)
+    assert list(frame.columns) == list(TB.ROW_KEYS)
     assert frame.loc[frame.run_id == ids["heur"], "mean"].item() == pytest.approx(3.0)
 
     code, out, _ = run_cli(capsys, "report", "--db", path, "--format", "markdown")
     lines = out.splitlines()
-    assert lines[0] == "| " + " | ".join(R.TABLE_HEADERS) + " |"
+    assert lines[0] == "| " + " | ".join(FM.TABLE_HEADERS) + " |"
     assert lines[0].startswith("| Configuration | Constraint | Rerank | H | K | Mean | Med. | "
                                "Steps | %>0 | ms/dec | Mask% | Regret (mean / p90) |")
     assert len(lines) == 2 + 4
@@ -317,7 +319,7 @@ def test_report_formats_parse(db, capsys, tmp_path):
 
     code, out, _ = run_cli(capsys, "report", "--db", path, "--format", "latex")
     spec = re.search(r"\\begin\{tabular\}\{([lc]+)\}", out).group(1)
-    assert len(spec) == len(R.TABLE_HEADERS) == 17
+    assert len(spec) == len(FM.TABLE_HEADERS) == 17
     body = out.split("\\toprule")[1].split("\\bottomrule")[0]
     table_lines = [ln for ln in body.splitlines() if ln.endswith("\\\\")]
     assert len(table_lines) == 1 + 4
@@ -335,7 +337,7 @@ def test_compare_paper(db, capsys):
     code, out, _ = run_cli(capsys, "report", "--db", path, "--format", "json", "--compare-paper")
     assert code == 0
     rows = json.loads(out)
-    assert [r["label"] for r in rows][:8] == list(R.PAPER_LABELS)
+    assert [r["label"] for r in rows][:8] == list(TB.PAPER_LABELS)
     heur = next(r for r in rows if r["label"] == "Mask + Heur")
     assert heur["run_id"] == ids["heur"]
     assert (heur["paper_mean"], heur["paper_ms_per_decision"], heur["paper_mask_pct"]) == \
@@ -363,7 +365,7 @@ def test_regret_matches_hand(db, capsys):
     assert code == 0, err
     rows = json.loads(out)
     assert [r["run_id"] for r in rows] == [ids["heur"], ids["dqn"]]
-    assert tuple(rows[0]) == R.REGRET_KEYS
+    assert tuple(rows[0]) == TB.REGRET_KEYS
     assert_close(rows[0], hand_regret_row("heur"))
     want = hand_regret_row("dqn")
     # 11 decisions with critic values: 1 has < 3 usable pairs, 1 a constant critic, 2 a
@@ -372,7 +374,7 @@ def test_regret_matches_hand(db, capsys):
     assert_close(rows[1], want)
     code, out, _ = run_cli(capsys, "regret", "--db", path, "--format", "csv")
     frame = pd.read_csv(io.StringIO(out))
-    assert list(frame.columns) == list(R.REGRET_KEYS) and len(frame) == 4
+    assert list(frame.columns) == list(TB.REGRET_KEYS) and len(frame) == 4
     code, out, _ = run_cli(capsys, "regret", "--db", path)
     assert out.startswith("| Configuration | Run | Decisions |")
     code, out, _ = run_cli(capsys, "regret", "--db", path, "--format", "latex")
@@ -382,13 +384,13 @@ def test_regret_matches_hand(db, capsys):
 def test_quartiles_and_spearman_units():
     dec = pd.DataFrame({"episode": [0] * 5 + [1] * 2 + [2], "step": [0, 1, 2, 3, 4, 0, 1, 0]})
     # L=5: t=0..4 -> floor(4t/5) = 0,0,1,2,3 ; L=2: 0,2 ; L=1: 0
-    assert R.progress_quartiles(dec).tolist() == [0, 0, 1, 2, 3, 0, 2, 0]
+    assert ST.progress_quartiles(dec).tolist() == [0, 0, 1, 2, 3, 0, 2, 0]
     a = np.array([[1.0, 2.0, 2.0, NINF, 5.0], [1.0, 1.0, 1.0, 2.0, 3.0]])
     b = np.array([[3.0, 1.0, 2.0, 0.0, NINF], [1.0, 2.0, 3.0, 4.0, 5.0]])
-    got = R.spearman_rows(a, b)
+    got = ST.spearman_rows(a, b)
     assert got[0] == pytest.approx(h_spearman(a[0].tolist(), b[0].tolist()))
     assert got[1] == pytest.approx(h_spearman(a[1].tolist(), b[1].tolist()))
-    assert R.iqm([1, 2, 3, 4, 100, 0, 7, 9]) == pytest.approx(h_iqm([1, 2, 3, 4, 100, 0, 7, 9]))
+    assert ST.iqm([1, 2, 3, 4, 100, 0, 7, 9]) == pytest.approx(h_iqm([1, 2, 3, 4, 100, 0, 7, 9]))
 
 
 # ---------------------------------------------------------------------------- show

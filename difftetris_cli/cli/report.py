@@ -58,16 +58,17 @@ def report_cmd(
     By default the latest complete eval run of each label, the paper's eight labels
     first. Every figure is computed from the episodes and decisions tables.
     """
-    from ..experiments import report as R
+    from ..experiments import formats as FM
+    from ..experiments import table as TB
 
-    _choice("--format", format, R.FORMATS)
+    _choice("--format", format, FM.FORMATS)
     if out is not None:
         _check_out_path(out)
     registry = _open(db)
     try:
-        runs = R.select_runs(registry, labels=label or (), run_ids=run or (),
+        runs = TB.select_runs(registry, labels=label or (), run_ids=run or (),
                              all_runs=all_runs)
-        rows = R.table_rows(registry, runs)
+        rows = TB.table_rows(registry, runs)
         if figures is not None:
             from ..experiments.figures import write_figures
 
@@ -78,7 +79,7 @@ def report_cmd(
                 typer.echo(f"wrote {path}", err=True)
     finally:
         registry.close()
-    _emit(R.format_table(rows, format, compare_paper=compare_paper), out)
+    _emit(FM.format_table(rows, format, compare_paper=compare_paper), out)
 
 
 # ============================================================================ regret
@@ -96,33 +97,30 @@ def regret_cmd(
 
     Without --run or --label: the latest complete eval run of each label.
     """
-    from ..experiments import report as R
+    from ..experiments import formats as FM
+    from ..experiments import table as TB
 
-    _choice("--format", format, R.FORMATS)
+    _choice("--format", format, FM.FORMATS)
     if out is not None:
         _check_out_path(out)
     registry = _open(db)
     try:
-        runs = R.select_runs(registry, labels=label or (), run_ids=run or ())
-        rows = [R.regret_row(registry, r) for r in runs]
+        runs = TB.select_runs(registry, labels=label or (), run_ids=run or ())
+        rows = [TB.regret_row(registry, r) for r in runs]
     finally:
         registry.close()
-    _emit(R.format_regret(rows, format), out)
+    _emit(FM.format_regret(rows, format), out)
 
 
 # ============================================================================ show
 def load_episode(registry, run_id: str, episode: int) -> tuple[dict[str, Any], list[dict]]:
     """The eval run's row and the episode's decision rows (step order), or a UserError."""
-    from ..experiments.report import get_eval_run
+    from ..experiments.table import decision_rows, get_eval_run, recorded_episodes
 
     run = get_eval_run(registry, run_id)
-    decisions = list(registry.db.query(
-        "SELECT * FROM decisions WHERE run_id = ? AND episode = ? ORDER BY step",
-        [run_id, episode]))
+    decisions = decision_rows(registry, run_id, episode)
     if not decisions:
-        recorded = [r["episode"] for r in registry.db.query(
-            "SELECT DISTINCT episode FROM decisions WHERE run_id = ? ORDER BY episode",
-            [run_id])]
+        recorded = recorded_episodes(registry, run_id)
         span = f"{recorded[0]}..{recorded[-1]}" if recorded else "none"
         raise UserError(f"episode {episode} is not recorded for run {run_id} "
                         f"(recorded episodes: {span})")
@@ -144,7 +142,8 @@ def render_decision(run: dict[str, Any], episode_row: dict[str, Any] | None,
     from rich.table import Table
     from rich.text import Text
 
-    from ..experiments.report import action_text, decode_scores, placement
+    from ..experiments.statistics import decode_scores
+    from ..game.engine import action_text, placement
 
     d = decisions[index]
     board = T.unpack_board_bytes(d["board"])
@@ -255,9 +254,10 @@ def show_cmd(
         _check_out_path(gif)
     registry = _open(db)
     try:
+        from ..experiments.table import episode_row as read_episode_row
+
         run, decisions = load_episode(registry, run_id, episode)
-        ep_rows = list(registry.db.query(
-            "SELECT * FROM episodes WHERE run_id = ? AND episode = ?", [run_id, episode]))
+        episode_row = read_episode_row(registry, run_id, episode)
     finally:
         registry.close()
     steps = [int(d["step"]) for d in decisions]
@@ -268,7 +268,6 @@ def show_cmd(
     else:
         raise UserError(f"step {step} is not recorded for episode {episode} of run {run_id} "
                         f"(recorded steps: {steps[0]}..{steps[-1]})")
-    episode_row = ep_rows[0] if ep_rows else None
     if gif is not None:
         from ..experiments.figures import episode_gif
 

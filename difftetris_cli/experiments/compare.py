@@ -28,7 +28,7 @@ Definitions (the project's choices):
   ``n_resamples=10_000`` and the generator ``numpy.random.default_rng(0)``, so the output
   is reproducible. Resampling the differences is resampling the pairs: it is the paired
   bootstrap. Percentile, not BCa, because it is the report's CI method too
-  (``report.bootstrap_ci``) and it stays defined for degenerate samples (all
+  (``statistics.bootstrap_ci``) and it stays defined for degenerate samples (all
   differences equal gives ``[d, d]``, where BCa gives NaN).
 * p-value: two-sided Wilcoxon signed-rank test on the differences,
   ``scipy.stats.wilcoxon(d)`` with scipy's defaults (``zero_method="wilcox"``: zero
@@ -56,7 +56,7 @@ from scipy import stats
 
 from ..errors import UserError
 from .registry import Registry
-from .report import episodes_frame, eval_runs, get_eval_run
+from .table import episodes_frame, eval_runs, get_eval_run
 
 METRICS = ("score", "steps")
 """Episode columns that can be compared (``--metric``)."""

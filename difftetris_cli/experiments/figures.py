@@ -25,8 +25,11 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.ticker import FuncFormatter
 
-from ..experiments import report as R
+from ..experiments import formats as FM
+from ..experiments import statistics as ST
+from ..experiments import table as TB
 from ..experiments.registry import Registry
+from ..game import engine as EN
 
 MASKING_LABELS = ("No Mask + Heur", "Mask + Heur", "Mask + DQN (H=8)")
 K_SCALING_LABELS = ("Mask + Heur (K=16)", "Mask + Heur (K=32)", "Mask + Heur")
@@ -40,9 +43,9 @@ def figure_rows(registry: Registry, runs: Sequence[dict[str, Any]]) -> list[dict
     """Table rows plus ``pct_ci_low`` / ``pct_ci_high`` (bootstrap CI of % > 0)."""
     rows = []
     for run in runs:
-        row = R.run_row(registry, run)
-        scores = R.episodes_frame(registry, run["run_id"])["score"].to_numpy(dtype=np.float64)
-        row["pct_ci_low"], row["pct_ci_high"] = R.bootstrap_ci(100.0 * (scores > 0))
+        row = TB.run_row(registry, run)
+        scores = TB.episodes_frame(registry, run["run_id"])["score"].to_numpy(dtype=np.float64)
+        row["pct_ci_low"], row["pct_ci_high"] = ST.bootstrap_ci(100.0 * (scores > 0))
         rows.append(row)
     return rows
 
@@ -151,7 +154,7 @@ def compute_frontier(rows: Sequence[dict[str, Any]], path: Path) -> Path:
             marker = "x" if r.get("constraint") == "none" else "o"
             ax.errorbar([x], [y], yerr=np.array([_err(r, key, lo, hi)]).T, fmt=marker,
                         color=_color(r), capsize=4, markersize=7)
-            ax.annotate(R.display_name(r), (x, y), xytext=(5, 5), textcoords="offset points",
+            ax.annotate(FM.display_name(r), (x, y), xytext=(5, 5), textcoords="offset points",
                         fontsize=7)
         front = pareto_front(ms, ys)
         ax.plot([ms[i] for i in front], [ys[i] for i in front], "--", color="0.3", lw=1.2)
@@ -189,7 +192,7 @@ def k_scaling(rows: Sequence[dict[str, Any]], path: Path) -> Path:
         errs = np.array([_err(r, "mean", "ci_low", "ci_high") for r in picked]).T
         ax_mean.errorbar(ks, means, yerr=errs, fmt="o-", capsize=5, color="#1f77b4")
         for k, m, r in zip(ks, means, picked, strict=True):
-            ax_mean.annotate(f"{m:.2f}\n(lat-norm {R.fmt_number(r['lat_norm'], 3)})", (k, m),
+            ax_mean.annotate(f"{m:.2f}\n(lat-norm {FM.fmt_number(r['lat_norm'], 3)})", (k, m),
                              xytext=(6, -4), textcoords="offset points", fontsize=7)
         ax_ms.plot(ks, [r["ms_per_decision"] for r in picked], "s-", color="#ff7f0e")
         for ax in (ax_mean, ax_ms):
@@ -250,14 +253,14 @@ def episode_gif(decisions: Sequence[dict[str, Any]], path: str | Path, fps: floa
         for d in decisions:
             board = T.unpack_board_bytes(d["board"])
             piece, action = int(d["piece"]), int(d["action"])
-            sim = R.placement(board, piece, action)
+            sim = EN.placement(board, piece, action)
             frame = board.astype(np.int64)
             if sim["feasible"]:
                 frame[sim["cells"]] = 2
             else:
                 frame[0, :] = np.where(frame[0, :] == 1, 1, 3)
             image.set_data(frame)
-            what = R.action_text(action) if sim["feasible"] else "infeasible"
+            what = EN.action_text(action) if sim["feasible"] else "infeasible"
             caption.set_text(f"{title}\nep {d['episode']} step {d['step']}  score {score}\n"
                              f"{T.PIECE_NAMES[piece]} -> {what}  next "
                              f"{T.PIECE_NAMES[int(d['next_piece'])]}  regret {d['regret']:.2f}")

@@ -13,6 +13,7 @@ Action id ``a = r * 10 + x``: rotation ``r`` (see ``ROTATIONS``), left column
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -289,3 +290,31 @@ class TetrisGame:
         elif self.steps >= self.max_steps:
             self.done, self.termination = True, "max_steps"
         return StepResult(n_lines, points, reward, self.done, self.termination)
+
+
+# --------------------------------------------------------------------------- describing a placement
+def action_text(action: int) -> str:
+    """``r=1 x=3`` for action id 13."""
+    return f"r={action // COLS} x={action % COLS}"
+
+
+def placement(board: np.ndarray, piece: int, action: int) -> dict[str, Any]:
+    """Simulate the executed action on ``board`` ``(20, 10)``.
+
+    Returns ``feasible``; when feasible also ``cells`` (``(20, 10)`` bool, the locked
+    piece), ``cleared`` (row indices full after the lock), ``after`` (the board after
+    clearing) and ``lines``.
+    """
+    rows = pack_rows(board[None])
+    if not valid_mask_rows(rows, np.array([piece]))[0, action]:
+        return {"feasible": False}
+    top = int(landing_rows(rows, np.array([piece]), np.array([action]))[0])
+    cells = np.zeros((ROWS, COLS), dtype=bool)
+    for i in range(int(PIECE_HEIGHTS[piece, action])):
+        mask = int(PIECE_ROWS[piece, action, i])
+        cells[top + i] = [(mask >> c) & 1 == 1 for c in range(COLS)]
+    locked = board | cells
+    after, lines, _ = place_rows(rows, np.array([piece]), np.array([action]))
+    return {"feasible": True, "cells": cells,
+            "cleared": [int(y) for y in np.flatnonzero(locked.all(axis=1))],
+            "after": unpack_rows(after)[0], "lines": int(lines[0])}

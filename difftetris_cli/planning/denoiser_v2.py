@@ -185,13 +185,14 @@ class CausalBlock(nn.Module):
         q = qkv[:, :d].view(b, nh, hd)
         kv = rows[:r]
         scores = (kv[..., :d].view(r, b, nh, hd) * q).sum(-1)  # (r, B, heads)
-        if n_sh:
-            s_sh = (shared[..., :d].view(n_sh, 1, nh, hd) * q).sum(-1)  # (S, B, heads)
+        if n_sh:  # the shared keys: one small matrix product per head, (S, B, heads)
+            sh = shared[:, 0].view(n_sh, 2, nh, hd)
+            s_sh = torch.bmm(q.transpose(0, 1), sh[:, 0].permute(1, 2, 0)).permute(2, 1, 0)
             scores = torch.cat([s_sh, scores])
-        p = torch.softmax(scores.mul_(1.0 / math.sqrt(hd)), dim=0).unsqueeze(-1)
-        att = (p[n_sh:] * kv[..., d:].view(r, b, nh, hd)).sum(0)
+        p = torch.softmax(scores.mul_(1.0 / math.sqrt(hd)), dim=0)
+        att = (p[n_sh:].unsqueeze(-1) * kv[..., d:].view(r, b, nh, hd)).sum(0)  # (B, heads, hd)
         if n_sh:
-            att += (p[:n_sh] * shared[..., d:].view(n_sh, 1, nh, hd)).sum(0)
+            att += torch.bmm(p[:n_sh].permute(2, 1, 0), sh[:, 1].transpose(0, 1)).transpose(0, 1)
         x = torch.addmm(proj_b, att.view(b, d), proj_w).add_(x)
         h = F.gelu(torch.addmm(fc1_b, torch.layer_norm(x, (d,), l2w, l2b, l2e), fc1_w))
         return torch.addmm(fc2_b, h, fc2_w).add_(x)

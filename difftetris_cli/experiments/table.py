@@ -3,7 +3,8 @@
 Every figure comes from the ``episodes`` and ``decisions`` rows of a run, read with
 pandas; nothing is taken from cached summaries. The functions here are pure: they
 take a :class:`~difftetris_cli.experiments.registry.Registry` (or frames) and return rows
-(``dict``) or text; the CLI (``cli_report``) only parses options and prints.
+(``dict``) or text; the CLI (``cli/report.py``) only parses options and prints. Statistics are
+``statistics``, output formats ``formats``.
 
 Definitions (where DESIGN §8 is silent, the choice is written here and in the docs):
 
@@ -40,21 +41,23 @@ from __future__ import annotations
 
 import json
 import math
-import re
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
 import pandas as pd
 
 from ..errors import UserError
-from ..experiments.registry import Registry
-from ..game import engine as T
+from .registry import Registry
+from .statistics import (
+    SPEARMAN_CHUNK,
+    bootstrap_ci,
+    decode_scores,
+    iqm,
+    progress_quartiles,
+    spearman_rows,
+)
 
-BOOTSTRAP_RESAMPLES = 10_000
-BOOTSTRAP_SEED = 0
-CI_LEVEL = 0.95
-SPEARMAN_CHUNK = 8192
 REGRET_BIG = 10.0
 """A decision "regret > 10" is counted in ``regret_gt10_pct`` (paper §5.3)."""
 
@@ -72,7 +75,6 @@ REGRET_KEYS = (
 )
 """Keys of a regret-analysis row (``difftetris regret --format json`` / ``csv``)."""
 
-FORMATS = ("markdown", "csv", "latex", "json")
 
 # ---------------------------------------------------------------------------- the paper
 PAPER_LABELS = (
@@ -117,118 +119,6 @@ PAPER_KEYS = (
     "regret_p90", "regret_gt10_pct", "lat_norm",
 )
 """Figures of the paper added as ``paper_<key>`` by ``--compare-paper`` (json / csv)."""
-
-
-# ---------------------------------------------------------------------------- statistics
-def bootstrap_ci(
-    values: Sequence[float] | np.ndarray,
-    resamples: int = BOOTSTRAP_RESAMPLES,
-    seed: int = BOOTSTRAP_SEED,
-    level: float = CI_LEVEL,
-) -> tuple[float, float]:
-    """Percentile-bootstrap CI of the mean of ``values`` ``(n,)``: ``(low, high)``.
-
-    Resample i is ``values[idx_i]`` with ``idx_i`` the i-th row of
-    ``default_rng(seed).integers(0, n, size=(resamples, n))``; drawn in chunks
-    of rows (the same stream) so memory stays bounded. NaN for no values.
-    """
-    x = np.asarray(values, dtype=np.float64).reshape(-1)
-    n = x.size
-    if n == 0:
-        return math.nan, math.nan
-    rng = np.random.default_rng(seed)
-    means = np.empty(resamples, dtype=np.float64)
-    chunk = max(1, 2_000_000 // n)
-    for start in range(0, resamples, chunk):
-        rows = min(chunk, resamples - start)
-        idx = rng.integers(0, n, size=(rows, n))
-        means[start:start + rows] = x[idx].mean(axis=1)
-    tail = (1.0 - level) / 2.0
-    low, high = np.quantile(means, [tail, 1.0 - tail])
-    return float(low), float(high)
-
-
-def iqm(values: Sequence[float] | np.ndarray) -> float:
-    """Interquartile mean: drop ``floor(n/4)`` sorted values from each end, average the rest."""
-    x = np.sort(np.asarray(values, dtype=np.float64).reshape(-1))
-    n = x.size
-    if n == 0:
-        return math.nan
-    cut = n // 4
-    return float(x[cut:n - cut].mean())
-
-
-def average_ranks(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """Ranks 1..m of the valid entries of each row, ties averaged; NaN where not valid.
-
-    ``values`` and ``valid`` are ``(N, K)``; returns ``(N, K)`` float64.
-    """
-    v = np.where(valid, np.asarray(values, dtype=np.float64), np.inf)
-    n, k = v.shape
-    order = np.argsort(v, axis=1, kind="stable")
-    s = np.take_along_axis(v, order, axis=1)
-    pos = np.broadcast_to(np.arange(k), (n, k))
-    new_group = np.ones((n, k), dtype=bool)
-    new_group[:, 1:] = s[:, 1:] != s[:, :-1]
-    last_of_group = np.ones((n, k), dtype=bool)
-    last_of_group[:, :-1] = new_group[:, 1:]
-    first = np.maximum.accumulate(np.where(new_group, pos, 0), axis=1)
-    last = np.minimum.accumulate(np.where(last_of_group, pos, k - 1)[:, ::-1], axis=1)[:, ::-1]
-    sorted_ranks = (first + last) / 2.0 + 1.0
-    ranks = np.empty((n, k), dtype=np.float64)
-    np.put_along_axis(ranks, order, sorted_ranks, axis=1)
-    return np.where(valid, ranks, np.nan)
-
-
-def spearman_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Spearman correlation of each row pair of ``(N, K)`` arrays over entries finite in both.
-
-    Returns ``(N,)``; NaN for rows with fewer than 3 such entries or a constant ranking.
-    """
-    a = np.asarray(a, dtype=np.float64)
-    b = np.asarray(b, dtype=np.float64)
-    valid = np.isfinite(a) & np.isfinite(b)
-    m = valid.sum(axis=1)
-    ra = average_ranks(a, valid)
-    rb = average_ranks(b, valid)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        da = np.where(valid, ra - np.nansum(ra, axis=1, keepdims=True) / m[:, None], 0.0)
-        db = np.where(valid, rb - np.nansum(rb, axis=1, keepdims=True) / m[:, None], 0.0)
-        sa = (da * da).sum(axis=1)
-        sb = (db * db).sum(axis=1)
-        rho = (da * db).sum(axis=1) / np.sqrt(sa * sb)
-    ok = (m >= 3) & (sa > 1e-12) & (sb > 1e-12)
-    return np.where(ok, rho, np.nan)
-
-
-def progress_quartiles(decisions: pd.DataFrame) -> np.ndarray:
-    """Quartile 0..3 of each decision row: ``min(3, floor(4 t / L))`` within its episode.
-
-    ``decisions`` needs ``episode`` and ``step``; t is the row's position in step order
-    within its episode and L the episode's number of rows. Returns ``(N,)`` aligned with
-    ``decisions``' rows.
-    """
-    if decisions.empty:
-        return np.zeros(0, dtype=np.int64)
-    t = decisions.groupby("episode")["step"].rank(method="first").to_numpy() - 1
-    length = decisions.groupby("episode")["step"].transform("size").to_numpy()
-    return np.minimum(3, (4 * t) // length).astype(np.int64)
-
-
-def decode_scores(blobs: Iterable[bytes | None]) -> np.ndarray:
-    """float32 little-endian blobs of one run -> ``(N, K)`` float64 (NaN rows for NULL)."""
-    blobs = list(blobs)
-    if blobs and all(b is not None for b in blobs) and len({len(b) for b in blobs}) == 1:
-        k = len(blobs[0]) // 4
-        return np.frombuffer(b"".join(blobs), dtype="<f4").reshape(len(blobs), k).astype(
-            np.float64)
-    arrays = [None if b is None else np.frombuffer(b, dtype="<f4") for b in blobs]
-    k = max((a.size for a in arrays if a is not None), default=0)
-    out = np.full((len(arrays), k), np.nan, dtype=np.float64)
-    for i, a in enumerate(arrays):
-        if a is not None:
-            out[i, :a.size] = a
-    return out
 
 
 # ---------------------------------------------------------------------------- selection
@@ -458,199 +348,26 @@ def regret_row(registry: Registry, run: dict[str, Any]) -> dict[str, Any]:
     return {k: row[k] for k in REGRET_KEYS}
 
 
-# ---------------------------------------------------------------------------- one decision
-def action_text(action: int) -> str:
-    """``r=1 x=3`` for action id 13."""
-    return f"r={action // T.COLS} x={action % T.COLS}"
+# ---------------------------------------------------------------------------- show
+def decision_rows(registry: Registry, run_id: str, episode: int,
+                  step: int | None = None) -> list[dict[str, Any]]:
+    """The recorded ``decisions`` rows of one episode (or one step of it), in step order."""
+    sql = "SELECT * FROM decisions WHERE run_id = ? AND episode = ?"
+    args: list[Any] = [run_id, episode]
+    if step is not None:
+        sql += " AND step = ?"
+        args.append(step)
+    return list(registry.db.query(sql + " ORDER BY step", args))
 
 
-def placement(board: np.ndarray, piece: int, action: int) -> dict[str, Any]:
-    """Simulate the executed action on ``board`` ``(20, 10)``.
-
-    Returns ``feasible``; when feasible also ``cells`` (``(20, 10)`` bool, the locked
-    piece), ``cleared`` (row indices full after the lock), ``after`` (the board after
-    clearing) and ``lines``.
-    """
-    rows = T.pack_rows(board[None])
-    if not T.valid_mask_rows(rows, np.array([piece]))[0, action]:
-        return {"feasible": False}
-    top = int(T.landing_rows(rows, np.array([piece]), np.array([action]))[0])
-    cells = np.zeros((T.ROWS, T.COLS), dtype=bool)
-    for i in range(int(T.PIECE_HEIGHTS[piece, action])):
-        mask = int(T.PIECE_ROWS[piece, action, i])
-        cells[top + i] = [(mask >> c) & 1 == 1 for c in range(T.COLS)]
-    locked = board | cells
-    after, lines, _ = T.place_rows(rows, np.array([piece]), np.array([action]))
-    return {"feasible": True, "cells": cells,
-            "cleared": [int(y) for y in np.flatnonzero(locked.all(axis=1))],
-            "after": T.unpack_rows(after)[0], "lines": int(lines[0])}
+def recorded_episodes(registry: Registry, run_id: str) -> list[int]:
+    """Episodes with at least one recorded decision, ascending."""
+    return [r["episode"] for r in registry.db.query(
+        "SELECT DISTINCT episode FROM decisions WHERE run_id = ? ORDER BY episode", [run_id])]
 
 
-# ---------------------------------------------------------------------------- formatting
-def _missing(v: Any) -> bool:
-    return v is None or (isinstance(v, float) and not math.isfinite(v))
-
-
-def fmt_number(v: Any, digits: int, suffix: str = "") -> str:
-    """``v`` with ``digits`` decimals and ``suffix``; an em dash for None or NaN."""
-    return "—" if _missing(v) else f"{v:.{digits}f}{suffix}"
-
-
-_f = fmt_number
-
-
-def _ms(v: Any) -> str:
-    if _missing(v):
-        return "—"
-    return f"{v:.0f}" if v >= 100 else f"{v:.1f}" if v >= 10 else f"{v:.2f}"
-
-
-def _text(v: Any) -> str:
-    return "—" if _missing(v) else str(v)
-
-
-TABLE_HEADERS = (
-    "Configuration", "Constraint", "Rerank", "H", "K", "Mean", "Med.", "Steps", "%>0",
-    "ms/dec", "Mask%", "Regret (mean / p90)",
-    "Regret>10 %", "Lat-norm", "95% CI", "IQM", "Episodes",
-)
-"""Markdown / LaTeX headers: the paper's twelve, then ours."""
-
-
-def _table_cells(r: dict[str, Any], name: str) -> list[str]:
-    regret = ("—" if _missing(r["regret_mean"])
-              else f"{r['regret_mean']:.2f} / {_f(r['regret_p90'], 1)}")
-    ci = ("—" if _missing(r["ci_low"])
-          else f"[{r['ci_low']:.2f}, {r['ci_high']:.2f}]")
-    return [
-        name, _text(r["constraint"]), _text(r["rerank"]), _text(r["H"]), _text(r["K"]),
-        _f(r["mean"], 2), _f(r["median"], 1), _f(r["steps"], 1), _f(r["pct_pos"], 0, "%"),
-        _ms(r["ms_per_decision"]), _f(r["mask_pct"], 1, "%"), regret,
-        _f(r["regret_gt10_pct"], 1, "%"), _f(r["lat_norm"], 3), ci, _f(r["iqm"], 2),
-        _text(r["episodes"]),
-    ]
-
-
-def display_name(r: dict[str, Any]) -> str:
-    """A row's Configuration: its label, or its run id when unlabelled."""
-    return r["label"] or (r["run_id"] or "—")
-
-
-def _display_rows(rows: Sequence[dict[str, Any]], compare_paper: bool) -> list[list[str]]:
-    """Cells of every displayed row; with ``compare_paper`` our rows of each paper label
-    are followed by one row of the paper's figures (labelled ``<label> (paper)``)."""
-    if not compare_paper:
-        return [_table_cells(r, display_name(r)) for r in rows]
-    out: list[list[str]] = []
-    merged = with_paper(rows)
-    for label in PAPER_LABELS:
-        out += [_table_cells(r, display_name(r)) for r in merged if r["label"] == label]
-        out.append(_table_cells(PAPER_TABLE1[label], f"{label} (paper)"))
-    out += [_table_cells(r, display_name(r)) for r in merged if r["label"] not in PAPER_LABELS]
-    return out
-
-
-def _markdown(headers: Sequence[str], cells: Sequence[Sequence[str]], left: int) -> str:
-    def esc(s: str) -> str:
-        return s.replace("|", "\\|")
-
-    lines = ["| " + " | ".join(esc(h) for h in headers) + " |",
-             "|" + "|".join(":---" if i < left else "---:" for i in range(len(headers))) + "|"]
-    lines += ["| " + " | ".join(esc(c) for c in row) + " |" for row in cells]
-    return "\n".join(lines) + "\n"
-
-
-_LATEX_ESCAPES = {"\\": r"\textbackslash{}", "&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#",
-                  "_": r"\_", "{": r"\{", "}": r"\}", "~": r"\textasciitilde{}",
-                  "^": r"\textasciicircum{}", "—": "--"}
-
-
-def latex_escape(s: str) -> str:
-    """Escape LaTeX specials; ``(K=16)`` becomes ``($K$=16)`` as in the paper."""
-    out = "".join(_LATEX_ESCAPES.get(ch, ch) for ch in s)
-    return re.sub(r"\((H|K)=", r"($\1$=", out)
-
-
-def _latex(headers: Sequence[str], cells: Sequence[Sequence[str]], left: int,
-           caption: str) -> str:
-    spec = "l" * left + "c" * (len(headers) - left)
-    head = [latex_escape(h) for h in headers]
-    head = ["$H$" if h == "H" else "$K$" if h == "K" else h for h in head]
-    lines = [
-        r"\begin{table*}[t]",
-        r"\caption{" + latex_escape(caption) + "}",
-        r"\centering",
-        r"\resizebox{\textwidth}{!}{%",
-        r"\begin{tabular}{" + spec + "}",
-        r"\toprule",
-        " & ".join(head) + r" \\",
-        r"\midrule",
-    ]
-    lines += [" & ".join(latex_escape(c) for c in row) + r" \\" for row in cells]
-    lines += [r"\bottomrule", r"\end{tabular}}", r"\end{table*}"]
-    return "\n".join(lines) + "\n"
-
-
-def _jsonable(v: Any) -> Any:
-    if isinstance(v, float | np.floating):
-        return float(v) if math.isfinite(v) else None
-    if isinstance(v, np.integer):
-        return int(v)
-    return v
-
-
-def _records(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
-    return [{k: _jsonable(v) for k, v in r.items()} for r in rows]
-
-
-def _csv(rows: Sequence[dict[str, Any]], keys: Sequence[str]) -> str:
-    frame = pd.DataFrame(_records(rows), columns=list(keys))
-    return frame.to_csv(index=False)
-
-
-def format_table(rows: Sequence[dict[str, Any]], fmt: str = "markdown",
-                 compare_paper: bool = False) -> str:
-    """The report in ``fmt`` (markdown, csv, latex, json)."""
-    if fmt not in FORMATS:
-        raise UserError(f"--format must be one of {', '.join(FORMATS)} (got {fmt!r})")
-    if fmt in ("json", "csv"):
-        data = with_paper(rows) if compare_paper else list(rows)
-        keys = list(ROW_KEYS) + ([f"paper_{k}" for k in PAPER_KEYS] if compare_paper else [])
-        if fmt == "csv":
-            return _csv(data, keys)
-        return json.dumps([{k: r.get(k) for k in keys} for r in _records(data)], indent=2) + "\n"
-    cells = _display_rows(rows, compare_paper)
-    if fmt == "markdown":
-        return _markdown(TABLE_HEADERS, cells, left=3)
-    caption = ("Evaluation results computed from the run registry (DiffTetris)."
-               + (" Rows marked (paper) are the paper's published Table 1." if compare_paper
-                  else ""))
-    return _latex(TABLE_HEADERS, cells, left=3, caption=caption)
-
-
-REGRET_HEADERS = (
-    "Configuration", "Run", "Decisions", "Mean", "p50", "p90", "p99", "Max", "Regret>0 %",
-    "Regret>10 %", "Q1", "Q2", "Q3", "Q4", "Spearman (critic, rollout)", "Decisions (rho)",
-)
-
-
-def format_regret(rows: Sequence[dict[str, Any]], fmt: str = "markdown") -> str:
-    """The regret analysis in ``fmt``."""
-    if fmt not in FORMATS:
-        raise UserError(f"--format must be one of {', '.join(FORMATS)} (got {fmt!r})")
-    if fmt == "csv":
-        return _csv(rows, REGRET_KEYS)
-    if fmt == "json":
-        return json.dumps(_records(rows), indent=2) + "\n"
-    cells = [[
-        display_name(r), r["run_id"], str(r["decisions"]), _f(r["mean"], 2), _f(r["p50"], 2),
-        _f(r["p90"], 2), _f(r["p99"], 2), _f(r["max"], 2), _f(r["pct_gt0"], 1, "%"),
-        _f(r["pct_gt10"], 1, "%"), _f(r["q1_mean"], 2), _f(r["q2_mean"], 2),
-        _f(r["q3_mean"], 2), _f(r["q4_mean"], 2), _f(r["spearman_mean"], 3),
-        str(r["spearman_decisions"]),
-    ] for r in rows]
-    if fmt == "markdown":
-        return _markdown(REGRET_HEADERS, cells, left=2)
-    return _latex(REGRET_HEADERS, cells, left=2,
-                  caption="Decision regret (max rollout score minus the chosen candidate's) "
-                  "by run; Q1-Q4: mean regret by episode-progress quartile.")
+def episode_row(registry: Registry, run_id: str, episode: int) -> dict[str, Any] | None:
+    """The ``episodes`` row of one episode, or None if it did not finish."""
+    rows = list(registry.db.query("SELECT * FROM episodes WHERE run_id = ? AND episode = ?",
+                                  [run_id, episode]))
+    return rows[0] if rows else None
