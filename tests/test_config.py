@@ -17,7 +17,12 @@ from difftetris_cli import weights
 from difftetris_cli.errors import UserError
 from difftetris_cli.experiments.config import EvalConfig
 from difftetris_cli.planning.checkpoints import CheckpointError
-from difftetris_cli.planning.denoiser import DenoiserConfig, PlanDenoiser, load_denoiser, save_denoiser
+from difftetris_cli.planning.denoiser import (
+    DenoiserConfig,
+    PlanDenoiser,
+    load_denoiser,
+    save_denoiser,
+)
 
 HUGE = "99999999999999999999"
 

@@ -16,6 +16,7 @@ from difftetris_cli.experiments.runner import play_episode
 from difftetris_cli.game import engine as T
 from difftetris_cli.planning.base import PlanState
 from difftetris_cli.planning.critic import NO_MOVE_VALUE
+from difftetris_cli.planning.denoiser import DenoiserConfig, PlanDenoiser
 from difftetris_cli.planning.diffusion import (
     Candidates,
     DiffusionPlanner,
@@ -24,7 +25,6 @@ from difftetris_cli.planning.diffusion import (
     sample_masked,
     zscore,
 )
-from difftetris_cli.planning.denoiser import DenoiserConfig, PlanDenoiser
 from difftetris_cli.planning.inference import DenoiserRunner
 
 
