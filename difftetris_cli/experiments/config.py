@@ -23,7 +23,7 @@ from typing import Any
 from .. import weights
 from ..errors import UserError, check_choice, check_float, check_int
 from ..game.engine import DEFAULT_DEATH_PENALTY
-from ..game.expert import EXPERT_EVALS
+from ..game.expert import DEFAULT_EXPERT_EVAL, EXPERT_EVALS
 from ..planning.base import PlannerOptions
 from ..planning.checkpoints import HINTS, WHAT, read_metadata
 from ..planning.diffusion import CONSTRAINTS, RERANKS
@@ -61,7 +61,7 @@ class EvalConfig(PlannerOptions):
     seed: int = 0
     max_steps: int = 2000
     oracle_pieces: bool = False
-    expert_eval: str = "eltetris"
+    expert_eval: str = DEFAULT_EXPERT_EVAL
     denoiser: str | None = None
     denoiser_sha256: str | None = None
     dqn: str | None = None

@@ -19,7 +19,7 @@ import numpy as np
 
 from ..errors import UserError, check_choice, check_float, check_int
 from . import engine as T
-from .expert import EXPERT_EVALS, expert_scores
+from .expert import DEFAULT_EXPERT_EVAL, EXPERT_EVALS, expert_scores
 
 DATASET_FORMAT = "difftetris-dataset-v2"
 """v2 adds ``plan_pieces``; ``DATASET_FORMATS`` lists every format that loads."""
@@ -47,7 +47,7 @@ class GenDataConfig:
     top_pct: float | None = None
     board_health: bool | None = None
     seed: int = 0
-    expert_eval: str = "eltetris"
+    expert_eval: str = DEFAULT_EXPERT_EVAL
     death_penalty: float = T.DEFAULT_DEATH_PENALTY
     workers: int = 1
     out: str = "data/teacher.npz"

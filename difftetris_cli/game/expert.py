@@ -34,6 +34,8 @@ ELTETRIS_WEIGHTS = {
     "wells": -3.3855972247263626,
 }
 EXPERT_EVALS = ("eltetris", "heuristic")
+DEFAULT_EXPERT_EVAL = "eltetris"
+"""El-Tetris reaches the 2000 cap in 20/20 episodes, the section-2 score in 15/20 (docs)."""
 EXPERT_DEATH_PENALTY = 1.0e4
 
 _WALLED = np.arange(1 << T.COLS)

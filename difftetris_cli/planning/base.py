@@ -11,17 +11,29 @@ from __future__ import annotations
 import copy
 import time
 from dataclasses import dataclass, fields
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
 from ..errors import UserError
 from ..game import engine as T
-from ..game.expert import expert_scores
+from ..game.expert import DEFAULT_EXPERT_EVAL, expert_scores
 
 
 class PlanningError(UserError):
     """A planner or network that cannot be built or run as asked (one line for the user)."""
+
+
+@runtime_checkable
+class Planner(Protocol):
+    """What the evaluation runner needs of a planner (jannerm/diffuser's policy shape):
+    ``start_episode(seed, episode)`` seeds its own randomness for that episode, and
+    ``plan(state)`` returns the ``Decision`` the registry records, whose ``action`` is
+    played."""
+
+    def start_episode(self, seed: int, episode: int) -> None: ...
+
+    def plan(self, state: PlanState) -> Decision: ...
 
 
 @dataclass
@@ -88,7 +100,8 @@ def decision_regret(rollout_scores: np.ndarray, chosen: int) -> float:
 class ExpertPlanner:
     """The heuristic expert as a planner: candidates are the 40 first actions."""
 
-    def __init__(self, evaluation: str = "heuristic", death_penalty: float = 100.0):
+    def __init__(self, evaluation: str = DEFAULT_EXPERT_EVAL,
+                 death_penalty: float = T.DEFAULT_DEATH_PENALTY):
         self.evaluation = evaluation
         self.death_penalty = death_penalty
 
