@@ -20,6 +20,8 @@ import numpy as np
 from ..errors import OptionError, UserError, check_choice, check_float, check_int
 from ..game.dataset import GenDataConfig, assemble, play_teacher_episode, save_dataset
 from ..planning.denoiser import DenoiserConfig
+from ..planning.denoiser_v2 import PlanModelV2Config
+from .config import checkpoint_path
 from .lifecycle import run_lifecycle
 from .progress import make_progress
 from .registry import Registry, check_db_path, sha256_file
@@ -73,8 +75,8 @@ def run_gen_data(cfg: GenDataConfig, db: str) -> dict[str, Any]:
 # ============================================================================ train-denoiser
 ARCHS = ("v1", "v2")
 """Denoiser architectures ``train-denoiser`` trains: v1 (the paper's PlanDenoiser) and v2."""
-MODEL_CONFIGS: dict[str, type] = {"v1": DenoiserConfig}
-"""The architecture dataclass of each arch (v2's is added by ``planning.denoiser_v2``)."""
+MODEL_CONFIGS: dict[str, type] = {"v1": DenoiserConfig, "v2": PlanModelV2Config}
+"""The architecture dataclass of each arch: its defaults are the CLI's."""
 
 
 @dataclass
@@ -202,14 +204,14 @@ def run_train_denoiser(cfg: DenoiserTrainConfig, db: str) -> dict[str, Any]:
     mcfg = replace(cfg.model, horizon=horizon)
     start = None
     if cfg.init:  # checked before anything is registered
-        start, _ = load_denoiser(cfg.init)
+        start, _ = load_denoiser(checkpoint_path(cfg.init, "denoiser"))
         if start.cfg != mcfg:
             raise UserError(f"--init {cfg.init} has another architecture than the options ask "
                             f"for ({start.cfg} vs {mcfg})")
     registry = Registry(db)
     data_sha = sha256_file(cfg.data)
-    config = asdict(cfg) | {"dataset_sha256": data_sha,
-                            "init_sha256": sha256_file(cfg.init) if cfg.init else None}
+    config = asdict(cfg) | {"dataset_sha256": data_sha, "init_sha256": sha256_file(
+        checkpoint_path(cfg.init, "denoiser")) if cfg.init else None}
     run_id = registry.start_run("train-denoiser", config, label="denoiser")
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads or (os.cpu_count() or 1))
@@ -312,3 +314,141 @@ def run_train_dqn(cfg, db: str) -> dict[str, Any]:
             "transitions": metrics["transitions"], "updates": metrics["updates"],
             "episodes": metrics["episodes"], "recent_score": metrics["recent_score"],
             "recent_length": metrics["recent_length"], "seconds": metrics["seconds"]}
+
+
+# ============================================================================ train-denoiser v2
+V2_VAL_WINDOWS = 20_000
+"""Held-out windows scored after each epoch (a fixed, spread subset when there are more)."""
+
+
+def _v2_tensors(arrays: dict[str, np.ndarray], idx: np.ndarray, horizon: int,
+                feasible: np.ndarray) -> list:
+    import torch
+
+    return [
+        torch.from_numpy(arrays["boards"][idx].astype(np.float32)),
+        torch.from_numpy(arrays["pieces"][idx].astype(np.int64)),
+        torch.from_numpy(arrays["next_pieces"][idx].astype(np.int64)),
+        torch.from_numpy(arrays["plan_pieces"][idx, :horizon].astype(np.int64)),
+        torch.from_numpy(arrays["actions"][idx, :horizon].astype(np.int64)),
+        torch.from_numpy(arrays["valid"][idx, :horizon].astype(bool)),
+        torch.from_numpy(feasible[idx, :horizon]),
+    ]
+
+
+def run_train_v2(cfg: DenoiserTrainConfig, db: str, arrays: dict[str, np.ndarray],
+                 meta: dict[str, Any], horizon: int) -> dict[str, Any]:
+    """Teacher forcing of the v2 plan model (``planning.denoiser_v2``): feasibility-masked
+    cross-entropy at every valid position, held-out split by episode, AdamW with warm-up
+    and cosine decay; held-out first-action accuracy and top-k coverage per epoch."""
+    import torch
+
+    from ..game import engine as T
+    from ..game.dataset import DatasetError
+    from ..planning.denoiser_v2 import (
+        PlanModelV2,
+        first_action_metrics,
+        load_plan_model_v2,
+        save_plan_model_v2,
+        v2_loss,
+        window_feasibility,
+    )
+
+    if "plan_pieces" not in arrays:
+        raise DatasetError(f"dataset {cfg.data} has no plan pieces (format "
+                           f"{meta.get('format')}); v2 needs the piece of every window "
+                           "position: make the dataset again with this version's gen-data")
+    mcfg = replace(cfg.model, horizon=horizon)
+    start = None
+    if cfg.init:
+        start = load_plan_model_v2(checkpoint_path(cfg.init, "denoiser"))
+        if start.cfg != mcfg:
+            raise UserError(f"--init {cfg.init} has another architecture than the options ask "
+                            f"for ({start.cfg} vs {mcfg})")
+    registry = Registry(db)
+    data_sha = sha256_file(cfg.data)
+    config = asdict(cfg) | {"dataset_sha256": data_sha, "init_sha256": sha256_file(
+        checkpoint_path(cfg.init, "denoiser")) if cfg.init else None}
+    run_id = registry.start_run("train-denoiser", config, label="denoiser-v2")
+    torch.manual_seed(cfg.seed)
+    torch.set_num_threads(cfg.threads or (os.cpu_count() or 1))
+    gen = torch.Generator().manual_seed(cfg.seed)
+    t0 = time.perf_counter()
+    history: list[dict[str, float]] = []
+    with run_lifecycle(registry, run_id):
+        rows = T.pack_rows(arrays["boards"].astype(bool)).astype(np.int32)
+        feasible = window_feasibility(rows, arrays["plan_pieces"][:, :horizon],
+                                      arrays["actions"][:, :horizon],
+                                      arrays["valid"][:, :horizon])
+        model = PlanModelV2(mcfg)
+        if start is not None:
+            model.load_state_dict(start.state_dict())
+        ep_ids = arrays.get("episode", np.zeros(len(arrays["pieces"]), np.int32))
+        tr_idx, va_idx = _split_by_episode(ep_ids, cfg.val_frac, cfg.seed)
+        if len(va_idx) > V2_VAL_WINDOWS:
+            va_idx = va_idx[np.linspace(0, len(va_idx) - 1, V2_VAL_WINDOWS).astype(np.int64)]
+        train = _v2_tensors(arrays, tr_idx, horizon, feasible)
+        val = _v2_tensors(arrays, va_idx, horizon, feasible) if len(va_idx) else None
+        del feasible
+        opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        n = len(tr_idx)
+        steps_per_epoch = (n + cfg.batch_size - 1) // cfg.batch_size
+        total = steps_per_epoch * cfg.epochs
+
+        def lr_factor(s: int) -> float:  # linear warm-up, then cosine decay to 0
+            warm = min(1.0, (s + 1) / max(1, cfg.warmup_steps))
+            return warm * 0.5 * (1 + math.cos(math.pi * min(s, total) / total))
+
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_factor)
+        step = 0
+        with make_progress() as progress:
+            task = progress.add_task("train-denoiser v2", total=total, info="")
+            for epoch in range(cfg.epochs):
+                model.train()
+                perm = torch.randperm(n, generator=gen)
+                run_loss, seen = 0.0, 0
+                for s in range(steps_per_epoch):
+                    idx = perm[s * cfg.batch_size:(s + 1) * cfg.batch_size]
+                    loss = v2_loss(model, *[t[idx] for t in train])
+                    opt.zero_grad(set_to_none=True)
+                    loss.backward()
+                    torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+                    opt.step()
+                    sched.step()
+                    step += 1
+                    run_loss += float(loss.detach()) * len(idx)
+                    seen += len(idx)
+                    if step % 20 == 0:
+                        progress.update(task, completed=step,
+                                        info=f"epoch {epoch + 1} loss {run_loss / seen:.3f}")
+                row = {"epoch": epoch + 1, "train_loss": run_loss / max(1, seen),
+                       "seconds": time.perf_counter() - t0}
+                if val is not None:
+                    model.eval()
+                    with torch.no_grad():
+                        row["val_loss"] = float(v2_loss(model, *val))
+                    fm = first_action_metrics(model, val[0], val[1], val[2], val[4],
+                                              val[6])
+                    row |= {f"val_first_{k}": v for k, v in fm.items() if k != "n"}
+                history.append(row)
+                registry.add_metrics(run_id, epoch + 1, {k: v for k, v in row.items()
+                                                         if k != "epoch"})
+                progress.update(task, completed=step, info=" ".join(
+                    f"{k} {v:.3f}" for k, v in row.items()
+                    if k in ("train_loss", "val_loss", "val_first_accuracy", "val_first_top5")))
+                if cfg.max_minutes and (time.perf_counter() - t0) > 60 * cfg.max_minutes:
+                    break
+        train_meta = config | {"run_id": run_id, "history": history,
+                               "params": model.n_params(), "train_windows": n,
+                               "val_windows": int(len(va_idx)),
+                               "seconds": round(time.perf_counter() - t0, 1)}
+        model.eval()
+        save_plan_model_v2(model, cfg.out, train_meta, data_sha)
+        digest = registry.add_artifact(cfg.out, "denoiser", run_id, {
+            "dataset_sha256": data_sha, "horizon": horizon, "params": model.n_params(),
+            "arch": "v2", "final": history[-1] if history else {}})
+        sidecar = Path(cfg.out).with_suffix(".json")
+        sidecar.write_text(json.dumps(train_meta | {"sha256": digest}, indent=2,
+                                      default=str) + "\n")
+    return {"run_id": run_id, "out": cfg.out, "sha256": digest, "params": model.n_params(),
+            "seconds": train_meta["seconds"], "final": history[-1] if history else {}}
