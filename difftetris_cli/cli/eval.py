@@ -1,8 +1,9 @@
 """``difftetris eval``: play episodes with a planner, record every decision.
 
 Every default and choice list is read from where it is defined: ``EvalConfig`` (the
-defaults), ``experiments.config.PLANNERS``, ``planning.diffusion`` (constraints,
-reranks), ``planning.inference`` (precisions), ``game.expert`` (expert evaluations).
+defaults), ``experiments.config.PLANNERS`` and ``BACKENDS``, ``planning.diffusion``
+(constraints, reranks), ``planning.inference`` (precisions), ``game.expert`` (expert
+evaluations).
 """
 
 from __future__ import annotations
@@ -11,10 +12,11 @@ import json
 
 import typer
 
-from ..experiments.config import PLANNERS, EvalConfig
+from ..experiments.config import BACKENDS, PLANNERS, EvalConfig
 from ..game.expert import EXPERT_EVALS
 from ..planning.diffusion import CONSTRAINTS, RERANKS
 from ..planning.inference import PRECISIONS
+from ..planning.planner_v2 import V2_RERANKS
 from .app import DB_HELP, DEFAULT_DB, app
 
 _E = EvalConfig()
@@ -39,7 +41,10 @@ def eval_cmd(
     constraint: str = typer.Option(_E.constraint, help=f"{_one_of(CONSTRAINTS)}: "
                                    "feasibility-masked autoregressive sampling, or unmasked "
                                    "decoding (v1: MaskGIT parallel decoding)."),
-    rerank: str = typer.Option(_E.rerank, help=f"{_one_of(RERANKS)}."),
+    rerank: str = typer.Option(_E.rerank, help=f"{_one_of(V2_RERANKS)}: the section-2 score, "
+                               "the critic's value, the rollout plus the z-scored critic; v2 "
+                               "only: El-Tetris at the leaf, the MPC value (plan rewards + "
+                               f"gamma^H x critic). v1 takes {_one_of(RERANKS)}."),
     alpha: float = typer.Option(_E.alpha, help="Hybrid weight of the z-scored critic."),
     death_penalty: float = typer.Option(_E.death_penalty,
                                         help="Rollout score cost of an imagined death."),
@@ -55,9 +60,21 @@ def eval_cmd(
                                   "faster where the CPU has bf16 units and changes play."),
     compile: bool = typer.Option(_E.compile, "--compile/--no-compile",
                                  help="torch.compile the denoiser (changes float results)."),
+    futures: int = typer.Option(_E.futures, help="v2: imagined futures (the pieces after n) "
+                                "every candidate is scored under; its value is the mean."),
+    gamma: float = typer.Option(_E.gamma, help="v2 --rerank mpc: discount of the plan's "
+                                "rewards and of the critic's leaf value."),
     label: str = typer.Option(_E.label, help="Label of the run (the report's Configuration)."),
-    workers: int = typer.Option(_E.workers, help="Episode processes (0 = all cores)."),
+    workers: int = typer.Option(_E.workers, help="Episode processes (0 = all cores; with "
+                                "--backend ray: Ray workers, 0 = all the cluster's CPUs)."),
     threads: int = typer.Option(_E.threads, help="Torch threads per process."),
+    backend: str = typer.Option(_E.backend, help=f"Where episodes run ({_one_of(BACKENDS)}): "
+                                "this machine's process pool, or Ray tasks on a cluster "
+                                "(pip install -e '.[ray]'; see docs/cluster.md). Records are "
+                                "identical either way."),
+    address: str = typer.Option(_E.address, help="Ray cluster address for --backend ray "
+                                "(host:port, ray://host:port or auto; default: start Ray on "
+                                "this machine)."),
     resume: str = typer.Option(None, help="Continue an unfinished run by id (its options are "
                                "taken from the registry)."),
     db: str = typer.Option(DEFAULT_DB, help=DB_HELP),
@@ -69,6 +86,7 @@ def eval_cmd(
                      H=H, S=S, tau=tau, constraint=constraint, rerank=rerank, alpha=alpha,
                      death_penalty=death_penalty, oracle_pieces=oracle_pieces,
                      expert_eval=expert_eval, denoiser=denoiser, dqn=dqn,
-                     precision=precision, compile=compile, label=label,
-                     workers=workers, threads=threads)
+                     precision=precision, compile=compile, futures=futures, gamma=gamma,
+                     label=label,
+                     workers=workers, threads=threads, backend=backend, address=address)
     typer.echo(json.dumps(evaluate(cfg, db, resume=resume)))

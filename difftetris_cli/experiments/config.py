@@ -21,26 +21,31 @@ from pathlib import Path
 from typing import Any
 
 from .. import weights
-from ..errors import UserError, check_choice, check_float, check_int
+from ..errors import OptionError, UserError, check_choice, check_float, check_int
 from ..game.engine import DEFAULT_DEATH_PENALTY
 from ..game.expert import DEFAULT_EXPERT_EVAL, EXPERT_EVALS
 from ..planning.base import PlannerOptions
 from ..planning.checkpoints import HINTS, WHAT, read_metadata
 from ..planning.diffusion import CONSTRAINTS, RERANKS
 from ..planning.inference import PRECISIONS
+from ..planning.planner_v2 import CRITIC_RERANKS, DEFAULT_FUTURES, DEFAULT_GAMMA, V2_RERANKS
 from .registry import Registry, sha256_file
 
 PLANNERS = ("diffusion", "expert", "dqn")
 """``--planner``: the diffusion planner (the paper's method), the teacher, the critic."""
-EXECUTION_ONLY = ("workers", "threads", "label")
+BACKENDS = ("local", "ray")
+"""``--backend``: this machine's process pool, or a Ray cluster (``pip install -e '.[ray]'``)."""
+EXECUTION_ONLY = ("workers", "threads", "label", "backend", "address")
 """Options that never change a decision: kept in the config, left out of its hash."""
+FROM_COMMAND_LINE = ("workers", "threads", "backend", "address")
+"""Execution options a resume takes from its own command line, not from the stored run."""
 LOCATION_ONLY = ("denoiser", "dqn")
 """Where the checkpoints are (a name or a path): kept for information, left out of the
 hash, where their sha256 stands for them."""
 RETIRED_KEYS = {"extra": {}}
 """Keys older versions stored, with the only value they ever had: read and dropped."""
 LIMITS = {"episodes": 1_000_000, "max_steps": 10_000_000, "K": 65_536, "H": 64, "S": 64,
-          "workers": 1024, "threads": 1024}
+          "workers": 1024, "threads": 1024, "futures": 64}
 """Upper bounds of the integer options (far above any sensible run; they keep a typo from
 allocating the machine away)."""
 RESUME_KEEPS = ("denoiser_sha256", "dqn_sha256", "dataset_sha256")
@@ -70,6 +75,12 @@ class EvalConfig(PlannerOptions):
     label: str | None = None
     workers: int = 1
     threads: int = 1
+    futures: int = DEFAULT_FUTURES
+    """v2 only: imagined futures each candidate is scored under (its expectation)."""
+    gamma: float = DEFAULT_GAMMA
+    """v2 ``--rerank mpc`` only: the discount of the plan's rewards and the leaf value."""
+    backend: str = "local"
+    address: str | None = None  # a Ray cluster (``--backend ray``); None starts one here
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -103,8 +114,14 @@ def validate(cfg: EvalConfig) -> None:
     check_int("workers", cfg.workers, 0, LIMITS["workers"])
     check_int("threads", cfg.threads, 1, LIMITS["threads"])
     check_choice("planner", cfg.planner, PLANNERS)
+    check_choice("backend", cfg.backend, BACKENDS)
+    if cfg.address is not None and (cfg.backend != "ray" or not cfg.address.strip()):
+        raise OptionError("address", "takes a Ray cluster address and needs --backend ray "
+                          f"(got {cfg.address!r} with --backend {cfg.backend})")
     check_choice("constraint", cfg.constraint, CONSTRAINTS)
-    check_choice("rerank", cfg.rerank, RERANKS)
+    check_choice("rerank", cfg.rerank, V2_RERANKS)
+    check_int("futures", cfg.futures, 1, LIMITS["futures"])
+    check_float("gamma", cfg.gamma, 0.0, 1.0)
     check_choice("expert_eval", cfg.expert_eval, EXPERT_EVALS)
     check_choice("precision", cfg.precision, PRECISIONS)
     check_float("tau", cfg.tau, 0.0, lo_open=True)
@@ -115,7 +132,8 @@ def validate(cfg: EvalConfig) -> None:
 def needs(cfg: EvalConfig) -> tuple[bool, bool]:
     """(needs a denoiser, needs a critic) for this config."""
     needs_denoiser = cfg.planner == "diffusion"
-    needs_dqn = cfg.planner == "dqn" or (cfg.planner == "diffusion" and cfg.rerank != "heuristic")
+    needs_dqn = cfg.planner == "dqn" or (cfg.planner == "diffusion"
+                                         and cfg.rerank in CRITIC_RERANKS)
     return needs_denoiser, needs_dqn
 
 
@@ -135,6 +153,10 @@ def resolve_checkpoints(cfg: EvalConfig) -> None:
         cfg.denoiser = cfg.denoiser or weights.DEFAULT_DENOISER
         path = checkpoint_path(cfg.denoiser, "denoiser")
         meta = read_metadata(path, "denoiser")
+        arch = denoiser_arch(meta, path)
+        if arch == "v1" and cfg.rerank not in RERANKS:
+            raise OptionError("rerank", f"{cfg.rerank} needs a v2 denoiser (--denoiser v2); "
+                                        f"v1 ranks by {', '.join(RERANKS)}")
         cfg.denoiser_sha256 = sha256_file(path)
         cfg.dataset_sha256 = meta.get("dataset_sha256") or None
     else:
@@ -195,7 +217,7 @@ def _ignored_options(given: EvalConfig, stored: EvalConfig) -> list[str]:
     default = EvalConfig()
     out = []
     for f in fields(EvalConfig):
-        if f.name in ("workers", "threads", "denoiser", "dqn") or f.name in RESUME_KEEPS:
+        if f.name in (*FROM_COMMAND_LINE, "denoiser", "dqn") or f.name in RESUME_KEEPS:
             continue
         value = getattr(given, f.name)
         if value != getattr(default, f.name) and value != getattr(stored, f.name):
@@ -205,7 +227,8 @@ def _ignored_options(given: EvalConfig, stored: EvalConfig) -> list[str]:
 
 def resume_config(registry: Registry, run_id: str, given: EvalConfig) -> EvalConfig:
     """The stored config of an unfinished eval run, checkpoints checked by sha256;
-    ``--workers`` and ``--threads`` come from ``given``."""
+    the execution options (``FROM_COMMAND_LINE``: workers, threads, backend, address)
+    come from ``given``."""
     row = registry.get_run(run_id)
     if row is None:
         raise UserError(f"no eval run with id {run_id!r} in {registry.path}")
@@ -230,7 +253,8 @@ def resume_config(registry: Registry, run_id: str, given: EvalConfig) -> EvalCon
     if ignored:
         warn(f"--resume continues run {run_id} with its recorded options; ignoring "
              f"{', '.join(ignored)}")
-    stored.workers, stored.threads = given.workers, given.threads
+    for name in FROM_COMMAND_LINE:
+        setattr(stored, name, getattr(given, name))
     validate(stored)
     return stored
 
@@ -247,15 +271,32 @@ def build_planner(cfg: EvalConfig):
     if cfg.planner == "dqn":
         return DQNPlanner(DQNCritic(load_dqn(checkpoint_path(cfg.dqn, "dqn"))),
                           cfg.death_penalty)
+    critic = None
+    if cfg.rerank in CRITIC_RERANKS:
+        critic = DQNCritic(load_dqn(checkpoint_path(cfg.dqn, "dqn")))
+    path = checkpoint_path(cfg.denoiser, "denoiser")
+    if denoiser_arch(read_metadata(path, "denoiser"), path) == "v2":
+        from ..planning.denoiser_v2 import load_plan_model_v2
+        from ..planning.planner_v2 import PlannerV2
+
+        return PlannerV2(load_plan_model_v2(path), oracle_pieces=cfg.oracle_pieces,
+                         critic=critic, futures=cfg.futures, gamma=cfg.gamma,
+                         **cfg.planner_options())
     from ..planning.denoiser import load_denoiser
     from ..planning.diffusion import DiffusionPlanner
 
-    critic = None
-    if cfg.rerank != "heuristic":
-        critic = DQNCritic(load_dqn(checkpoint_path(cfg.dqn, "dqn")))
-    model, _ = load_denoiser(checkpoint_path(cfg.denoiser, "denoiser"))
+    model, _ = load_denoiser(path)
     return DiffusionPlanner(model, oracle_pieces=cfg.oracle_pieces, critic=critic,
                             **cfg.planner_options())
+
+
+def denoiser_arch(meta: dict[str, str], path: str) -> str:
+    """``v1`` or ``v2``: the architecture a denoiser checkpoint's format names."""
+    from ..planning.checkpoints import check_format
+    from ..planning.denoiser import CHECKPOINT_FORMAT as V1
+    from ..planning.denoiser_v2 import CHECKPOINT_FORMAT as V2
+
+    return check_format(meta, path, "denoiser", {V1: "v1", V2: "v2"})
 
 
 __all__ = ["DEFAULT_DEATH_PENALTY", "EvalConfig", "build_planner", "needs", "resolve_checkpoints",

@@ -47,7 +47,7 @@ _ROW_TRANSITIONS = np.array(
 """Filled/empty changes along a row with both walls counted as filled."""
 
 
-def _placement_terms(
+def placement_terms(
     rows: np.ndarray, pieces: np.ndarray, actions: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Place and return ``(rows_after, lines, game_over, landing_height + eroded term)``."""
@@ -109,10 +109,10 @@ def expert_scores(
     n1 = first.size
     base = np.repeat(rows, n1, axis=0)
     p1 = np.full(n1, piece)
-    r1, l1, over1, t1 = _placement_terms(base, p1, first)
+    r1, l1, over1, t1 = placement_terms(base, p1, first)
     m2 = T.valid_mask_rows(r1, np.full(n1, next_piece)) & ~over1[:, None]
     i1, a2 = np.nonzero(m2)
-    r2, l2, over2, t2 = _placement_terms(r1[i1], np.full(i1.size, next_piece), a2)
+    r2, l2, over2, t2 = placement_terms(r1[i1], np.full(i1.size, next_piece), a2)
     if evaluation == "heuristic":
         v2 = T.heuristic_score_rows(r2, l1[i1] + l2, over2, death_penalty)
         v1_dead = T.heuristic_score_rows(r1, l1, np.ones(n1, bool), death_penalty)

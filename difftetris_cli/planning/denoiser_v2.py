@@ -13,16 +13,21 @@ piece it places:
   ``Linear(d, 40)``: the output of token h is the logits of the action id ``a_h``.
 
 Training is teacher forcing (``forward``, ``v2_loss``) with the cross-entropy restricted
-to the actions feasible at each window position (``window_feasibility``). Inference
-appends one token per call (``start`` then ``step``) into a preallocated ``KVCache``,
-so a horizon step costs one token's projections and MLP per row, and attention over at
-most H+1 cached keys.
+to the actions feasible at each window position (``window_feasibility``);
+``first_action_metrics`` scores held-out windows. Inference appends one token per row
+and call (``start`` or ``start_first``, then ``step``) into a preallocated ``KVCache``,
+so a horizon step costs one token's projections and MLP per row and attention over at
+most H+1 cached keys, not a forward over the whole sequence. Checkpoints
+(``save_plan_model_v2`` / ``load_plan_model_v2``) use the shared ``checkpoints`` format
+with their config in the metadata.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -30,11 +35,15 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..game import engine as T
+from .checkpoints import check_format, load_weights, parse_config, read_metadata, save_checkpoint
 
 BOS = T.N_ACTIONS
 """``prev_emb`` index of the token before the first placement (there is no a_0)."""
 NEG = -1.0e9
 """Logit of an infeasible action in the loss (finite, so a row never becomes NaN)."""
+CHECKPOINT_FORMAT = "difftetris-denoiser-v2"
+"""The ``format`` of a v2 checkpoint (kind ``denoiser``; v1's loader refuses it)."""
+ARCHITECTURE = "PlanModelV2"
 
 
 @dataclass
@@ -135,7 +144,7 @@ class CausalBlock(nn.Module):
     def __init__(self, cfg: PlanModelV2Config):
         super().__init__()
         d = cfg.d_model
-        self.d, self.n_heads = d, cfg.n_heads
+        self.n_heads = cfg.n_heads
         self.hd = d // cfg.n_heads
         self.ln1 = nn.LayerNorm(d)
         self.qkv = nn.Linear(d, 3 * d)  # fused: one matrix product per token
@@ -155,6 +164,21 @@ class CausalBlock(nn.Module):
             q, k, v, dropout_p=self.p_drop if self.training else 0.0, is_causal=True)
         x = x + self.drop(self.proj(att.transpose(1, 2).reshape(b, t, d)))
         return x + self.drop(self.fc2(self.drop(F.gelu(self.fc1(self.ln2(x))))))
+
+    def prefill(self, x: torch.Tensor, rows: torch.Tensor, w: tuple) -> torch.Tensor:
+        """``forward`` without dropout that also stores each token's key and value:
+        ``x (B, T, d)``, ``rows (T_r >= T, B, 2d)`` this layer's per-row cache slice, ``w``
+        its ``step_weights()`` (functional calls, as in ``step``)."""
+        l1w, l1b, l1e, qkv_w, qkv_b, proj_w, proj_b, l2w, l2b, l2e, fc1_w, fc1_b, fc2_w, fc2_b = w
+        b, t, d = x.shape
+        x = x.reshape(b * t, d)
+        qkv = torch.addmm(qkv_b, torch.layer_norm(x, (d,), l1w, l1b, l1e), qkv_w).view(b, t, -1)
+        rows[:t].copy_(qkv[..., d:].transpose(0, 1))
+        q, k, v = qkv.view(b, t, 3, self.n_heads, self.hd).permute(2, 0, 3, 1, 4)
+        att = F.scaled_dot_product_attention(q, k, v, is_causal=True)
+        x = torch.addmm(proj_b, att.transpose(1, 2).reshape(b * t, d), proj_w).add_(x)
+        h = F.gelu(torch.addmm(fc1_b, torch.layer_norm(x, (d,), l2w, l2b, l2e), fc1_w))
+        return torch.addmm(fc2_b, h, fc2_w).add_(x).view(b, t, d)
 
     def step_weights(self) -> tuple:
         """This layer's parameters in the order ``step`` takes them (matrices transposed
@@ -185,14 +209,12 @@ class CausalBlock(nn.Module):
         q = qkv[:, :d].view(b, nh, hd)
         kv = rows[:r]
         scores = (kv[..., :d].view(r, b, nh, hd) * q).sum(-1)  # (r, B, heads)
-        if n_sh:  # the shared keys: one small matrix product per head, (S, B, heads)
-            sh = shared[:, 0].view(n_sh, 2, nh, hd)
-            s_sh = torch.bmm(q.transpose(0, 1), sh[:, 0].permute(1, 2, 0)).permute(2, 1, 0)
-            scores = torch.cat([s_sh, scores])
-        p = torch.softmax(scores.mul_(1.0 / math.sqrt(hd)), dim=0)
-        att = (p[n_sh:].unsqueeze(-1) * kv[..., d:].view(r, b, nh, hd)).sum(0)  # (B, heads, hd)
+        if n_sh:  # the shared positions: one key for all rows, broadcast
+            scores = torch.cat([(shared[..., :d].view(n_sh, 1, nh, hd) * q).sum(-1), scores])
+        p = torch.softmax(scores.mul_(1.0 / math.sqrt(hd)), dim=0).unsqueeze(-1)
+        att = (p[n_sh:] * kv[..., d:].view(r, b, nh, hd)).sum(0)  # (B, heads, hd)
         if n_sh:
-            att += torch.bmm(p[:n_sh].permute(2, 1, 0), sh[:, 1].transpose(0, 1)).transpose(0, 1)
+            att += (p[:n_sh] * shared[..., d:].view(n_sh, 1, nh, hd)).sum(0)
         x = torch.addmm(proj_b, att.view(b, d), proj_w).add_(x)
         h = F.gelu(torch.addmm(fc1_b, torch.layer_norm(x, (d,), l2w, l2b, l2e), fc1_w))
         return torch.addmm(fc2_b, h, fc2_w).add_(x)
@@ -232,10 +254,15 @@ class PlanModelV2(nn.Module):
 
     # ------------------------------------------------------------------ tokens
     def condition(self, boards: torch.Tensor, pieces: torch.Tensor,
-                  next_pieces: torch.Tensor) -> torch.Tensor:
+                  next_pieces: torch.Tensor, channels_last: bool = False) -> torch.Tensor:
         """``boards (B,20,10)`` float, ``pieces, next_pieces (B,)`` long -> ``(B, d)``
-        (token 0 before its positional embedding)."""
-        h = F.relu(self.conv2(F.relu(self.conv1(boards.unsqueeze(1)))))
+        (token 0 before its positional embedding). ``channels_last``: run the convolutions
+        in that memory layout (the same function; for one board, as at inference, the
+        CPU's channels-last kernel took 50 us against 80 us for the second convolution)."""
+        x = boards.unsqueeze(1)
+        if channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
+        h = F.relu(self.conv2(F.relu(self.conv1(x))))
         h = F.max_pool2d(h, 2).flatten(1)
         e = torch.cat([h, self.cond_piece_emb(pieces), self.cond_piece_emb(next_pieces)], dim=1)
         return self.cond(e)
@@ -267,17 +294,8 @@ class PlanModelV2(nn.Module):
         return self.head(self.ln_f(x[:, 1:]))
 
     # ------------------------------------------------------------------ cached inference
-    @torch.inference_mode()
-    def start(self, board: np.ndarray | torch.Tensor, piece: int | np.ndarray | torch.Tensor,
-              next_piece: int | np.ndarray | torch.Tensor,
-              capacity: int | None = None) -> KVCache:
-        """Run the condition token through every layer: a cache of length 1.
-
-        ``board``: row masks ``(B,20)`` int numpy (the engine's form) or a float board
-        ``(B,20,10)``; B = 1 for a decision. ``piece``, ``next_piece``: ints or ``(B,)``.
-        ``capacity``: the longest sequence the cache will hold (tokens 0..H for a plan of
-        length H, so ``H + 1``); default ``horizon + 1``.
-        """
+    def _begin(self, board, piece, next_piece, capacity):
+        """Inputs of ``start`` as tensors, the cache's weights and its empty storage."""
         if isinstance(board, np.ndarray) and board.ndim == 2:
             board = torch.from_numpy(T.unpack_rows(board).astype(np.float32))
         board = torch.as_tensor(board, dtype=torch.float32)
@@ -293,10 +311,46 @@ class PlanModelV2(nn.Module):
                    self.ln_f.weight, self.ln_f.bias, self.ln_f.eps, self.head.weight.t(),
                    self.head.bias)
         rows = torch.empty((cap, len(self.blocks), b, 2 * self.cfg.d_model))
-        x = self.condition(board, pieces, nexts) + self.pos_emb[0]
+        return board, pieces, nexts, cap, weights, rows
+
+    @torch.inference_mode()
+    def start(self, board: np.ndarray | torch.Tensor, piece: int | np.ndarray | torch.Tensor,
+              next_piece: int | np.ndarray | torch.Tensor,
+              capacity: int | None = None) -> KVCache:
+        """Run the condition token through every layer: a cache of length 1.
+
+        ``board``: row masks ``(B,20)`` int numpy (the engine's form) or a float board
+        ``(B,20,10)``; B = 1 for a decision. ``piece``, ``next_piece``: ints or ``(B,)``.
+        ``capacity``: the longest sequence the cache will hold (tokens 0..H for a plan of
+        length H, so ``H + 1``); default ``horizon + 1``.
+        """
+        board, pieces, nexts, _, weights, rows = self._begin(board, piece, next_piece, capacity)
+        x = self.condition(board, pieces, nexts, channels_last=True) + self.pos_emb[0]
         for i, blk in enumerate(self.blocks):
             x = blk.step(x, None, rows[:, i], 0, weights[0][i])
         return KVCache(None, rows, 1, weights)
+
+    @torch.inference_mode()
+    def start_first(self, board: np.ndarray | torch.Tensor,
+                    piece: int | np.ndarray | torch.Tensor,
+                    next_piece: int | np.ndarray | torch.Tensor,
+                    capacity: int | None = None) -> tuple[KVCache, torch.Tensor]:
+        """``start`` and then ``step(cache, piece, BOS)``, in one pass over both tokens.
+
+        Returns the cache (length 2) and the first placement's logits ``(B, 40)``. The
+        same numbers as the two calls (within float rounding), for one pass of per-op
+        overhead instead of two: every decision begins this way.
+        """
+        board, pieces, nexts, cap, weights, rows = self._begin(board, piece, next_piece,
+                                                               capacity)
+        if cap < 2:
+            raise ValueError(f"start_first needs a cache capacity of at least 2 (got {cap})")
+        cond = self.condition(board, pieces, nexts, channels_last=True)
+        first = self.piece_emb(pieces) + self.prev_emb.weight[BOS]
+        x = torch.stack([cond, first], dim=1) + self.pos_emb[:2]  # (B, 2, d)
+        for i, blk in enumerate(self.blocks):
+            x = blk.prefill(x, rows[:, i], weights[0][i])
+        return KVCache(None, rows, 2, weights), self.head(self.ln_f(x[:, -1]))
 
     @torch.inference_mode()
     def step(self, cache: KVCache, pieces: torch.Tensor | np.ndarray,
@@ -438,3 +492,22 @@ def first_action_metrics(model: PlanModelV2, boards: torch.Tensor, pieces: torch
     finally:
         model.train(was_training)
     return {"n": float(n), **{k: v / max(n, 1) for k, v in sums.items()}}
+
+
+# ---------------------------------------------------------------------------- checkpoints
+def save_plan_model_v2(model: PlanModelV2, path: str | Path, train: dict[str, Any],
+                       dataset_sha256: str | None) -> None:
+    """Write the checkpoint (``checkpoints.save_checkpoint``: atomic, canonical header);
+    the metadata carries the config, so ``load_plan_model_v2`` needs nothing else."""
+    save_checkpoint(model, path, "denoiser", CHECKPOINT_FORMAT, asdict(model.cfg), train,
+                    extra={"dataset_sha256": dataset_sha256 or "",
+                           "horizon": str(model.cfg.horizon), "arch": "v2"})
+
+
+def load_plan_model_v2(path: str | Path) -> PlanModelV2:
+    """Rebuild the model from the file alone (eval mode); refuse anything that is not a
+    v2 denoiser checkpoint with one line (``checkpoints.CheckpointError``)."""
+    meta = read_metadata(path, "denoiser")
+    check_format(meta, path, "denoiser", {CHECKPOINT_FORMAT: f"v2 ({ARCHITECTURE})"})
+    cfg = parse_config(PlanModelV2Config, meta, path, "denoiser")
+    return load_weights(PlanModelV2(cfg), path, "denoiser", ARCHITECTURE)

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from ..game import engine as T
-from .denoiser_v2 import BOS, KVCache, PlanModelV2
+from .denoiser_v2 import KVCache, PlanModelV2
 
 
 @dataclass
@@ -52,9 +52,15 @@ class PlansV2:
     prefix_logp: np.ndarray  # (K,) float64: log-prob of the prefix at temperature tau
     prefix_gumbel: np.ndarray  # (K,) float64: its perturbed log-prob G (-inf: no slot)
     masked_fraction: float  # mean share of the 40 logits masked per step and live row
-    forward_rows: int  # rows through the model (condition token included)
-    forward_calls: int  # model calls (start + steps)
+    forward_rows: int  # token rows through the model (the condition and first token: 2)
+    forward_calls: int  # model calls (start_first + steps)
     logits: np.ndarray | None = None  # (K, M, H, 40) float32 cached logits, NaN where not run
+
+
+COMPACT = 0.75
+"""The tail's batch drops its stopped rows (a ``KVCache.select``, which copies every cached
+position of the rows it keeps) once fewer than this share of them are live; until then
+stopped rows ride along and their logits are ignored (rows never interact)."""
 
 
 # ---------------------------------------------------------------------------- Gumbel tools
@@ -177,18 +183,16 @@ def sample_plans_v2(model: PlanModelV2, rows: np.ndarray, piece: int, next_piece
     p_gumbel = np.full(K, -np.inf)
     logits_out = np.full((K, M, H, A), np.nan, dtype=np.float32) if keep_logits else None
     masked_sum, masked_n = 0, 0
-    calls, n_rows = 1, 1
+    calls, n_rows = 1, 2  # start_first: the condition and the first token, one row
 
     # ---- step 1: the root (one row) -> the top K first placements
-    cache = model.start(rows, piece, next_piece, capacity=H + 1)
-    l1 = model.step(cache, torch.tensor([piece]), torch.tensor([BOS])).numpy()
-    calls, n_rows = calls + 1, n_rows + 1
     feas1 = T.valid_mask_rows(rows, np.array([piece]))  # (1, 40)
+    if masked and not feas1.any():  # the game is already over: no plan exists
+        return _empty(actions, exists, usable, p_rows, M, H, leaf_pieces, logits_out)
+    cache, l1 = model.start_first(rows, piece, next_piece, capacity=H + 1)
+    l1 = l1.numpy()
     if masked:
         masked_sum, masked_n = int((~feas1).sum()), A
-        if not feas1.any():  # the game is already over: no plan exists
-            return _empty(actions, exists, usable, p_rows, p_lines, p_dead, M, H,
-                          leaf_pieces, p_logp, p_gumbel, logits_out, calls, n_rows)
     logp1 = log_probs(l1, feas1 if masked else None, tau)[0]
     g1 = truncated_gumbels(np.zeros(1), (logp1 + rng.gumbel(size=A))[None])[0]
     a1 = top_k_stable(g1, K)  # (B1,) action ids, best first
@@ -277,7 +281,8 @@ def sample_plans_v2(model: PlanModelV2, rows: np.ndarray, piece: int, next_piece
     t_usable = np.ones(r, dtype=bool)
     t_acts = np.full((r, H - L), -1, dtype=np.int64)
     prev = actions[k_of, L - 1].copy()
-    cached = np.arange(r)  # rows of the tail that ``cache`` holds, in order
+    cached = np.arange(r)  # rows of the tail that ``cache`` holds, in order (live ones and
+    # some stopped ones: their outputs are ignored, and their inputs are valid ids)
     if r and H > L:
         cache = tail_cache.select(torch.from_numpy(np.repeat(tail_cache_rows, M)))
     for j in range(H - L):
@@ -292,11 +297,13 @@ def sample_plans_v2(model: PlanModelV2, rows: np.ndarray, piece: int, next_piece
             live, feas = live[~none], feas[~none]
             if live.size == 0:
                 break
-        if live.size != cached.size:  # keep only live rows in the model's batch
+        if live.size < COMPACT * cached.size:  # drop the stopped rows from the batch
             cache = cache.select(torch.from_numpy(np.searchsorted(cached, live)))
             cached = live
-        lg = _step(model, cache, pcs[live], prev[live])
-        calls, n_rows = calls + 1, n_rows + live.size
+        lg = _step(model, cache, pcs[cached], prev[cached])
+        calls, n_rows = calls + 1, n_rows + cached.size
+        if cached.size != live.size:
+            lg = lg[np.searchsorted(cached, live)]
         if keep_logits:
             logits_out[k_of[live], m_of[live], L + j] = lg
         if masked:
@@ -347,16 +354,16 @@ def _step(model: PlanModelV2, cache: KVCache, pieces: np.ndarray,
     return model.step(cache, torch.from_numpy(pieces), torch.from_numpy(prev)).numpy()
 
 
-def _empty(actions, exists, usable, p_rows, p_lines, p_dead, M, H, leaf_pieces, p_logp,
-           p_gumbel, logits_out, calls, n_rows) -> PlansV2:
-    """The result when the root has no feasible action (masked): no slot exists."""
+def _empty(actions: np.ndarray, exists: np.ndarray, usable: np.ndarray, p_rows: np.ndarray,
+           M: int, H: int, leaf_pieces: np.ndarray, logits_out: np.ndarray | None) -> PlansV2:
+    """The result when the root has no feasible action (masked): no slot exists, no pass."""
     K = actions.shape[0]
     return PlansV2(
         actions=actions, exists=exists, usable=usable, prefix_rows=p_rows,
-        prefix_lines=p_lines, prefix_dead=p_dead,
+        prefix_lines=np.zeros(K, np.int64), prefix_dead=np.zeros(K, bool),
         leaf_rows=np.repeat(p_rows[:, None], M, axis=1), leaf_lines=np.zeros((K, M), np.int64),
         leaf_dead=np.zeros((K, M), bool), leaf_usable=np.zeros((K, M), bool),
         leaf_pieces=leaf_pieces, future_actions=np.full((K, M, H), -1, np.int64),
-        prefix_logp=p_logp, prefix_gumbel=p_gumbel, masked_fraction=1.0,
-        forward_rows=n_rows, forward_calls=calls, logits=logits_out,
+        prefix_logp=np.full(K, -np.inf), prefix_gumbel=np.full(K, -np.inf),
+        masked_fraction=1.0, forward_rows=0, forward_calls=0, logits=logits_out,
     )
