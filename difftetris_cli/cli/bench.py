@@ -11,6 +11,7 @@ import typer
 from ..experiments.bench import BenchConfig
 from ..planning.diffusion import CONSTRAINTS, RERANKS
 from ..planning.inference import PRECISIONS
+from ..planning.planner_v2 import V2_RERANKS
 from .app import app
 
 _B = BenchConfig()
@@ -24,7 +25,13 @@ def bench_cmd(
     constraint: str = typer.Option(_B.constraint, help=f"{', '.join(CONSTRAINTS)}: "
                                    "feasibility-masked autoregressive sampling, or unmasked "
                                    "decoding."),
-    rerank: str = typer.Option(_B.rerank, help=f"{', '.join(RERANKS)}."),
+    rerank: str = typer.Option(_B.rerank, help=f"{', '.join(V2_RERANKS)} (v1: "
+                               f"{', '.join(RERANKS)})."),
+    futures: int = typer.Option(_B.futures, help="v2: imagined futures per candidate."),
+    gamma: float = typer.Option(_B.gamma, help="v2 --rerank mpc: discount."),
+    baseline: str = typer.Option(_B.baseline, help="Also time this denoiser (a name such as "
+                                 "v1, or a path) on the same states, interleaved, and report "
+                                 "speedup_vs_baseline."),
     alpha: float = typer.Option(_B.alpha, help="Hybrid weight of the z-scored critic."),
     decisions: int = typer.Option(_B.decisions, help="Bench states (decisions timed per method)."),
     sequential_decisions: int = typer.Option(
@@ -58,7 +65,8 @@ def bench_cmd(
     cfg = BenchConfig(K=K, H=H, S=S, constraint=constraint, rerank=rerank, alpha=alpha,
                       decisions=decisions, sequential_decisions=sequential_decisions,
                       sequential=sequential, threads=threads, seed=seed, denoiser=denoiser,
-                      dqn=dqn, precision=precision, compile=compile)
+                      dqn=dqn, precision=precision, compile=compile, baseline=baseline,
+                      futures=futures, gamma=gamma)
     cfg.validate()
     results = run_grid(cfg) if grid else [run_bench(cfg)]
     if json_out:

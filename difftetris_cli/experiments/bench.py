@@ -58,13 +58,22 @@ from ..game import engine as T
 from ..game.states import realistic_states as game_states
 from ..planning import diffusion as D
 from ..planning.base import PlannerOptions, PlanState
+from ..planning.checkpoints import read_metadata
 from ..planning.critic import DQNCritic, load_dqn
 from ..planning.denoiser import ROT_MASK, X_MASK, PlanDenoiser, load_denoiser
+from ..planning.denoiser_v2 import PlanModelV2, load_plan_model_v2
 from ..planning.diffusion import CONSTRAINTS, RERANKS
 from ..planning.inference import PRECISIONS, DenoiserRunner
+from ..planning.planner_v2 import (
+    CRITIC_RERANKS,
+    DEFAULT_FUTURES,
+    DEFAULT_GAMMA,
+    V2_RERANKS,
+    PlannerV2,
+)
 from ..planning.sequential import SequentialReference
 from ..planning.timing import NO_TIMER, StageTimer
-from .config import checkpoint_path
+from .config import checkpoint_path, denoiser_arch
 
 PAPER_GRID: tuple[tuple[int, int], ...] = tuple((k, h) for h in (8, 4) for k in (16, 32, 64))
 """The paper's K x H grid: K 16/32/64 at H 8 and 4."""
@@ -88,6 +97,11 @@ class BenchConfig(PlannerOptions):
     warmup: int = 2
     denoiser: str | None = None
     dqn: str | None = None
+    baseline: str | None = None
+    """Another denoiser (a name or a path) timed on the same states, interleaved, for a
+    speed ratio measured in one run (e.g. ``--denoiser v2 --baseline v1``)."""
+    futures: int = DEFAULT_FUTURES
+    gamma: float = DEFAULT_GAMMA
 
     def validate(self) -> None:
         """One ``OptionError`` per bad option."""
@@ -98,7 +112,9 @@ class BenchConfig(PlannerOptions):
         check_int("warmup", self.warmup, 0, 100_000)
         check_int("seed", self.seed, 0)
         check_choice("constraint", self.constraint, CONSTRAINTS)
-        check_choice("rerank", self.rerank, RERANKS)
+        check_choice("rerank", self.rerank, V2_RERANKS)
+        check_int("futures", self.futures, 1, 64)
+        check_float("gamma", self.gamma, 0.0, 1.0)
         check_choice("precision", self.precision, PRECISIONS)
         check_float("alpha", self.alpha, 0.0)
         check_float("tau", self.tau, 0.0, lo_open=True)
@@ -110,9 +126,12 @@ def _note(msg: str) -> None:
 
 
 # ============================================================================ models and states
-def load_bench_denoiser(name_or_path: str | None) -> tuple[PlanDenoiser, str]:
-    """The denoiser to time (a shipped name, a path, or the shipped default) and its file."""
+def load_bench_denoiser(name_or_path: str | None) -> tuple[PlanDenoiser | PlanModelV2, str]:
+    """The denoiser to time (a shipped name, a path, or the shipped default) and its file:
+    a v1 ``PlanDenoiser`` or a v2 ``PlanModelV2``, by the checkpoint's format."""
     path = checkpoint_path(name_or_path, "denoiser")
+    if denoiser_arch(read_metadata(path, "denoiser"), path) == "v2":
+        return load_plan_model_v2(path), path
     model, _ = load_denoiser(path)
     return model.eval(), path
 
@@ -200,9 +219,9 @@ def run_bench(cfg: BenchConfig, model: PlanDenoiser | None = None, critic: Any =
     if cfg.H > model.cfg.horizon:
         raise OptionError("H", f"{cfg.H} exceeds the denoiser's trained horizon "
                                f"{model.cfg.horizon}; use at most {model.cfg.horizon}")
-    if cfg.rerank != "heuristic" and critic is None:
+    if cfg.rerank in CRITIC_RERANKS and critic is None:
         critic, critic_source = load_bench_critic(cfg.dqn)
-    if cfg.rerank == "heuristic":
+    if cfg.rerank not in CRITIC_RERANKS:
         critic, critic_source = None, None
     if states is None:
         states = realistic_states(cfg.decisions, cfg.seed)
@@ -210,9 +229,102 @@ def run_bench(cfg: BenchConfig, model: PlanDenoiser | None = None, critic: Any =
     old_threads = torch.get_num_threads()
     torch.set_num_threads(cfg.threads)
     try:
-        return _measure(cfg, model, critic, states, source, critic_source, progress)
+        if isinstance(model, PlanModelV2):
+            result = _measure_v2(cfg, model, critic, states, source, critic_source, progress)
+        else:
+            if cfg.rerank not in RERANKS:
+                raise OptionError("rerank", f"{cfg.rerank} needs a v2 denoiser")
+            result = _measure(cfg, model, critic, states, source, critic_source, progress)
+        if cfg.baseline is not None:
+            base_cfg = BenchConfig(**{**asdict(cfg), "denoiser": cfg.baseline, "baseline": None,
+                                      "sequential": False})
+            result |= _baseline(base_cfg, result, states, critic, progress)
+        return result
     finally:
         torch.set_num_threads(old_threads)
+
+
+def _baseline(cfg: BenchConfig, result: dict[str, Any], states: list[PlanState], critic: Any,
+              progress: Callable[[str], None] | None) -> dict[str, Any]:
+    """The baseline denoiser's record on the same states; the ratio of the medians."""
+    model, source = load_bench_denoiser(cfg.denoiser)
+    if isinstance(model, PlanModelV2):
+        base = _measure_v2(cfg, model, critic, states, source, None, progress)
+    else:
+        base = _measure(cfg, model, critic, states, source, None, progress)
+    ratio = (base["batched_ms"] / result["batched_ms"]
+             if base["batched_ms"] and result["batched_ms"] else None)
+    return {"baseline": source, "baseline_ms": base["batched_ms"],
+            "speedup_vs_baseline": _round(ratio, 2),
+            "baseline_digest": base["decisions_digest"]}
+
+
+def _measure_v2(cfg: BenchConfig, model: PlanModelV2, critic: Any, states: list[PlanState],
+                source: str | None, critic_source: str | None,
+                progress: Callable[[str], None] | None) -> dict[str, Any]:
+    """``PlannerV2.plan`` timed on every state (after ``warmup`` untimed calls), with the
+    breakdown from its stage timers (``forward``: the sampler, model and engine steps
+    inside it; ``scoring``: leaf scores, critic, rerank). v2 has no one-candidate-at-a-time
+    reference and no separate forward floor (its passes are the cached steps)."""
+    planner = PlannerV2(model, K=cfg.K, H=cfg.H, tau=cfg.tau, constraint=cfg.constraint,
+                        rerank=cfg.rerank, alpha=cfg.alpha, death_penalty=cfg.death_penalty,
+                        critic=critic, futures=cfg.futures, gamma=cfg.gamma)
+    n = len(states)
+    for i in range(min(cfg.warmup, n)):
+        planner.start_episode(cfg.seed, i)
+        planner.plan(states[i])
+    batched: list[float] = []
+    chosen: dict[int, tuple[int, int]] = {}
+    parts = {k: 0.0 for k in BREAKDOWN_KEYS}
+    for i in range(n):
+        planner.start_episode(cfg.seed, i)
+        t0 = time.perf_counter()
+        d = planner.plan(states[i])
+        batched.append((time.perf_counter() - t0) * 1e3)
+        chosen[i] = (d.action, d.chosen)
+        timer = StageTimer()
+        planner.timer = timer
+        planner.start_episode(cfg.seed, i)
+        t0 = time.perf_counter()
+        planner.plan(states[i])
+        total = time.perf_counter() - t0
+        planner.timer = NO_TIMER
+        for k in BREAKDOWN_KEYS[:-1]:
+            parts[k] += timer.stages.get(k, 0.0) * 1e3
+        parts["bookkeeping"] += (total - sum(timer.stages.values())) * 1e3
+    batched_ms = _median(batched)
+    total_parts = sum(parts.values())
+    scale = batched_ms / total_parts if total_parts > 0 else 0.0
+    result = {
+        "K": cfg.K, "H": cfg.H, "constraint": cfg.constraint, "rerank": cfg.rerank,
+        "arch": "v2", "futures": planner.M,
+        "batched_ms": _round(batched_ms), "sequential_ms": None, "forward_ms": None,
+        "speedup": None, "overhead": None,
+        "breakdown": {k: _round(v * scale) for k, v in parts.items()},
+        "decisions": n, "sequential_decisions": 0,
+        "decisions_digest": hashlib.sha256(
+            json.dumps([chosen[i] for i in range(n)]).encode()).hexdigest()[:16],
+        "precision": "fp32", "compile": False, "compiled": False,
+        "batched_p90_ms": _round(float(np.percentile(batched, 90))),
+        "row_hours": _round(estimate_table_hours({"row": batched_ms}, workers=2), 2),
+        "threads": cfg.threads, "torch": torch.__version__, "cpu_count": os.cpu_count(),
+        "cpu": cpu_name(), "denoiser": source, "critic": critic_source,
+    }
+    if progress is not None:
+        progress(f"bench v2 K={cfg.K} H={cfg.H} {cfg.constraint}/{cfg.rerank}: "
+                 f"{result['batched_ms']} ms per decision")
+    return result
+
+
+def cpu_name() -> str | None:
+    """The CPU's model name (``/proc/cpuinfo``), for speed figures that name their CPU."""
+    try:
+        for line in open("/proc/cpuinfo", encoding="utf-8"):
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        return None
+    return None
 
 
 def _measure(cfg: BenchConfig, model: PlanDenoiser, critic: Any, states: list[PlanState],
@@ -348,7 +460,8 @@ def _measure(cfg: BenchConfig, model: PlanDenoiser, critic: Any, states: list[Pl
         "batched_p90_ms": _round(float(np.percentile(batched, 90))),
         "row_hours": _round(estimate_table_hours({"row": batched_ms}, workers=2), 2),
         "S": cfg.S, "threads": cfg.threads, "torch": torch.__version__,
-        "cpu_count": os.cpu_count(), "denoiser": source, "critic": critic_source,
+        "cpu_count": os.cpu_count(), "cpu": cpu_name(), "denoiser": source,
+        "critic": critic_source,
     }
     if progress is not None:
         progress(f"bench {label}: batched {result['batched_ms']} ms, forward "
@@ -364,7 +477,7 @@ def run_grid(cfg: BenchConfig, grid: Sequence[tuple[int, int]] = PAPER_GRID,
     """
     model, source = load_bench_denoiser(cfg.denoiser)
     critic, critic_source = (None, None)
-    if cfg.rerank != "heuristic":
+    if cfg.rerank in CRITIC_RERANKS:
         critic, critic_source = load_bench_critic(cfg.dqn)
     states = realistic_states(cfg.decisions, cfg.seed)
     out = []
