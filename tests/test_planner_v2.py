@@ -154,3 +154,29 @@ def test_constraint_none_makes_infeasible_plans_unusable(tmp_path, capsys, v2_pa
     assert all(m == 0.0 for m in masks)
     for rs, n_usable in rows:
         assert np.isfinite(np.frombuffer(rs, "<f4")).sum() == n_usable
+
+
+def test_sampler_eltetris_terms_match_a_replay_of_every_plan(v2_path):
+    """The El-Tetris placement terms the sampler sums equal a separate replay's."""
+    from difftetris_cli.planning.sampler_v2 import sample_plans_v2
+    from difftetris_cli.planning.scoring import replay
+
+    model = load_plan_model_v2(v2_path)
+    from difftetris_cli.game.expert import expert_scores
+
+    game = T.TetrisGame(3, 0, 40)
+    for _ in range(15):  # a mid-game board
+        game.step(expert_scores(game.rows, game.piece, game.next_piece).action)
+    futures = np.random.default_rng(1).integers(7, size=(3, 4))
+    plans = sample_plans_v2(model, game.rows, game.piece, game.next_piece, 12, 4, 1.0,
+                            np.random.default_rng(2), futures, eltetris=True)
+    K, M = plans.leaf_terms.shape
+    seq = np.concatenate([np.full((M, 1), game.piece), np.full((M, 1), game.next_piece),
+                          futures], axis=1)
+    pieces = np.repeat(seq[None, :, :5], K, axis=0).reshape(K * M, -1)
+    r = replay(game.rows, plans.future_actions.reshape(K * M, 4), pieces)
+    ok = plans.leaf_usable.reshape(-1) & np.repeat(plans.exists, M)
+    np.testing.assert_allclose(plans.leaf_terms.reshape(-1)[ok], r.eltetris_terms[ok])
+    np.testing.assert_array_equal(plans.leaf_rows.reshape(K * M, -1)[ok], r.rows[ok])
+    np.testing.assert_array_equal(plans.leaf_lines.reshape(-1)[ok], r.lines[ok])
+    assert ok.sum() > 10

@@ -34,12 +34,13 @@ import numpy as np
 
 from ..errors import OptionError
 from ..game import engine as T
+from ..game.expert import eltetris_board_terms
 from .base import Decision, PlanState, decision_regret
 from .critic import NO_MOVE_VALUE
 from .denoiser_v2 import PlanModelV2
 from .diffusion import zscore
 from .sampler_v2 import sample_plans_v2
-from .scoring import eltetris_leaf_scores, mpc_values, replay
+from .scoring import mpc_values, replay
 from .timing import NO_TIMER, NullTimer, StageTimer
 
 V2_RERANKS = ("heuristic", "dqn", "hybrid", "eltetris", "mpc")
@@ -97,7 +98,8 @@ class PlannerV2:
         with timer.stage("forward"):
             plans = sample_plans_v2(self.model, state.rows, state.piece, state.next_piece,
                                     self.K, self.H, self.tau, self.rng, futures,
-                                    masked=self.constraint == "mask")
+                                    masked=self.constraint == "mask",
+                                    eltetris=self.rerank_mode == "eltetris")
         with timer.stage("scoring"):
             rollout, critic_value = self._score(state, plans, futures)
             chosen = self._choose(rollout, critic_value, plans)
@@ -118,14 +120,15 @@ class PlannerV2:
         K, M = self.K, plans.leaf_rows.shape[1]
         usable = plans.usable
         leaf_rows = plans.leaf_rows.reshape(K * M, T.ROWS)
-        if self.rerank_mode in ("eltetris", "mpc"):
+        if self.rerank_mode == "mpc":  # the critic's reward along the plan: replay it
             seq = np.concatenate([np.full((M, 1), state.piece), np.full((M, 1), state.next_piece),
                                   futures], axis=1)  # (M, >= H+1)
             pieces = np.repeat(seq[None, :, : self.H + 1], K, axis=0).reshape(K * M, -1)
             r = replay(state.rows, plans.future_actions.reshape(K * M, self.H), pieces,
                        self.gamma, self.critic_reward)
-        if self.rerank_mode == "eltetris":
-            per = eltetris_leaf_scores(r, self.death_penalty).reshape(K, M)
+        if self.rerank_mode == "eltetris":  # the sampler summed the placement terms
+            per = (plans.leaf_terms.reshape(-1) + eltetris_board_terms(leaf_rows)
+                   - self.death_penalty * plans.leaf_dead.reshape(-1)).reshape(K, M)
         else:
             per = T.heuristic_score_rows(leaf_rows, plans.leaf_lines.reshape(-1),
                                          plans.leaf_dead.reshape(-1),

@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from ..game import engine as T
+from ..game.expert import placement_terms
 from .denoiser_v2 import KVCache, PlanModelV2
 
 
@@ -55,6 +56,18 @@ class PlansV2:
     forward_rows: int  # token rows through the model (the condition and first token: 2)
     forward_calls: int  # model calls (start_first + steps)
     logits: np.ndarray | None = None  # (K, M, H, 40) float32 cached logits, NaN where not run
+    leaf_terms: np.ndarray | None = None  # (K, M) El-Tetris placement terms (``eltetris``)
+
+
+def _place(rows: np.ndarray, pieces: np.ndarray, actions: np.ndarray):
+    """``engine.place_rows`` with a zero El-Tetris term (the plain simulation)."""
+    new, lines, over = T.place_rows(rows, pieces, actions)
+    return new, lines, over, 0.0
+
+
+def _place_with_terms(rows: np.ndarray, pieces: np.ndarray, actions: np.ndarray):
+    """The placement and its El-Tetris terms (``game.expert.placement_terms``)."""
+    return placement_terms(rows, pieces, actions)
 
 
 COMPACT = 0.75
@@ -126,7 +139,8 @@ def _check(model: PlanModelV2, rows: np.ndarray, piece: int, next_piece: int, K:
 
 def sample_plans_v2(model: PlanModelV2, rows: np.ndarray, piece: int, next_piece: int, K: int,
                     H: int, tau: float, rng: np.random.Generator, futures: np.ndarray,
-                    masked: bool = True, keep_logits: bool = False) -> PlansV2:
+                    masked: bool = True, keep_logits: bool = False,
+                    eltetris: bool = False) -> PlansV2:
     """K distinct candidate plans of length H for board ``rows (1,20)``, pieces c, n.
 
     ``futures (M, F)`` int, ``F >= max(H-2, 0)``: the imagined pieces. Future m's piece
@@ -156,8 +170,12 @@ def sample_plans_v2(model: PlanModelV2, rows: np.ndarray, piece: int, next_piece
     infeasible action makes the plan unusable under that future (``leaf_usable``) and the
     whole candidate unusable (``usable``); it is not simulated further. With ``masked``,
     every sampled action is feasible. ``keep_logits``: also return the cached logits of
-    every position run (for tests).
+    every position run (for tests). ``eltetris``: place through
+    ``game.expert.placement_terms`` and return in ``leaf_terms`` the sum of every
+    placement's El-Tetris terms (landing height, eroded cells), so an El-Tetris rerank
+    needs no second simulation.
     """
+    place = _place_with_terms if eltetris else _place
     rows = np.asarray(rows, dtype=np.int32).reshape(-1, T.ROWS)
     futures = np.asarray(futures, dtype=np.int64)
     if futures.ndim == 1:
@@ -181,6 +199,7 @@ def sample_plans_v2(model: PlanModelV2, rows: np.ndarray, piece: int, next_piece
     p_dead = np.zeros(K, dtype=bool)
     p_logp = np.full(K, -np.inf)
     p_gumbel = np.full(K, -np.inf)
+    p_terms = np.zeros(K, dtype=np.float64)
     logits_out = np.full((K, M, H, A), np.nan, dtype=np.float32) if keep_logits else None
     masked_sum, masked_n = 0, 0
     calls, n_rows = 1, 2  # start_first: the condition and the first token, one row
@@ -203,8 +222,9 @@ def sample_plans_v2(model: PlanModelV2, rows: np.ndarray, piece: int, next_piece
     lines1 = np.zeros(b1, dtype=np.int64)
     over1 = np.zeros(b1, dtype=bool)
     ok_i = np.flatnonzero(ok1)
-    rows1[ok_i], lines1[ok_i], over1[ok_i] = T.place_rows(rows1[ok_i], np.full(ok_i.size, piece),
-                                                          a1[ok_i])
+    terms1 = np.zeros(b1, dtype=np.float64)
+    rows1[ok_i], lines1[ok_i], over1[ok_i], terms1[ok_i] = place(
+        rows1[ok_i], np.full(ok_i.size, piece), a1[ok_i])
     feas_n = T.valid_mask_rows(rows1, np.full(b1, next_piece))  # (B1, 40)
     dead1 = ok1 & (over1 | ~feas_n.any(axis=1))
 
@@ -214,6 +234,7 @@ def sample_plans_v2(model: PlanModelV2, rows: np.ndarray, piece: int, next_piece
         actions[:n_k, 0] = a1
         usable[:n_k] = ok1
         p_rows[:n_k], p_lines[:n_k], p_dead[:n_k] = rows1, lines1, dead1
+        p_terms[:n_k] = terms1
         p_logp[:n_k], p_gumbel[:n_k] = phi1, gb1
         if keep_logits:
             logits_out[:n_k, :, 0] = l1[0]
@@ -250,16 +271,17 @@ def sample_plans_v2(model: PlanModelV2, rows: np.ndarray, piece: int, next_piece
         p_gumbel[:n_k] = pool.ravel()[top]
         p_logp[:n_k] = np.where(child, phi2[parent, act], phi1[parent])
         p_rows[:n_k], p_lines[:n_k] = rows1[parent], lines1[parent]
+        p_terms[:n_k] = terms1[parent]
         p_dead[:n_k] = dead1[parent]
         usable[:n_k] = ok1[parent]
         # place the second piece for the children (feasible ones, when unmasked)
         ok2 = child & feas_n[parent, act]
         usable[:n_k] &= ~(child & ~ok2)
         c_i = np.flatnonzero(ok2)
-        new, nl, over2 = T.place_rows(rows1[parent[c_i]], np.full(c_i.size, next_piece),
-                                      act[c_i])
+        new, nl, over2, tm = place(rows1[parent[c_i]], np.full(c_i.size, next_piece), act[c_i])
         p_rows[c_i] = new
         p_lines[c_i] += nl
+        p_terms[c_i] += tm
         p_dead[c_i] = over2
         row_of_beam = np.full(b1, -1, dtype=np.int64)  # beam -> its row in cache2 / l2
         row_of_beam[expand] = np.arange(e)
@@ -277,6 +299,7 @@ def sample_plans_v2(model: PlanModelV2, rows: np.ndarray, piece: int, next_piece
     m_of = np.tile(np.arange(M), tail_k.size)
     t_rows = p_rows[k_of].copy()
     t_lines = p_lines[k_of].copy()
+    t_terms = p_terms[k_of].copy()
     t_dead = np.zeros(r, dtype=bool)
     t_usable = np.ones(r, dtype=bool)
     t_acts = np.full((r, H - L), -1, dtype=np.int64)
@@ -316,9 +339,10 @@ def sample_plans_v2(model: PlanModelV2, rows: np.ndarray, piece: int, next_piece
             ok = feas[np.arange(live.size), a]
             t_usable[live[~ok]] = False
             live, a = live[ok], a[ok]
-        new, nl, over = T.place_rows(t_rows[live], pcs[live], a)
+        new, nl, over, tm = place(t_rows[live], pcs[live], a)
         t_rows[live] = new
         t_lines[live] += nl
+        t_terms[live] += tm
         t_dead[live[over]] = True
         prev[live] = a
     if seq.shape[1] > H:  # the piece after the plan is given: it must have a place
@@ -329,11 +353,13 @@ def sample_plans_v2(model: PlanModelV2, rows: np.ndarray, piece: int, next_piece
     # ---- leaves: the prefix's values, overwritten by the tails that ran
     leaf_rows = np.repeat(p_rows[:, None], M, axis=1)
     leaf_lines = np.repeat(p_lines[:, None], M, axis=1)
+    leaf_terms = np.repeat(p_terms[:, None], M, axis=1)
     leaf_dead = np.repeat(p_dead[:, None], M, axis=1)
     leaf_usable = np.repeat(usable[:, None], M, axis=1)
     future_actions = np.repeat(actions[:, None], M, axis=1)
     leaf_rows[k_of, m_of] = t_rows
     leaf_lines[k_of, m_of] = t_lines
+    leaf_terms[k_of, m_of] = t_terms
     leaf_dead[k_of, m_of] = t_dead
     leaf_usable[k_of, m_of] = t_usable
     future_actions[k_of, m_of, L:] = t_acts
@@ -342,6 +368,7 @@ def sample_plans_v2(model: PlanModelV2, rows: np.ndarray, piece: int, next_piece
         actions=future_actions[:, 0].copy(), exists=exists, usable=usable, prefix_rows=p_rows,
         prefix_lines=p_lines, prefix_dead=p_dead, leaf_rows=leaf_rows, leaf_lines=leaf_lines,
         leaf_dead=leaf_dead, leaf_usable=leaf_usable, leaf_pieces=leaf_pieces,
+        leaf_terms=leaf_terms,
         future_actions=future_actions, prefix_logp=p_logp, prefix_gumbel=p_gumbel,
         masked_fraction=masked_sum / masked_n if masked_n else 0.0,
         forward_rows=n_rows, forward_calls=calls, logits=logits_out,
@@ -366,4 +393,5 @@ def _empty(actions: np.ndarray, exists: np.ndarray, usable: np.ndarray, p_rows: 
         leaf_pieces=leaf_pieces, future_actions=np.full((K, M, H), -1, np.int64),
         prefix_logp=np.full(K, -np.inf), prefix_gumbel=np.full(K, -np.inf),
         masked_fraction=1.0, forward_rows=0, forward_calls=0, logits=logits_out,
+        leaf_terms=np.zeros((K, M), np.float64),
     )
