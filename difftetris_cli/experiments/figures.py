@@ -36,7 +36,8 @@ K_SCALING_LABELS = ("Mask + Heur (K=16)", "Mask + Heur (K=32)", "Mask + Heur")
 FIGURE_NAMES = ("masking_effect.png", "compute_frontier.png", "k_scaling.png")
 DPI = 120
 
-_RERANK_COLORS = {"heuristic": "#1f77b4", "dqn": "#d62728", "hybrid": "#9467bd"}
+_RERANK_COLORS = {"heuristic": "#1f77b4", "dqn": "#d62728", "hybrid": "#9467bd",
+                  "eltetris": "#ff7f0e", "mpc": "#8c564b"}
 
 
 def figure_rows(registry: Registry, runs: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -46,8 +47,72 @@ def figure_rows(registry: Registry, runs: Sequence[dict[str, Any]]) -> list[dict
         row = TB.run_row(registry, run)
         scores = TB.episodes_frame(registry, run["run_id"])["score"].to_numpy(dtype=np.float64)
         row["pct_ci_low"], row["pct_ci_high"] = ST.bootstrap_ci(100.0 * (scores > 0))
+        row["arch"] = run_arch(run)
         rows.append(row)
     return rows
+
+
+def run_arch(run: dict[str, Any]) -> str:
+    """``v2`` for a run of the v2 denoiser (by its config's name or its label), else ``v1``."""
+    import json
+
+    try:
+        cfg = json.loads(run.get("config") or "{}")
+    except ValueError:
+        cfg = {}
+    if cfg.get("denoiser") == "v2" or (run.get("label") or "").startswith("v2"):
+        return "v2"
+    return "v1"
+
+
+LABEL_OFFSETS = [(dx * r, dy * r) for r in (1, 2, 3, 4.5, 6, 8)
+                 for dx, dy in ((1, 1), (1, -1), (-1, 1), (-1, -1), (1, 0), (-1, 0), (0, 1),
+                                (0, -1))]
+"""Offsets (points, times the radius) tried in turn for a label, nearest first."""
+
+
+def place_labels(ax, points: Sequence[tuple[float, float]], texts: Sequence[str],
+                 fontsize: float = 7) -> list:
+    """Annotate each point with its text where the text overlaps no label placed before it
+    and no other point (greedy, nearest free offset first; a thin leader line when the
+    label had to move away). Returns the annotations."""
+    fig = ax.figure
+    renderer = fig.canvas.get_renderer()
+    disp = ax.transData.transform(np.asarray(points, dtype=np.float64))
+    placed: list = []
+    out = []
+    scale = fig.dpi / 72.0
+    frame = ax.get_window_extent(renderer)
+    for (px, py), text, (x, y) in zip(disp, texts, points, strict=True):
+        best = None
+        for dx, dy in LABEL_OFFSETS:
+            ann = ax.annotate(text, (x, y), xytext=(dx * 6, dy * 6), textcoords="offset points",
+                              fontsize=fontsize, ha="left" if dx >= 0 else "right",
+                              va="bottom" if dy >= 0 else "top")
+            box = ann.get_window_extent(renderer).expanded(1.05, 1.15)
+            hits_label = any(box.overlaps(b) for b in placed)
+            hits_point = any(box.contains(qx, qy) for qx, qy in disp)
+            inside = (frame.x0 <= box.x0 and box.x1 <= frame.x1 and frame.y0 <= box.y0
+                      and box.y1 <= frame.y1)
+            if inside and not hits_label and not hits_point:
+                best = (ann, box, dx, dy)
+                break
+            ann.remove()
+        if best is None:  # crowded: the nearest offset, overlapping
+            dx, dy = LABEL_OFFSETS[0]
+            ann = ax.annotate(text, (x, y), xytext=(dx * 6, dy * 6), textcoords="offset points",
+                              fontsize=fontsize)
+            best = (ann, ann.get_window_extent(renderer), dx, dy)
+        ann, box, dx, dy = best
+        if max(abs(dx), abs(dy)) * 6 * scale > 20:
+            ax.plot([x, ax.transData.inverted().transform((px + dx * 6 * scale,
+                                                            py + dy * 6 * scale))[0]],
+                    [y, ax.transData.inverted().transform((px + dx * 6 * scale,
+                                                            py + dy * 6 * scale))[1]],
+                    lw=0.5, color="0.6", zorder=1)
+        placed.append(box)
+        out.append(ann)
+    return out
 
 
 def _new_figure(ncols: int, width: float = 10.0, height: float = 4.2) -> tuple[Figure, list]:
@@ -150,25 +215,41 @@ def compute_frontier(rows: Sequence[dict[str, Any]], path: Path) -> Path:
             continue
         ms = [r["ms_per_decision"] for r in usable]
         ys = [r[key] for r in usable]
+        front = pareto_front(ms, ys)
+        # the frontier as a step line under the points: each frontier run is best until
+        # a faster one is no better
+        fx = [ms[i] for i in front]
+        fy = [ys[i] for i in front]
+        ax.step(fx, fy, where="post", color="#2ca02c", lw=2.2, alpha=0.8, zorder=2)
+        ax.plot(fx, fy, "o", ms=13, mfc="none", mec="#2ca02c", mew=1.5, zorder=2)
         for r, x, y in zip(usable, ms, ys, strict=True):
             marker = "x" if r.get("constraint") == "none" else "o"
+            hollow = r.get("arch", "v1") == "v1" and marker == "o"
             ax.errorbar([x], [y], yerr=np.array([_err(r, key, lo, hi)]).T, fmt=marker,
-                        color=_color(r), capsize=4, markersize=7)
-            ax.annotate(FM.display_name(r), (x, y), xytext=(5, 5), textcoords="offset points",
-                        fontsize=7)
-        front = pareto_front(ms, ys)
-        ax.plot([ms[i] for i in front], [ys[i] for i in front], "--", color="0.3", lw=1.2)
+                        color=_color(r), capsize=4, markersize=7, zorder=3,
+                        mfc="white" if hollow else _color(r))
         ax.set_xscale("log")
         ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
         ax.xaxis.set_minor_formatter(FuncFormatter(_minor_tick))
         ax.tick_params(axis="x", which="minor", labelsize=7)
         ax.set_xlabel("ms per decision (log scale)")
         ax.grid(alpha=0.3, which="both")
+        if len(usable) > 1:
+            span = max(ms) / min(ms)
+            ax.set_xlim(min(ms) / span ** 0.15, max(ms) * span ** 0.15)
+        lo_y, hi_y = ax.get_ylim()
+        ax.set_ylim(lo_y, hi_y + 0.12 * (hi_y - lo_y))  # headroom for labels at the top
+        place_labels(ax, list(zip(ms, ys, strict=True)), [FM.display_name(r) for r in usable])
         reranks = sorted({r.get("rerank") or "" for r in usable})
-        handles = [Line2D([], [], ls="--", color="0.3", label="Pareto frontier")]
+        handles = [Line2D([], [], ls="-", lw=2.2, color="#2ca02c", label="Pareto frontier")]
         handles += [Line2D([], [], ls="", marker="o", color=_RERANK_COLORS.get(rr, "#7f7f7f"),
                            label=rr or "other") for rr in reranks]
-        ax.legend(handles=handles, loc="best", fontsize=8)
+        archs = sorted({r.get("arch", "v1") for r in usable})
+        if len(archs) > 1:
+            handles += [Line2D([], [], ls="", marker="o", color="0.4", mfc="white",
+                               label="v1 (hollow)"),
+                        Line2D([], [], ls="", marker="o", color="0.4", label="v2 (filled)")]
+        ax.legend(handles=handles, loc="best", fontsize=7)
     fig.suptitle("Compute-quality frontier (marker x: --constraint none, o: mask; "
                  "error bars: 95% bootstrap CI)", fontsize=10)
     fig.tight_layout()
