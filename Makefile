@@ -7,12 +7,15 @@ DB      ?= runs.db
 EPISODES ?= 100
 SEED    ?= 0
 WORKERS ?= 1
+BACKEND ?= local
+RAY_ADDRESS ?=
 MAX_STEPS ?= 2000
 FLAGS   ?=
 DATA    ?= data/teacher.npz
 PIPEDB  ?= data/pipeline.db
 
 .PHONY: install test eval lint data denoiser dqn table figures smoke docs-table bench clean \
+	data-v2 denoiser-v2 table-v2 \
 	row-nomask-heur row-mask-heur row-mask-heur-k16 row-mask-heur-k32 row-mask-heur-h4 \
 	row-mask-dqn-h8 row-mask-dqn-h4 row-mask-hybrid
 
@@ -22,7 +25,7 @@ $(BIN)/python:
 	$(BIN)/pip install -q torch==2.13.0
 
 $(VENV)/.installed: $(BIN)/python pyproject.toml
-	$(BIN)/pip install -q -e '.[dev]'
+	$(BIN)/pip install -q -e '.[dev,ray]'
 	touch $@
 
 install: $(VENV)/.installed
@@ -50,32 +53,80 @@ denoiser: install
 dqn: install
 	$(DT) train-dqn --out difftetris_cli/weights/dqn.safetensors --db $(PIPEDB)
 
+# v2 (issue 12): El-Tetris teacher, every episode kept (all 150 reach the 2000 cap), windows
+# with the piece of every position; the piece-aware causal plan model trained on them.
+DATA_V2 ?= data/teacher_v2.npz
+data-v2: install
+	mkdir -p data
+	$(DT) gen-data --episodes 150 --variant loose --top-pct 100 --horizon 8 --expert-eval eltetris \
+		--seed 0 --workers 2 --out $(DATA_V2) --db $(PIPEDB)
+
+denoiser-v2: install
+	$(DT) train-denoiser --arch v2 --data $(DATA_V2) --out difftetris_cli/weights/denoiser_v2.safetensors \
+		--epochs 8 --batch-size 512 --lr 1e-3 --threads 2 --seed 0 --db $(PIPEDB)
+
 # ---------------------------------------------------------------- the eight rows (DESIGN §8)
+# BACKEND=ray [RAY_ADDRESS=host:port|auto] plays the episodes on Ray (docs/cluster.md).
 ROW = $(DT) eval --episodes $(EPISODES) --seed $(SEED) --workers $(WORKERS) --max-steps $(MAX_STEPS) \
-	--S 8 --tau 1.0 --db $(DB) $(FLAGS)
+	--S 8 --tau 1.0 --backend $(BACKEND) $(if $(RAY_ADDRESS),--address $(RAY_ADDRESS)) --db $(DB) \
+	$(FLAGS)
+
+# The paper's rows pin the paper's denoiser (v1), whatever eval's default is.
+ROW_V1 = $(ROW) --denoiser v1
 
 row-nomask-heur: install
-	$(ROW) --constraint none --rerank heuristic --H 8 --K 64 --label "No Mask + Heur"
+	$(ROW_V1) --constraint none --rerank heuristic --H 8 --K 64 --label "No Mask + Heur"
 row-mask-heur: install
-	$(ROW) --constraint mask --rerank heuristic --H 8 --K 64 --label "Mask + Heur"
+	$(ROW_V1) --constraint mask --rerank heuristic --H 8 --K 64 --label "Mask + Heur"
 row-mask-heur-k16: install
-	$(ROW) --constraint mask --rerank heuristic --H 8 --K 16 --label "Mask + Heur (K=16)"
+	$(ROW_V1) --constraint mask --rerank heuristic --H 8 --K 16 --label "Mask + Heur (K=16)"
 row-mask-heur-k32: install
-	$(ROW) --constraint mask --rerank heuristic --H 8 --K 32 --label "Mask + Heur (K=32)"
+	$(ROW_V1) --constraint mask --rerank heuristic --H 8 --K 32 --label "Mask + Heur (K=32)"
 row-mask-heur-h4: install
-	$(ROW) --constraint mask --rerank heuristic --H 4 --K 64 --label "Mask + Heur (H=4)"
+	$(ROW_V1) --constraint mask --rerank heuristic --H 4 --K 64 --label "Mask + Heur (H=4)"
 row-mask-dqn-h8: install
-	$(ROW) --constraint mask --rerank dqn --H 8 --K 64 --label "Mask + DQN (H=8)"
+	$(ROW_V1) --constraint mask --rerank dqn --H 8 --K 64 --label "Mask + DQN (H=8)"
 row-mask-dqn-h4: install
-	$(ROW) --constraint mask --rerank dqn --H 4 --K 64 --label "Mask + DQN (H=4)"
+	$(ROW_V1) --constraint mask --rerank dqn --H 4 --K 64 --label "Mask + DQN (H=4)"
 row-mask-hybrid: install
-	$(ROW) --constraint mask --rerank hybrid --alpha 0.05 --H 8 --K 64 --label "Mask + Hybrid"
+	$(ROW_V1) --constraint mask --rerank hybrid --alpha 0.05 --H 8 --K 64 --label "Mask + Hybrid"
 
 ROWS := row-nomask-heur row-mask-heur row-mask-heur-k16 row-mask-heur-k32 row-mask-heur-h4 \
 	row-mask-dqn-h8 row-mask-dqn-h4 row-mask-hybrid
 
 table: $(ROWS)
 	$(DT) report --db $(DB) --format markdown
+
+# ---------------------------------------------------------------- the same eight on v2 (issue 12)
+# v2 decodes the known pieces by beam search without replacement and scores each candidate in
+# expectation over FUTURES imagined futures; `none` turns the feasibility mask off (an
+# infeasible sampled action makes a plan unusable). The labels say v2.
+FUTURES ?= 2
+ROW_V2 = $(ROW) --denoiser v2 --futures $(FUTURES)
+
+row-v2-nomask-heur: install
+	$(ROW_V2) --constraint none --rerank heuristic --H 8 --K 64 --label "v2 No Mask + Heur"
+row-v2-mask-heur: install
+	$(ROW_V2) --constraint mask --rerank heuristic --H 8 --K 64 --label "v2 Mask + Heur"
+row-v2-mask-heur-k16: install
+	$(ROW_V2) --constraint mask --rerank heuristic --H 8 --K 16 --label "v2 Mask + Heur (K=16)"
+row-v2-mask-heur-k32: install
+	$(ROW_V2) --constraint mask --rerank heuristic --H 8 --K 32 --label "v2 Mask + Heur (K=32)"
+row-v2-mask-heur-h4: install
+	$(ROW_V2) --constraint mask --rerank heuristic --H 4 --K 64 --label "v2 Mask + Heur (H=4)"
+row-v2-mask-dqn-h8: install
+	$(ROW_V2) --constraint mask --rerank dqn --H 8 --K 64 --label "v2 Mask + DQN (H=8)"
+row-v2-mask-dqn-h4: install
+	$(ROW_V2) --constraint mask --rerank dqn --H 4 --K 64 --label "v2 Mask + DQN (H=4)"
+row-v2-mask-hybrid: install
+	$(ROW_V2) --constraint mask --rerank hybrid --alpha 0.05 --H 8 --K 64 --label "v2 Mask + Hybrid"
+
+ROWS_V2 := row-v2-nomask-heur row-v2-mask-heur row-v2-mask-heur-k16 row-v2-mask-heur-k32 \
+	row-v2-mask-heur-h4 row-v2-mask-dqn-h8 row-v2-mask-dqn-h4 row-v2-mask-hybrid
+
+.PHONY: $(ROWS_V2)
+table-v2: $(ROWS_V2)
+	$(DT) report --db $(DB) --format markdown --all
 
 figures: install
 	$(DT) report --db $(DB) --figures docs/figures
