@@ -18,6 +18,7 @@ except ImportError:  # pragma: no cover - older typer
 
 from ..errors import OptionError, UserError
 from ..experiments.registry import DEFAULT_DB  # noqa: F401  (the --db default of every command)
+from ..planning.device import DEVICES
 
 app = typer.Typer(
     name="difftetris",
@@ -29,6 +30,13 @@ app = typer.Typer(
 )
 
 DB_HELP = "Run registry (SQLite). Created if missing."
+DEVICE_HELP = (f"Torch device of the networks ({', '.join(DEVICES)}; auto: cuda, else mps, "
+               "else cpu); one this machine lacks is refused before anything is written. "
+               "Kept in the run's config, out of its hash (like --threads). cpu is the "
+               "reference: the same bits at any thread count; cuda/mps run other "
+               "kernels, so float results (and then decisions or trained weights) may "
+               "differ: compare records within one device (docs/device.md).")
+"""``--device`` of eval, bench, train-denoiser and train-dqn (choices: ``DEVICES``)."""
 
 
 def _check_out_path(out: str) -> Path:

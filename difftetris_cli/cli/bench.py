@@ -12,7 +12,7 @@ from ..experiments.bench import BenchConfig
 from ..planning.diffusion import CONSTRAINTS, RERANKS
 from ..planning.inference import PRECISIONS
 from ..planning.planner_v2 import V2_RERANKS
-from .app import app
+from .app import DEVICE_HELP, app
 
 _B = BenchConfig()
 
@@ -40,6 +40,7 @@ def bench_cmd(
     sequential: bool = typer.Option(_B.sequential, "--sequential/--no-sequential",
                                     help="Time the sequential reference (speedup)."),
     threads: int = typer.Option(_B.threads, help="Torch threads (torch.set_num_threads)."),
+    device: str = typer.Option(_B.device, help=DEVICE_HELP),
     seed: int = typer.Option(_B.seed, help="Seed of the bench states and the planner's draws."),
     denoiser: str = typer.Option(_B.denoiser, help="Denoiser checkpoint: a shipped name "
                                  "(v1, v2) or a path (default: the shipped default)."),
@@ -66,7 +67,7 @@ def bench_cmd(
                       decisions=decisions, sequential_decisions=sequential_decisions,
                       sequential=sequential, threads=threads, seed=seed, denoiser=denoiser,
                       dqn=dqn, precision=precision, compile=compile, baseline=baseline,
-                      futures=futures, gamma=gamma)
+                      futures=futures, gamma=gamma, device=device)
     cfg.validate()
     results = run_grid(cfg) if grid else [run_bench(cfg)]
     if json_out:

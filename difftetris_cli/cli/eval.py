@@ -17,7 +17,7 @@ from ..game.expert import EXPERT_EVALS
 from ..planning.diffusion import CONSTRAINTS, RERANKS
 from ..planning.inference import PRECISIONS
 from ..planning.planner_v2 import V2_RERANKS
-from .app import DB_HELP, DEFAULT_DB, app
+from .app import DB_HELP, DEFAULT_DB, DEVICE_HELP, app
 
 _E = EvalConfig()
 
@@ -72,9 +72,11 @@ def eval_cmd(
                                 "this machine's process pool, or Ray tasks on a cluster "
                                 "(pip install -e '.[ray]'; see docs/cluster.md). Records are "
                                 "identical either way."),
-    address: str = typer.Option(_E.address, help="Ray cluster address for --backend ray "
-                                "(host:port, ray://host:port or auto; default: start Ray on "
-                                "this machine)."),
+    address: str = typer.Option(_E.address, help="Ray cluster for --backend ray (host:port, "
+                                "ray://host:port or auto; default: $RAY_ADDRESS, else the "
+                                "cluster `ray start` began on this machine, else a new Ray "
+                                "instance here)."),
+    device: str = typer.Option(_E.device, help=DEVICE_HELP),
     resume: str = typer.Option(None, help="Continue an unfinished run by id (its options are "
                                "taken from the registry)."),
     db: str = typer.Option(DEFAULT_DB, help=DB_HELP),
@@ -88,5 +90,6 @@ def eval_cmd(
                      expert_eval=expert_eval, denoiser=denoiser, dqn=dqn,
                      precision=precision, compile=compile, futures=futures, gamma=gamma,
                      label=label,
-                     workers=workers, threads=threads, backend=backend, address=address)
+                     workers=workers, threads=threads, backend=backend, address=address,
+                     device=device)
     typer.echo(json.dumps(evaluate(cfg, db, resume=resume)))

@@ -10,7 +10,7 @@ from dataclasses import fields
 import typer
 
 from ..experiments.pipelines import ARCHS, MODEL_CONFIGS, DenoiserTrainConfig
-from .app import DB_HELP, DEFAULT_DB, _check_out_path, app
+from .app import DB_HELP, DEFAULT_DB, DEVICE_HELP, _check_out_path, app
 
 _T = DenoiserTrainConfig()
 ARCH_OPTIONS = {"d_model": "d_model", "layers": "n_layers", "heads": "n_heads", "ff": "d_ff",
@@ -46,6 +46,7 @@ def train_denoiser(
     dropout: float = typer.Option(None, help=f"Dropout ({_arch_defaults('dropout')})."),
     seed: int = typer.Option(_T.seed, help="Seed (initialisation, split, masking, batches)."),
     threads: int = typer.Option(_T.threads, help="Torch threads (0 = all cores)."),
+    device: str = typer.Option(_T.device, help=DEVICE_HELP),
     max_minutes: float = typer.Option(_T.max_minutes, help="Stop after this many minutes "
                                       "(whole epochs)."),
     init: str = typer.Option(_T.init, help="Start from this denoiser checkpoint's weights "
@@ -66,7 +67,7 @@ def train_denoiser(
     cfg = DenoiserTrainConfig(data=data, out=out, arch=arch, epochs=epochs,
                               batch_size=batch_size, lr=lr, weight_decay=weight_decay,
                               grad_clip=grad_clip, val_frac=val_frac, warmup_steps=warmup_steps,
-                              horizon=horizon, seed=seed, threads=threads,
+                              horizon=horizon, seed=seed, threads=threads, device=device,
                               max_minutes=max_minutes, init=init, model=model)
     cfg.validate()
     _check_out_path(out)

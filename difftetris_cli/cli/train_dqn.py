@@ -16,7 +16,7 @@ import typer
 from ..errors import UserError
 from ..planning.critic import HEADS, DQNConfig
 from ..planning.dqn_training import DQNTrainConfig
-from .app import DB_HELP, DEFAULT_DB, _check_out_path, app
+from .app import DB_HELP, DEFAULT_DB, DEVICE_HELP, _check_out_path, app
 
 DQN_OUT = "data/dqn.safetensors"
 _D = DQNTrainConfig()
@@ -73,6 +73,7 @@ def train_dqn_cmd(
     max_steps: int = typer.Option(_D.max_steps, help="Placement cap of a training game "
                                   "(truncated, still bootstrapped)."),
     threads: int = typer.Option(_D.threads, help="Torch threads."),
+    device: str = typer.Option(_D.device, help=DEVICE_HELP),
     metrics_interval: int = typer.Option(_D.metrics_interval, help="Write metrics every "
                                          "this many transitions."),
     conv_channels: str = typer.Option(",".join(str(c) for c in _M.conv_channels),
@@ -95,6 +96,7 @@ def train_dqn_cmd(
         eps_fraction=eps_fraction, learning_starts=learning_starts,
         train_frequency=train_frequency, target_sync=target_sync, double_dqn=double_dqn,
         huber_delta=huber_delta, grad_clip=grad_clip, reward=reward, max_steps=max_steps,
-        seed=seed, threads=threads, metrics_interval=metrics_interval, model=model, out=out)
+        seed=seed, threads=threads, device=device, metrics_interval=metrics_interval,
+        model=model, out=out)
     _check_out_path(out)
     typer.echo(json.dumps(run_train_dqn(cfg, db)))

@@ -37,6 +37,9 @@ planner's construction time (graphs compiled there, never inside a timed decisio
 and ``fp32_agreement`` is the share of states whose chosen action equals the fp32
 eager planner's (an untimed extra run): their ``decisions_digest`` differs from the
 fp32 one by design, and this says by how much.
+
+``--device cuda|mps`` runs the networks there (``device`` in the record): the
+``decisions_digest`` is then the GPU's, which need not equal the CPU's (docs/device.md).
 """
 
 from __future__ import annotations
@@ -62,6 +65,7 @@ from ..planning.checkpoints import read_metadata
 from ..planning.critic import DQNCritic, load_dqn
 from ..planning.denoiser import ROT_MASK, X_MASK, PlanDenoiser, load_denoiser
 from ..planning.denoiser_v2 import PlanModelV2, load_plan_model_v2
+from ..planning.device import DEFAULT_DEVICE, DEVICES, resolve_device, synchronize
 from ..planning.diffusion import CONSTRAINTS, RERANKS
 from ..planning.inference import PRECISIONS, DenoiserRunner
 from ..planning.planner_v2 import (
@@ -102,9 +106,11 @@ class BenchConfig(PlannerOptions):
     speed ratio measured in one run (e.g. ``--denoiser v2 --baseline v1``)."""
     futures: int = DEFAULT_FUTURES
     gamma: float = DEFAULT_GAMMA
+    device: str = DEFAULT_DEVICE
+    """Where the networks run (``planning.device.DEVICES``); the record names it."""
 
     def validate(self) -> None:
-        """One ``OptionError`` per bad option."""
+        """One ``OptionError`` per bad option (the device's availability: ``run_bench``)."""
         for name, hi in (("K", 65_536), ("H", 64), ("S", 64), ("decisions", 100_000),
                          ("threads", 1024)):
             check_int(name, getattr(self, name), 1, hi)
@@ -119,6 +125,7 @@ class BenchConfig(PlannerOptions):
         check_float("alpha", self.alpha, 0.0)
         check_float("tau", self.tau, 0.0, lo_open=True)
         check_float("death_penalty", self.death_penalty, 0.0)
+        check_choice("device", self.device, DEVICES)
 
 
 def _note(msg: str) -> None:
@@ -187,6 +194,7 @@ def forward_floor_ms(runner: DenoiserRunner, state: PlanState,
     cond = runner.condition(state.rows, state.piece, state.next_piece)
     for rot, xs, position in tokens:
         runner.forward(cond, rot, xs, position)
+    synchronize(runner.device)  # a GPU's passes are queued: wait for them
     return (time.perf_counter() - t0) * 1e3
 
 
@@ -212,10 +220,13 @@ def run_bench(cfg: BenchConfig, model: PlanDenoiser | None = None, critic: Any =
               progress: Callable[[str], None] | None = _note) -> dict[str, Any]:
     """Measure one configuration; the result is the ``--json`` record (see module doc).
 
-    ``model``/``critic``/``states`` may be passed in to share them across a grid.
+    ``model``/``critic``/``states`` may be passed in to share them across a grid; the
+    networks are moved to ``cfg.device`` (an ``OptionError`` if this machine lacks it).
     """
+    device = resolve_device(cfg.device)
     if model is None:
         model, source = load_bench_denoiser(cfg.denoiser)
+    model.to(device)
     if cfg.H > model.cfg.horizon:
         raise OptionError("H", f"{cfg.H} exceeds the denoiser's trained horizon "
                                f"{model.cfg.horizon}; use at most {model.cfg.horizon}")
@@ -223,6 +234,8 @@ def run_bench(cfg: BenchConfig, model: PlanDenoiser | None = None, critic: Any =
         critic, critic_source = load_bench_critic(cfg.dqn)
     if cfg.rerank not in CRITIC_RERANKS:
         critic, critic_source = None, None
+    if isinstance(critic, DQNCritic):
+        critic.net.to(device)
     if states is None:
         states = realistic_states(cfg.decisions, cfg.seed)
     states = states[: cfg.decisions]
@@ -239,7 +252,7 @@ def run_bench(cfg: BenchConfig, model: PlanDenoiser | None = None, critic: Any =
             base_cfg = BenchConfig(**{**asdict(cfg), "denoiser": cfg.baseline, "baseline": None,
                                       "sequential": False})
             result |= _baseline(base_cfg, result, states, critic, progress)
-        return result
+        return result | {"device": str(device)}
     finally:
         torch.set_num_threads(old_threads)
 
@@ -248,6 +261,7 @@ def _baseline(cfg: BenchConfig, result: dict[str, Any], states: list[PlanState],
               progress: Callable[[str], None] | None) -> dict[str, Any]:
     """The baseline denoiser's record on the same states; the ratio of the medians."""
     model, source = load_bench_denoiser(cfg.denoiser)
+    model.to(resolve_device(cfg.device))
     if isinstance(model, PlanModelV2):
         base = _measure_v2(cfg, model, critic, states, source, None, progress)
     else:
@@ -475,6 +489,7 @@ def run_grid(cfg: BenchConfig, grid: Sequence[tuple[int, int]] = PAPER_GRID,
 
     Configurations whose H exceeds the denoiser's horizon are skipped with a note.
     """
+    resolve_device(cfg.device)  # a missing device is refused before anything loads
     model, source = load_bench_denoiser(cfg.denoiser)
     critic, critic_source = (None, None)
     if cfg.rerank in CRITIC_RERANKS:

@@ -26,6 +26,7 @@ from ..game.engine import DEFAULT_DEATH_PENALTY
 from ..game.expert import DEFAULT_EXPERT_EVAL, EXPERT_EVALS
 from ..planning.base import PlannerOptions
 from ..planning.checkpoints import HINTS, WHAT, read_metadata
+from ..planning.device import DEFAULT_DEVICE, DEVICES, resolve_device
 from ..planning.diffusion import CONSTRAINTS, RERANKS
 from ..planning.inference import PRECISIONS
 from ..planning.planner_v2 import CRITIC_RERANKS, DEFAULT_FUTURES, DEFAULT_GAMMA, V2_RERANKS
@@ -35,9 +36,11 @@ PLANNERS = ("diffusion", "expert", "dqn")
 """``--planner``: the diffusion planner (the paper's method), the teacher, the critic."""
 BACKENDS = ("local", "ray")
 """``--backend``: this machine's process pool, or a Ray cluster (``pip install -e '.[ray]'``)."""
-EXECUTION_ONLY = ("workers", "threads", "label", "backend", "address")
-"""Options that never change a decision: kept in the config, left out of its hash."""
-FROM_COMMAND_LINE = ("workers", "threads", "backend", "address")
+EXECUTION_ONLY = ("workers", "threads", "label", "backend", "address", "device")
+"""Options that never change a decision on the CPU: kept in the config, left out of its
+hash (``device``: cuda and mps may change float results, so records are comparable
+within one device; docs/device.md)."""
+FROM_COMMAND_LINE = ("workers", "threads", "backend", "address", "device")
 """Execution options a resume takes from its own command line, not from the stored run."""
 LOCATION_ONLY = ("denoiser", "dqn")
 """Where the checkpoints are (a name or a path): kept for information, left out of the
@@ -81,6 +84,8 @@ class EvalConfig(PlannerOptions):
     """v2 ``--rerank mpc`` only: the discount of the plan's rewards and the leaf value."""
     backend: str = "local"
     address: str | None = None  # a Ray cluster (``--backend ray``); None starts one here
+    device: str = DEFAULT_DEVICE
+    """Where the networks run (``planning.device.DEVICES``); cpu is the reference."""
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -115,6 +120,7 @@ def validate(cfg: EvalConfig) -> None:
     check_int("threads", cfg.threads, 1, LIMITS["threads"])
     check_choice("planner", cfg.planner, PLANNERS)
     check_choice("backend", cfg.backend, BACKENDS)
+    check_choice("device", cfg.device, DEVICES)
     if cfg.address is not None and (cfg.backend != "ray" or not cfg.address.strip()):
         raise OptionError("address", "takes a Ray cluster address and needs --backend ray "
                           f"(got {cfg.address!r} with --backend {cfg.backend})")
@@ -227,8 +233,8 @@ def _ignored_options(given: EvalConfig, stored: EvalConfig) -> list[str]:
 
 def resume_config(registry: Registry, run_id: str, given: EvalConfig) -> EvalConfig:
     """The stored config of an unfinished eval run, checkpoints checked by sha256;
-    the execution options (``FROM_COMMAND_LINE``: workers, threads, backend, address)
-    come from ``given``."""
+    the execution options (``FROM_COMMAND_LINE``: workers, threads, backend, address,
+    device) come from ``given``."""
     row = registry.get_run(run_id)
     if row is None:
         raise UserError(f"no eval run with id {run_id!r} in {registry.path}")
@@ -261,32 +267,34 @@ def resume_config(registry: Registry, run_id: str, given: EvalConfig) -> EvalCon
 
 def build_planner(cfg: EvalConfig):
     """The planner an eval config describes (checkpoints are loaded here, each planner
-    built from its own options)."""
+    built from its own options, the networks moved to ``cfg.device``). A device this
+    machine lacks is an ``OptionError``, for every planner, before anything is loaded."""
     from ..planning.base import ExpertPlanner
 
+    device = resolve_device(cfg.device)
     if cfg.planner == "expert":
         return ExpertPlanner(cfg.expert_eval, cfg.death_penalty)
     from ..planning.critic import DQNCritic, DQNPlanner, load_dqn
 
     if cfg.planner == "dqn":
-        return DQNPlanner(DQNCritic(load_dqn(checkpoint_path(cfg.dqn, "dqn"))),
+        return DQNPlanner(DQNCritic(load_dqn(checkpoint_path(cfg.dqn, "dqn")).to(device)),
                           cfg.death_penalty)
     critic = None
     if cfg.rerank in CRITIC_RERANKS:
-        critic = DQNCritic(load_dqn(checkpoint_path(cfg.dqn, "dqn")))
+        critic = DQNCritic(load_dqn(checkpoint_path(cfg.dqn, "dqn")).to(device))
     path = checkpoint_path(cfg.denoiser, "denoiser")
     if denoiser_arch(read_metadata(path, "denoiser"), path) == "v2":
         from ..planning.denoiser_v2 import load_plan_model_v2
         from ..planning.planner_v2 import PlannerV2
 
-        return PlannerV2(load_plan_model_v2(path), oracle_pieces=cfg.oracle_pieces,
+        return PlannerV2(load_plan_model_v2(path).to(device), oracle_pieces=cfg.oracle_pieces,
                          critic=critic, futures=cfg.futures, gamma=cfg.gamma,
                          **cfg.planner_options())
     from ..planning.denoiser import load_denoiser
     from ..planning.diffusion import DiffusionPlanner
 
     model, _ = load_denoiser(path)
-    return DiffusionPlanner(model, oracle_pieces=cfg.oracle_pieces, critic=critic,
+    return DiffusionPlanner(model.to(device), oracle_pieces=cfg.oracle_pieces, critic=critic,
                             **cfg.planner_options())
 
 

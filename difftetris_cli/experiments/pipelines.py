@@ -21,11 +21,19 @@ from ..errors import OptionError, UserError, check_choice, check_float, check_in
 from ..game.dataset import GenDataConfig, assemble, play_teacher_episode, save_dataset
 from ..planning.denoiser import DenoiserConfig
 from ..planning.denoiser_v2 import PlanModelV2Config
+from ..planning.device import DEFAULT_DEVICE, DEVICES, resolve_device
 from .config import checkpoint_path
 from .lifecycle import run_lifecycle
 from .progress import make_progress
 from .registry import Registry, check_db_path, sha256_file
 from .runner import resolve_workers
+
+
+def hash_config(config: dict[str, Any]) -> dict[str, Any]:
+    """What a training run's config hash covers: its stored config without ``device``
+    (kept in the config, out of the hash as in eval; a cpu run hashes as it did before
+    the option existed)."""
+    return {k: v for k, v in config.items() if k != "device"}
 
 
 def run_gen_data(cfg: GenDataConfig, db: str) -> dict[str, Any]:
@@ -97,6 +105,9 @@ class DenoiserTrainConfig:
     """Linear learning-rate warm-up (optimizer steps), then cosine decay to 0."""
     seed: int = 0
     threads: int = 0
+    device: str = DEFAULT_DEVICE
+    """Where the model and its batches live (``planning.device.DEVICES``); the checkpoint
+    is written from CPU tensors either way. Only cpu is bit-reproducible."""
     max_minutes: float | None = None
     init: str | None = None
     horizon: int | None = None
@@ -111,6 +122,7 @@ class DenoiserTrainConfig:
         check_int("warmup_steps", self.warmup_steps, 0, 2**31 - 1)
         check_int("seed", self.seed, 0)
         check_int("threads", self.threads, 0, 1024)
+        check_choice("device", self.device, DEVICES)
         if self.horizon is not None:
             check_int("horizon", self.horizon, 1, 64)
         check_float("lr", self.lr, 0.0, lo_open=True)
@@ -158,20 +170,21 @@ def evaluate_denoiser(model, batch, generator, batch_size: int = 1024) -> dict[s
     from ..planning.denoiser import ROT_MASK, X_MASK, maskgit_loss
 
     boards, pieces, nexts, actions, valid = batch
+    dev = next(model.parameters()).device  # the passes run there, the counts on the CPU
     model.eval()
     losses, hits, hits_masked, n = [], 0, 0, len(pieces)
     with torch.no_grad():
         for s in range(0, n, batch_size):
             sl = slice(s, s + batch_size)
-            loss, _ = maskgit_loss(model, boards[sl], pieces[sl], nexts[sl], actions[sl],
-                                   valid[sl], generator)
+            part = [t[sl].to(dev) for t in batch]
+            loss, _ = maskgit_loss(model, *part, generator)
             losses.append(float(loss) * len(pieces[sl]))
             b = len(pieces[sl])
             h = actions.shape[1]
-            rot_in = torch.full((b, h), ROT_MASK, dtype=torch.long)
-            x_in = torch.full((b, h), X_MASK, dtype=torch.long)
-            l_rot, l_x = model(boards[sl], pieces[sl], nexts[sl], rot_in, x_in)
-            joint = (l_rot[:, 0, :, None] + l_x[:, 0, None, :]).reshape(b, 40)
+            rot_in = torch.full((b, h), ROT_MASK, dtype=torch.long, device=dev)
+            x_in = torch.full((b, h), X_MASK, dtype=torch.long, device=dev)
+            l_rot, l_x = model(part[0], part[1], part[2], rot_in, x_in)
+            joint = (l_rot[:, 0, :, None] + l_x[:, 0, None, :]).reshape(b, 40).cpu()
             hits += int((joint.argmax(1) == actions[sl, 0]).sum())
             rows = T.pack_rows(boards[sl].numpy().astype(bool))
             feas = torch.from_numpy(T.valid_mask_rows(rows, pieces[sl].numpy()))
@@ -195,6 +208,7 @@ def run_train_denoiser(cfg: DenoiserTrainConfig, db: str) -> dict[str, Any]:
     )
 
     cfg.validate()
+    device = resolve_device(cfg.device)  # a missing device: refused before anything loads
     arrays, meta = load_dataset(cfg.data)
     horizon = cfg.horizon or int(meta["horizon"])
     if horizon > arrays["actions"].shape[1]:
@@ -212,13 +226,15 @@ def run_train_denoiser(cfg: DenoiserTrainConfig, db: str) -> dict[str, Any]:
     data_sha = sha256_file(cfg.data)
     config = asdict(cfg) | {"dataset_sha256": data_sha, "init_sha256": sha256_file(
         checkpoint_path(cfg.init, "denoiser")) if cfg.init else None}
-    run_id = registry.start_run("train-denoiser", config, label="denoiser")
+    run_id = registry.start_run("train-denoiser", config, label="denoiser",
+                                hash_config=hash_config(config))
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads or (os.cpu_count() or 1))
     gen = torch.Generator().manual_seed(cfg.seed)
-    model = PlanDenoiser(mcfg)
+    model = PlanDenoiser(mcfg)  # initialised on the CPU: the same weights on every device
     if start is not None:
         model.load_state_dict(start.state_dict())
+    model.to(device)
     ep_ids = arrays.get("episode", np.zeros(len(arrays["pieces"]), np.int32))
     tr_idx, va_idx = _split_by_episode(ep_ids, cfg.val_frac, cfg.seed)
     train = _tensors(arrays, tr_idx, horizon)
@@ -244,7 +260,7 @@ def run_train_denoiser(cfg: DenoiserTrainConfig, db: str) -> dict[str, Any]:
                 run_loss, seen = 0.0, 0
                 for s in range(steps_per_epoch):
                     idx = perm[s * cfg.batch_size:(s + 1) * cfg.batch_size]
-                    batch = [t[idx] for t in train]
+                    batch = [t[idx].to(device) for t in train]
                     loss, _ = maskgit_loss(model, *batch, generator=gen)
                     opt.zero_grad(set_to_none=True)
                     loss.backward()
@@ -290,13 +306,15 @@ def run_train_dqn(cfg, db: str) -> dict[str, Any]:
     from ..planning.dqn_training import train_dqn
 
     cfg.validate()
+    resolve_device(cfg.device)  # a missing device is refused before the run is registered
     out_path = Path(cfg.out)
     sidecar = out_path.with_suffix(".json")
     if sidecar.is_dir():
         raise UserError(f"sidecar {sidecar} is a directory; choose another --out")
     check_db_path(db)
     registry = Registry(db)
-    run_id = registry.start_run("train-dqn", cfg.to_dict(), label="dqn")
+    run_id = registry.start_run("train-dqn", cfg.to_dict(), label="dqn",
+                                hash_config=hash_config(cfg.to_dict()))
     with run_lifecycle(registry, run_id):
         with make_progress() as progress:
             task = progress.add_task("train-dqn", total=cfg.steps, info="")
@@ -365,11 +383,13 @@ def run_train_v2(cfg: DenoiserTrainConfig, db: str, arrays: dict[str, np.ndarray
         if start.cfg != mcfg:
             raise UserError(f"--init {cfg.init} has another architecture than the options ask "
                             f"for ({start.cfg} vs {mcfg})")
+    device = resolve_device(cfg.device)
     registry = Registry(db)
     data_sha = sha256_file(cfg.data)
     config = asdict(cfg) | {"dataset_sha256": data_sha, "init_sha256": sha256_file(
         checkpoint_path(cfg.init, "denoiser")) if cfg.init else None}
-    run_id = registry.start_run("train-denoiser", config, label="denoiser-v2")
+    run_id = registry.start_run("train-denoiser", config, label="denoiser-v2",
+                                hash_config=hash_config(config))
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.threads or (os.cpu_count() or 1))
     gen = torch.Generator().manual_seed(cfg.seed)
@@ -380,9 +400,10 @@ def run_train_v2(cfg: DenoiserTrainConfig, db: str, arrays: dict[str, np.ndarray
         feasible = window_feasibility(rows, arrays["plan_pieces"][:, :horizon],
                                       arrays["actions"][:, :horizon],
                                       arrays["valid"][:, :horizon])
-        model = PlanModelV2(mcfg)
+        model = PlanModelV2(mcfg)  # initialised on the CPU, then moved
         if start is not None:
             model.load_state_dict(start.state_dict())
+        model.to(device)
         ep_ids = arrays.get("episode", np.zeros(len(arrays["pieces"]), np.int32))
         tr_idx, va_idx = _split_by_episode(ep_ids, cfg.val_frac, cfg.seed)
         if len(va_idx) > V2_VAL_WINDOWS:
@@ -409,7 +430,7 @@ def run_train_v2(cfg: DenoiserTrainConfig, db: str, arrays: dict[str, np.ndarray
                 run_loss, seen = 0.0, 0
                 for s in range(steps_per_epoch):
                     idx = perm[s * cfg.batch_size:(s + 1) * cfg.batch_size]
-                    loss = v2_loss(model, *[t[idx] for t in train])
+                    loss = v2_loss(model, *[t[idx].to(device) for t in train])
                     opt.zero_grad(set_to_none=True)
                     loss.backward()
                     torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
@@ -426,7 +447,7 @@ def run_train_v2(cfg: DenoiserTrainConfig, db: str, arrays: dict[str, np.ndarray
                 if val is not None:
                     model.eval()
                     with torch.no_grad():
-                        row["val_loss"] = float(v2_loss(model, *val))
+                        row["val_loss"] = float(v2_loss(model, *[t.to(device) for t in val]))
                     fm = first_action_metrics(model, val[0], val[1], val[2], val[4],
                                               val[6])
                     row |= {f"val_first_{k}": v for k, v in fm.items() if k != "n"}

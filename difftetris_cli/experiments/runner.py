@@ -7,8 +7,8 @@ Nothing is written to the registry until every option is checked and every check
 is loaded: a bad input is one ``UserError`` (one line, exit 2) and leaves no run row.
 
 Resuming (``--resume RUN_ID``) takes every decision option from the run's stored config
-(only ``--workers`` and ``--threads`` are taken from the command line) and insists on the
-very checkpoints the run started with, by sha256:
+(only ``--workers``, ``--threads``, ``--backend`` and ``--address`` are taken from the
+command line) and insists on the very checkpoints the run started with, by sha256:
 
 * the recorded path (or ``--denoiser``/``--dqn`` if given) must hold a file with the
   recorded sha256; a different file there is refused, naming both digests;
@@ -210,6 +210,10 @@ def run_episodes(
     planner=None,
 ) -> int:
     """Play ``episodes`` and write each to the registry as it finishes. Returns decisions."""
+    if cfg.backend == "ray":  # episodes run on a Ray cluster; this process still writes
+        from .ray_backend import run_episodes_ray
+
+        return run_episodes_ray(cfg, registry, run_id, list(episodes), progress)
     import torch
 
     todo = list(episodes)
@@ -306,6 +310,7 @@ def evaluate(cfg: EvalConfig, db: str, resume: str | None = None) -> dict[str, A
         try:
             cfg = resume_config(registry, resume, cfg)
             planner = build_planner(cfg)  # every checkpoint loads before anything is written
+            _reach_backend(cfg)
         except BaseException:
             registry.close()
             raise
@@ -313,6 +318,7 @@ def evaluate(cfg: EvalConfig, db: str, resume: str | None = None) -> dict[str, A
     else:
         resolve_checkpoints(cfg)
         planner = build_planner(cfg)  # loads and checks every checkpoint before any write
+        _reach_backend(cfg)  # an unreachable cluster is refused before the registry opens
         registry = Registry(db)
         run_id = None
     try:
@@ -330,12 +336,12 @@ def evaluate(cfg: EvalConfig, db: str, resume: str | None = None) -> dict[str, A
                 bar = EvalProgress(progress, cfg.episodes, cfg.max_steps,
                                    description=cfg.label or cfg.planner)
                 # with several workers, each builds its own planner
-                one = resolve_workers(cfg.workers) == 1
+                one = cfg.backend == "local" and resolve_workers(cfg.workers) == 1
                 execute_run(cfg, registry, run_id, bar, planner if one else None)
         except KeyboardInterrupt:  # Ctrl-C or SIGTERM: the run is marked interrupted
             done = len(registry.finished_episodes(run_id))
             print(f"Error: interrupted; run {run_id} has {done} of {cfg.episodes} episodes "
-                  f"recorded; continue with `difftetris eval --resume {run_id} --db {db}`",
+                  f"recorded; continue with `{_resume_command(cfg, run_id, db)}`",
                   file=sys.stderr)
             # SystemExit, not KeyboardInterrupt: typer turns the latter into a return
             # value that the entry point would drop, ending with exit status 0.
@@ -344,7 +350,7 @@ def evaluate(cfg: EvalConfig, db: str, resume: str | None = None) -> dict[str, A
             done = len(registry.finished_episodes(run_id))
             raise UserError(f"{exc}; run {run_id} is marked failed with {done} of "
                             f"{cfg.episodes} episodes recorded; continue with "
-                            f"`difftetris eval --resume {run_id} --db {db}`") from None
+                            f"`{_resume_command(cfg, run_id, db)}`") from None
         finally:
             with contextlib.suppress(Exception):  # a stale claim of a dead pid is harmless
                 registry.release_run(run_id)
@@ -353,7 +359,26 @@ def evaluate(cfg: EvalConfig, db: str, resume: str | None = None) -> dict[str, A
         registry.close()
 
 
+def _resume_command(cfg: EvalConfig, run_id: str, db: str) -> str:
+    """The command that finishes ``run_id`` on the backend it was playing on."""
+    where = "" if cfg.backend == "local" else f" --backend {cfg.backend}"
+    if cfg.address is not None:
+        where += f" --address {cfg.address}"
+    return f"difftetris eval --resume {run_id} --db {db}{where}"
+
+
+def _reach_backend(cfg: EvalConfig) -> None:
+    """Connect to the execution backend before any write (``ray``: the cluster, its CPUs);
+    a missing extra or an unreachable ``--address`` is one ``UserError``."""
+    if cfg.backend == "ray":
+        from .ray_backend import connect
+
+        connect(cfg)
+
+
 def _warn_oversubscribed(cfg: EvalConfig) -> None:
+    if cfg.backend != "local":  # the Ray backend sizes its workers to the cluster's CPUs
+        return
     workers, cores = resolve_workers(cfg.workers), available_cores()
     if cfg.episodes > 1 and workers * cfg.threads > cores:
         warn(f"--workers {workers} x --threads {cfg.threads} exceeds the {cores} available "

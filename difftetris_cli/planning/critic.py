@@ -36,6 +36,7 @@ from .checkpoints import (
     read_metadata,
     save_checkpoint,
 )
+from .device import module_device
 
 CHECKPOINT_KIND = "dqn"
 CHECKPOINT_FORMAT = "1"
@@ -145,7 +146,7 @@ class QNetwork(nn.Module):
         q_all = self.q_head(F.pad(cols, (0, 3)))  # (B, 7*4, 10)
         b = boards.shape[0]
         q_all = q_all.view(b, T.N_PIECES, 4 * T.COLS)
-        q = q_all[torch.arange(b), pieces]  # (B, 40): rotation-major, a = r*10 + x
+        q = q_all[torch.arange(b, device=q_all.device), pieces]  # (B, 40): a = r*10 + x
         return q + self.value(cols.flatten(1))
 
 
@@ -181,11 +182,18 @@ def load_dqn(path: str | os.PathLike) -> QNetwork:
 class DQNCritic:
     """A loaded Q-network as a batched critic for rerankers (numpy in, numpy out).
 
-    Every call is one forward pass over the whole batch, under ``torch.no_grad``.
+    Every call is one forward pass over the whole batch, under ``torch.no_grad``, on the
+    device of the network's parameters (``--device``; the inputs are moved there and the
+    values come back as CPU numpy).
     """
 
     def __init__(self, net: QNetwork):
         self.net = net.eval()
+
+    @property
+    def device(self) -> torch.device:
+        """Where the network's parameters are (read per call: the net may be moved)."""
+        return module_device(self.net)
 
     @classmethod
     def from_path(cls, path: str | os.PathLike) -> DQNCritic:
@@ -198,11 +206,13 @@ class DQNCritic:
         rows = np.asarray(rows)
         if rows.shape[0] == 0:
             return np.zeros((0, T.N_ACTIONS), dtype=np.float32)
+        dev = self.device
         with torch.no_grad():
-            q = self.net(rows_to_boards(rows),
-                         torch.as_tensor(np.ascontiguousarray(pieces, dtype=np.int64)),
-                         torch.as_tensor(np.ascontiguousarray(next_pieces, dtype=np.int64)))
-        return q.numpy().astype(np.float32, copy=False)
+            q = self.net(rows_to_boards(rows).to(dev),
+                         torch.as_tensor(np.ascontiguousarray(pieces, dtype=np.int64), device=dev),
+                         torch.as_tensor(np.ascontiguousarray(next_pieces, dtype=np.int64),
+                                         device=dev))
+        return q.cpu().numpy().astype(np.float32, copy=False)
 
     def values(self, rows: np.ndarray, pieces: np.ndarray,
                next_pieces: np.ndarray) -> np.ndarray:

@@ -215,9 +215,12 @@ def random_mask(valid: torch.Tensor, generator: torch.Generator) -> torch.Tensor
 
 def maskgit_loss(model: PlanDenoiser, boards, pieces, next_pieces, actions, valid,
                  generator: torch.Generator) -> tuple[torch.Tensor, dict[str, float]]:
-    """Cross-entropy on masked valid positions; padded positions never enter the loss."""
+    """Cross-entropy on masked valid positions; padded positions never enter the loss.
+
+    The masks are drawn on the CPU from ``generator`` (a CPU generator) whatever the
+    batch's device, so a seed gives the same masks on every device."""
     rot, xs = actions // 10, actions % 10
-    masked = random_mask(valid, generator)
+    masked = random_mask(valid.cpu(), generator).to(valid.device)
     hidden = masked | ~valid  # padded positions are unknown too: feed [MASK]
     rot_in = torch.where(hidden, torch.full_like(rot, ROT_MASK), rot)
     x_in = torch.where(hidden, torch.full_like(xs, X_MASK), xs)

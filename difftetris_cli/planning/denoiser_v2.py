@@ -115,7 +115,7 @@ class KVCache:
     def select(self, index: torch.Tensor | np.ndarray) -> KVCache:
         """A new cache of the rows ``index (B',)`` (long; repeats allowed), in that order.
         Copies the filled per-row positions only; the shared part is shared."""
-        index = torch.as_tensor(index, dtype=torch.long)
+        index = torch.as_tensor(index, dtype=torch.long, device=self.rows.device)
         n = self.length - self.n_shared
         shape = self.rows.shape
         rows = self.rows.new_empty((shape[0], shape[1], index.numel(), shape[3]))
@@ -295,13 +295,15 @@ class PlanModelV2(nn.Module):
 
     # ------------------------------------------------------------------ cached inference
     def _begin(self, board, piece, next_piece, capacity):
-        """Inputs of ``start`` as tensors, the cache's weights and its empty storage."""
+        """Inputs of ``start`` as tensors on the parameters' device, the cache's weights
+        and its empty storage (there too)."""
+        dev = self.pos_emb.device
         if isinstance(board, np.ndarray) and board.ndim == 2:
             board = torch.from_numpy(T.unpack_rows(board).astype(np.float32))
-        board = torch.as_tensor(board, dtype=torch.float32)
+        board = torch.as_tensor(board, dtype=torch.float32, device=dev)
         b = board.shape[0]
-        pieces = torch.as_tensor(piece, dtype=torch.long).reshape(-1).expand(b)
-        nexts = torch.as_tensor(next_piece, dtype=torch.long).reshape(-1).expand(b)
+        pieces = torch.as_tensor(piece, dtype=torch.long, device=dev).reshape(-1).expand(b)
+        nexts = torch.as_tensor(next_piece, dtype=torch.long, device=dev).reshape(-1).expand(b)
         cap = self.cfg.horizon + 1 if capacity is None else int(capacity)
         if not 1 <= cap <= self.cfg.horizon + 1:
             raise ValueError(f"cache capacity {cap} must be in 1..{self.cfg.horizon + 1} "
@@ -310,7 +312,7 @@ class PlanModelV2(nn.Module):
                    self.piece_emb.weight, self.prev_emb.weight, self.pos_emb,
                    self.ln_f.weight, self.ln_f.bias, self.ln_f.eps, self.head.weight.t(),
                    self.head.bias)
-        rows = torch.empty((cap, len(self.blocks), b, 2 * self.cfg.d_model))
+        rows = torch.empty((cap, len(self.blocks), b, 2 * self.cfg.d_model), device=dev)
         return board, pieces, nexts, cap, weights, rows
 
     @torch.inference_mode()
@@ -322,7 +324,8 @@ class PlanModelV2(nn.Module):
         ``board``: row masks ``(B,20)`` int numpy (the engine's form) or a float board
         ``(B,20,10)``; B = 1 for a decision. ``piece``, ``next_piece``: ints or ``(B,)``.
         ``capacity``: the longest sequence the cache will hold (tokens 0..H for a plan of
-        length H, so ``H + 1``); default ``horizon + 1``.
+        length H, so ``H + 1``); default ``horizon + 1``. The inputs may be CPU arrays or
+        tensors: they are moved to the parameters' device, where the cache lives.
         """
         board, pieces, nexts, _, weights, rows = self._begin(board, piece, next_piece, capacity)
         x = self.condition(board, pieces, nexts, channels_last=True) + self.pos_emb[0]
@@ -337,9 +340,10 @@ class PlanModelV2(nn.Module):
                     capacity: int | None = None) -> tuple[KVCache, torch.Tensor]:
         """``start`` and then ``step(cache, piece, BOS)``, in one pass over both tokens.
 
-        Returns the cache (length 2) and the first placement's logits ``(B, 40)``. The
-        same numbers as the two calls (within float rounding), for one pass of per-op
-        overhead instead of two: every decision begins this way.
+        Returns the cache (length 2, on the parameters' device) and the first
+        placement's logits ``(B, 40)``, a CPU float32 tensor. The same numbers as the two
+        calls (within float rounding), for one pass of per-op overhead instead of two:
+        every decision begins this way.
         """
         board, pieces, nexts, cap, weights, rows = self._begin(board, piece, next_piece,
                                                                capacity)
@@ -350,12 +354,14 @@ class PlanModelV2(nn.Module):
         x = torch.stack([cond, first], dim=1) + self.pos_emb[:2]  # (B, 2, d)
         for i, blk in enumerate(self.blocks):
             x = blk.prefill(x, rows[:, i], weights[0][i])
-        return KVCache(None, rows, 2, weights), self.head(self.ln_f(x[:, -1]))
+        return KVCache(None, rows, 2, weights), self.head(self.ln_f(x[:, -1])).float().cpu()
 
     @torch.inference_mode()
     def step(self, cache: KVCache, pieces: torch.Tensor | np.ndarray,
              prev_actions: torch.Tensor | np.ndarray) -> torch.Tensor:
-        """Append one placement token per row and return its logits ``(B, 40)`` float32.
+        """Append one placement token per row and return its logits ``(B, 40)``: a CPU
+        float32 tensor (``pieces`` and ``prev_actions`` may be on the CPU: they are moved
+        to the cache's device).
 
         The token at position ``h = cache.length`` (placement h) is
         ``piece_emb[pieces] + prev_emb[prev_actions] + pos_emb[h]``, ``pieces (B,)`` the
@@ -370,15 +376,16 @@ class PlanModelV2(nn.Module):
             raise ValueError(f"cache is full ({cache.capacity} tokens: plan length "
                              f"{cache.capacity - 1})")
         blocks_w, piece_w, prev_w, pos, lnw, lnb, lne, head_w, head_b = cache.weights
-        pieces = torch.as_tensor(pieces, dtype=torch.long)
-        prev = torch.as_tensor(prev_actions, dtype=torch.long)
+        dev = cache.rows.device
+        pieces = torch.as_tensor(pieces, dtype=torch.long, device=dev)
+        prev = torch.as_tensor(prev_actions, dtype=torch.long, device=dev)
         x = torch.embedding(piece_w, pieces).add_(torch.embedding(prev_w, prev)).add_(pos[t])
         shared, rows = cache.shared, cache.rows
         for i, blk in enumerate(self.blocks):
             x = blk.step(x, None if shared is None else shared[:, i], rows[:, i], t, blocks_w[i])
         cache.length = t + 1
         x = torch.layer_norm(x, (x.shape[1],), lnw, lnb, lne)
-        return torch.addmm(head_b, x, head_w)
+        return torch.addmm(head_b, x, head_w).float().cpu()
 
 
 # ---------------------------------------------------------------------------- training
@@ -472,14 +479,15 @@ def first_action_metrics(model: PlanModelV2, boards: torch.Tensor, pieces: torch
     feasible = feasible[:, 0] if feasible.dim() == 3 else feasible
     was_training = model.training
     model.eval()
+    dev = model.pos_emb.device  # the model runs there; the metrics are counted on the CPU
     sums = dict.fromkeys(("accuracy", "accuracy_unmasked", "top1", "top5", "top10", "nll"), 0.0)
     try:
         for s in range(0, n, batch_size):
             e = min(n, s + batch_size)
-            p = torch.as_tensor(pieces[s:e]).long()
-            logits = model(torch.as_tensor(boards[s:e], dtype=torch.float32), p,
-                           torch.as_tensor(next_pieces[s:e]).long(), p[:, None],
-                           first[s:e, None])[:, 0]
+            p = torch.as_tensor(pieces[s:e]).long().to(dev)
+            logits = model(torch.as_tensor(boards[s:e], dtype=torch.float32).to(dev), p,
+                           torch.as_tensor(next_pieces[s:e]).long().to(dev), p[:, None],
+                           first[s:e, None].to(dev))[:, 0].cpu()
             masked = torch.where(feasible[s:e], logits, NEG)
             target = first[s:e]
             sums["accuracy"] += float((masked.argmax(1) == target).sum())

@@ -25,6 +25,7 @@ from ..errors import OptionError, check_choice, check_float, check_int
 from ..game import engine as T
 from ..game.training import REWARDS, TrainGames
 from .critic import HEADS, DQNConfig, QNetwork, masked_argmax, rows_to_boards, save_dqn
+from .device import DEFAULT_DEVICE, DEVICES, resolve_device
 
 MAX_COUNT = 2**31 - 1
 """Cap of the count options (steps, buffer sizes): far above any run, inside int32."""
@@ -60,6 +61,9 @@ class DQNTrainConfig:
     max_steps: int = 500
     seed: int = 0
     threads: int = 1
+    device: str = DEFAULT_DEVICE
+    """Where the networks and the sampled batches live (``planning.device.DEVICES``); the
+    games and the replay buffer stay numpy. Only cpu is bit-reproducible."""
     metrics_interval: int = 10_000
     model: DQNConfig = field(default_factory=DQNConfig)
     out: str | None = None
@@ -86,6 +90,7 @@ class DQNTrainConfig:
             check_float(name, getattr(self, name), 0.0, 1.0)
         check_float("eps_fraction", self.eps_fraction, 0.0, 1.0, lo_open=True)
         check_choice("reward", self.reward, REWARDS)
+        check_choice("device", self.device, DEVICES)
         check_choice("head", self.model.head, HEADS)
         if not self.model.conv_channels or min(self.model.conv_channels) <= 0:
             raise OptionError("conv_channels", "must be positive integers, e.g. 32,32")
@@ -199,8 +204,10 @@ def sync_target(target: QNetwork, online: QNetwork) -> None:
     target.load_state_dict(online.state_dict())
 
 
-def _batch_tensors(batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
-    return {
+def _batch_tensors(batch: dict[str, np.ndarray],
+                   device: torch.device | None = None) -> dict[str, torch.Tensor]:
+    """A replay sample as tensors on ``device`` (None: the CPU)."""
+    out = {
         "boards": rows_to_boards(batch["rows"]),
         "piece": torch.from_numpy(batch["piece"].astype(np.int64)),
         "next_piece": torch.from_numpy(batch["next_piece"].astype(np.int64)),
@@ -211,6 +218,7 @@ def _batch_tensors(batch: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
         "next_mask": torch.from_numpy(batch["next_mask"]),
         "terminal": torch.from_numpy(batch["terminal"]),
     }
+    return out if device is None else {k: v.to(device) for k, v in out.items()}
 
 
 def dqn_loss(online: QNetwork, target: QNetwork, batch: dict[str, torch.Tensor],
@@ -243,16 +251,20 @@ def train_dqn(cfg: DQNTrainConfig, registry=None, run_id: str | None = None,
 
     Deterministic for a seed on CPU: torch and numpy are seeded from ``cfg.seed``,
     the games' pieces come from ``tetris.episode_rng`` and one thread is the default.
+    On ``cfg.device`` cuda or mps the networks start from the same (CPU-initialised)
+    weights and see the same first batches, but their float results, hence training,
+    drift from the CPU's (docs/device.md).
     The returned dict holds the last interval's metrics, ``transitions``, ``updates``,
     ``episodes``, the mean score/length of the last 100 training games and ``seconds``.
     """
     cfg.validate()
+    device = resolve_device(cfg.device)
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng([cfg.seed, 0xD0])
     t0 = time.perf_counter()
 
-    online = QNetwork(cfg.model)
+    online = QNetwork(cfg.model).to(device)  # initialised on the CPU, then moved
     target = copy.deepcopy(online)
     target.eval()
     optimizer = torch.optim.Adam(online.parameters(), lr=cfg.lr)
@@ -275,8 +287,9 @@ def train_dqn(cfg: DQNTrainConfig, registry=None, run_id: str | None = None,
         eps = epsilon_at(cfg, transitions)
         mask = games.valid_mask()
         with torch.no_grad():
-            q = online(rows_to_boards(games.rows), torch.from_numpy(games.piece),
-                       torch.from_numpy(games.next_piece)).numpy()
+            q = online(rows_to_boards(games.rows).to(device),
+                       torch.from_numpy(games.piece).to(device),
+                       torch.from_numpy(games.next_piece).to(device)).cpu().numpy()
         greedy = masked_argmax(q, mask)
         random_feasible = masked_argmax(rng.random(mask.shape), mask)  # uniform over mask
         explore = rng.random(games.n) < eps
@@ -296,7 +309,7 @@ def train_dqn(cfg: DQNTrainConfig, registry=None, run_id: str | None = None,
                 update_credit -= 1.0
                 for group in optimizer.param_groups:
                     group["lr"] = lr_at(cfg, transitions)
-                batch = _batch_tensors(buffer.sample(cfg.batch_size, rng))
+                batch = _batch_tensors(buffer.sample(cfg.batch_size, rng), device)
                 loss, q_sa = dqn_loss(online, target, batch, cfg.gamma, cfg.double_dqn,
                                       cfg.huber_delta)
                 optimizer.zero_grad(set_to_none=True)
@@ -346,10 +359,13 @@ def train_dqn(cfg: DQNTrainConfig, registry=None, run_id: str | None = None,
 
 
 def _train_meta(cfg: DQNTrainConfig) -> dict[str, Any]:
-    """The options stored in the checkpoint (the output path is left out: same run, same
-    bytes wherever it is written)."""
+    """The options stored in the checkpoint. The output path is left out (same run, same
+    bytes wherever it is written), and so is the device: a CPU run writes the very bytes
+    it wrote before the option existed (the shipped file's sha256); the run's config in
+    the registry and the sidecar record the device."""
     d = cfg.to_dict()
     d.pop("out", None)
+    d.pop("device", None)
     return d
 
 

@@ -29,6 +29,7 @@ from torch import nn
 from ..game import engine as T
 from .base import PlanningError
 from .denoiser import ROT_MASK, X_MASK, PlanDenoiser
+from .device import module_device
 from .timing import NO_TIMER, NullTimer, StageTimer
 
 # ---------------------------------------------------------------------------- inference copies
@@ -137,6 +138,9 @@ class DenoiserRunner:
 
     In both fast modes, passes of at most ``REFERENCE_ROWS`` unique rows run the fp32
     reference, and the condition token is always computed in fp32.
+
+    The passes run on the device of the model's parameters (``--device``): inputs are
+    moved there, logits come back as CPU numpy arrays (on the CPU both moves are no-ops).
     """
 
     def __init__(self, model: PlanDenoiser, precision: str = "fp32", compile: bool = False,
@@ -145,6 +149,7 @@ class DenoiserRunner:
         self.precision = precision
         self.net, self._compiled = shared_inference(model, precision, compile)
         self.dtype = next(self.net.parameters()).dtype
+        self.device = module_device(model)
         self.buckets = tuple(buckets)
         self.forward_calls = 0
         self.forward_rows = 0
@@ -170,18 +175,19 @@ class DenoiserRunner:
         Always fp32 (the reference model: one board, nothing to gain); the passes cast it
         to their own precision."""
         with self.timer.stage("forward"):
-            board = torch.from_numpy(T.unpack_rows(rows).astype(np.float32))
-            return self.model.condition(board, torch.tensor([piece]),
-                                        torch.tensor([next_piece]))
+            board = torch.from_numpy(T.unpack_rows(rows).astype(np.float32)).to(self.device)
+            return self.model.condition(board, torch.tensor([piece], device=self.device),
+                                        torch.tensor([next_piece], device=self.device))
 
     # ------------------------------------------------------------------ the bare pass
     @torch.inference_mode()
     def forward(self, cond: torch.Tensor, rot: torch.Tensor, xs: torch.Tensor,
                 position: int | None) -> tuple[torch.Tensor, torch.Tensor]:
         """Float32 logits of token rows ``rot, xs (B,H)``: at ``position`` ``(B,4)``,
-        ``(B,10)``, else ``(B,H,4)``, ``(B,H,10)``. The model's cost, nothing else."""
+        ``(B,10)``, else ``(B,H,4)``, ``(B,H,10)``, on the model's device. The model's
+        cost, nothing else (the token rows are moved to the model's device first)."""
         with self.timer.stage("forward"):
-            return self._forward(cond, rot, xs, position)
+            return self._forward(cond, rot.to(self.device), xs.to(self.device), position)
 
     def _forward(self, cond: torch.Tensor, rot: torch.Tensor, xs: torch.Tensor,
                  position: int | None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -195,7 +201,8 @@ class DenoiserRunner:
         cond = cond.to(self.dtype)
         if position is None:
             return self.net.heads(self.net.encode(cond, rot, xs))
-        return self.net.heads(self.net.encode_at(cond, rot, xs, torch.tensor([position])))
+        return self.net.heads(self.net.encode_at(cond, rot, xs,
+                                                 torch.tensor([position], device=rot.device)))
 
     @torch.inference_mode()
     def warmup(self, K: int, H: int, at_position: bool) -> None:
@@ -204,7 +211,7 @@ class DenoiserRunner:
         if not self.compiled:
             return
         self._warmed = (K, H, at_position, torch.get_num_threads())
-        cond = torch.zeros((1, self.model.cfg.d_model))
+        cond = torch.zeros((1, self.model.cfg.d_model), device=self.device)
         sizes = sorted({bucket_size(n, self.buckets) for n in range(REFERENCE_ROWS + 1, K + 1)})
         before = self._compiled.compile_s
         for size in sizes:
@@ -256,7 +263,7 @@ class DenoiserRunner:
         l_rot, l_x = self.forward(cond, rot, xs, position)
         self.forward_calls += 1
         self.forward_rows += len(uniq)
-        return l_rot.numpy(), l_x.numpy(), inverse
+        return l_rot.cpu().numpy(), l_x.cpu().numpy(), inverse
 
     def logits(self, cond: torch.Tensor, actions: np.ndarray, known: np.ndarray,
                position: int | None) -> tuple[np.ndarray, np.ndarray]:
@@ -312,7 +319,8 @@ class CompiledDenoiser:
             rot = torch.cat([rot, rot.new_full((size - n, H), ROT_MASK)])
             xs = torch.cat([xs, xs.new_full((size - n, H), X_MASK)])
         at = position is not None
-        args = (cond, rot, xs, torch.tensor([position])) if at else (cond, rot, xs)
+        args = ((cond, rot, xs, torch.tensor([position], device=rot.device)) if at
+                else (cond, rot, xs))
         # the thread count is part of dynamo's guards: another count is another graph
         key = (at, size, H, torch.get_num_threads())
         if key in self.warm:
@@ -344,11 +352,12 @@ _SHARED: dict[tuple[int, str, bool],
 """Inference nets and compiled graphs per (model, precision, compile) in this process:
 planners of one model (a bench grid, every episode of an eval) share them instead of
 copying and compiling again. An entry is reused only while the model object is alive
-and none of its parameters was modified in place since (their version counters)."""
+and none of its parameters was modified in place or moved to another device since
+(their version counters and devices)."""
 
 
 def _signature(model: PlanDenoiser) -> tuple:
-    return tuple((id(p), p._version) for p in model.parameters())
+    return tuple((id(p), p._version, p.device) for p in model.parameters())
 
 
 def shared_inference(model: PlanDenoiser, precision: str,

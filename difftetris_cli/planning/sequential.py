@@ -44,15 +44,16 @@ class SequentialReference:
               position: int | None) -> tuple[np.ndarray, np.ndarray]:
         """One batch-1 forward pass, everything rebuilt: ``(1,4)``/``(1,10)`` logits at
         ``position``, or ``(1,H,4)``/``(1,H,10)`` at every position."""
-        board = torch.from_numpy(T.unpack_rows(state.rows).astype(np.float32))
-        cond = self.model.condition(board, torch.tensor([state.piece]),
-                                    torch.tensor([state.next_piece]))
-        rot = torch.from_numpy(np.where(known, actions // 10, ROT_MASK)[None])
-        xs = torch.from_numpy(np.where(known, actions % 10, X_MASK)[None])
+        dev = self.model.pos_emb.device  # the model's device; the logits come back to numpy
+        board = torch.from_numpy(T.unpack_rows(state.rows).astype(np.float32)).to(dev)
+        cond = self.model.condition(board, torch.tensor([state.piece], device=dev),
+                                    torch.tensor([state.next_piece], device=dev))
+        rot = torch.from_numpy(np.where(known, actions // 10, ROT_MASK)[None]).to(dev)
+        xs = torch.from_numpy(np.where(known, actions % 10, X_MASK)[None]).to(dev)
         z = self.model.encode(cond, rot, xs)
         if position is not None:
             z = z[:, position]
-        return self.model.rot_head(z).numpy(), self.model.x_head(z).numpy()
+        return self.model.rot_head(z).cpu().numpy(), self.model.x_head(z).cpu().numpy()
 
     def sample_masked(self, state: PlanState, pieces: np.ndarray) -> D.Candidates:
         """K candidates, each sampled alone with the feasibility mask of its own board."""
