@@ -25,24 +25,29 @@ def bootstrap_ci(
 ) -> tuple[float, float]:
     """Percentile-bootstrap CI of the mean of ``values`` ``(n,)``: ``(low, high)``.
 
-    Resample i is ``values[idx_i]`` with ``idx_i`` the i-th row of
-    ``default_rng(seed).integers(0, n, size=(resamples, n))``; drawn in chunks
-    of rows (the same stream) so memory stays bounded. NaN for no values.
+    ``scipy.stats.bootstrap`` (percentile method) with ``default_rng(seed)``: resample i
+    is ``values[idx_i]``, ``idx_i`` the i-th row of ``integers(0, n, (resamples, n))``
+    drawn in batches (the same stream), the bounds numpy's linear quantiles of the
+    resampled means (the figures of the earlier hand-written version, bit for bit; a
+    test compares the two). NaN for no values; ``(x, x)`` for a single value.
     """
+    import warnings
+
+    from scipy.stats import bootstrap
+
     x = np.asarray(values, dtype=np.float64).reshape(-1)
     n = x.size
     if n == 0:
         return math.nan, math.nan
-    rng = np.random.default_rng(seed)
-    means = np.empty(resamples, dtype=np.float64)
-    chunk = max(1, 2_000_000 // n)
-    for start in range(0, resamples, chunk):
-        rows = min(chunk, resamples - start)
-        idx = rng.integers(0, n, size=(rows, n))
-        means[start:start + rows] = x[idx].mean(axis=1)
-    tail = (1.0 - level) / 2.0
-    low, high = np.quantile(means, [tail, 1.0 - tail])
-    return float(low), float(high)
+    if n == 1 or np.all(x == x[0]):
+        return float(x[0]), float(x[0])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = bootstrap((x,), np.mean, n_resamples=resamples, method="percentile",
+                        confidence_level=level, batch=max(1, 2_000_000 // n),
+                        rng=np.random.default_rng(seed), vectorized=True)
+    ci = res.confidence_interval
+    return float(ci.low), float(ci.high)
 
 
 def iqm(values: Sequence[float] | np.ndarray) -> float:
@@ -56,25 +61,17 @@ def iqm(values: Sequence[float] | np.ndarray) -> float:
 
 
 def average_ranks(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """Ranks 1..m of the valid entries of each row, ties averaged; NaN where not valid.
+    """Ranks 1..m of the valid entries of each row, ties averaged; NaN where not valid
+    (``scipy.stats.rankdata`` along rows with the invalid entries omitted).
 
     ``values`` and ``valid`` are ``(N, K)``; returns ``(N, K)`` float64.
     """
-    v = np.where(valid, np.asarray(values, dtype=np.float64), np.inf)
-    n, k = v.shape
-    order = np.argsort(v, axis=1, kind="stable")
-    s = np.take_along_axis(v, order, axis=1)
-    pos = np.broadcast_to(np.arange(k), (n, k))
-    new_group = np.ones((n, k), dtype=bool)
-    new_group[:, 1:] = s[:, 1:] != s[:, :-1]
-    last_of_group = np.ones((n, k), dtype=bool)
-    last_of_group[:, :-1] = new_group[:, 1:]
-    first = np.maximum.accumulate(np.where(new_group, pos, 0), axis=1)
-    last = np.minimum.accumulate(np.where(last_of_group, pos, k - 1)[:, ::-1], axis=1)[:, ::-1]
-    sorted_ranks = (first + last) / 2.0 + 1.0
-    ranks = np.empty((n, k), dtype=np.float64)
-    np.put_along_axis(ranks, order, sorted_ranks, axis=1)
-    return np.where(valid, ranks, np.nan)
+    from scipy.stats import rankdata
+
+    v = np.where(valid, np.asarray(values, dtype=np.float64), np.nan)
+    if v.size == 0:
+        return v
+    return np.where(valid, rankdata(v, method="average", axis=1, nan_policy="omit"), np.nan)
 
 
 def spearman_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
