@@ -136,8 +136,8 @@ SMOKE_DB ?= scratch/smoke.db
 smoke: install
 	mkdir -p $(dir $(SMOKE_DB))
 	rm -f $(SMOKE_DB) $(SMOKE_DB)-wal $(SMOKE_DB)-shm
-	$(MAKE) $(ROWS) EPISODES=2 MAX_STEPS=30 WORKERS=1 DB=$(SMOKE_DB)
-	$(DT) report --db $(SMOKE_DB) --format markdown
+	$(MAKE) $(ROWS) $(ROWS_V2) EPISODES=2 MAX_STEPS=30 WORKERS=1 DB=$(SMOKE_DB)
+	$(DT) report --db $(SMOKE_DB) --format markdown --all
 
 docs-table: install
 	$(BIN)/python benchmarks/docs_table.py --db $(DB) --out docs/reproduction_table.md
