@@ -101,7 +101,7 @@ table: $(ROWS)
 # v2 decodes the known pieces by beam search without replacement and scores each candidate in
 # expectation over FUTURES imagined futures; `none` turns the feasibility mask off (an
 # infeasible sampled action makes a plan unusable). The labels say v2.
-FUTURES ?= 2
+FUTURES ?= 1
 ROW_V2 = $(ROW) --denoiser v2 --futures $(FUTURES)
 
 row-v2-nomask-heur: install

@@ -180,3 +180,38 @@ def test_sampler_eltetris_terms_match_a_replay_of_every_plan(v2_path):
     np.testing.assert_array_equal(plans.leaf_rows.reshape(K * M, -1)[ok], r.rows[ok])
     np.testing.assert_array_equal(plans.leaf_lines.reshape(-1)[ok], r.lines[ok])
     assert ok.sum() > 10
+
+
+@pytest.mark.parametrize("rerank", ["heuristic", "eltetris"])
+def test_survival_tail_scores_the_prefix_and_penalises_tail_deaths(v2_path, rerank):
+    """``--tail survival``: prefix leaf score minus the death penalty x the share of futures
+    whose tail dies; ``--tail leaf``: the mean score of the tails' final boards."""
+    from difftetris_cli.game.expert import eltetris_board_terms
+    from difftetris_cli.planning.sampler_v2 import sample_plans_v2
+
+    model = load_plan_model_v2(v2_path)
+    board = np.zeros((20, 10), bool)
+    board[9:] = True
+    board[9:, 4] = False  # a deep well: tails die often on this stack
+    board[12:, 2] = False
+    rows = T.pack_rows(board[None]).astype(np.int32)
+    state = PlanState(rows, 0, 6)
+    futures = np.random.default_rng(3).integers(7, size=(4, 4))
+    planner = PlannerV2(model, K=16, H=4, rerank=rerank, futures=4)
+    plans = sample_plans_v2(model, rows, 0, 6, 16, 4, 1.0, np.random.default_rng(5), futures,
+                            eltetris=rerank == "eltetris")
+    rollout, _ = planner._score(state, plans, futures)
+    if rerank == "eltetris":
+        base = (plans.prefix_terms + eltetris_board_terms(plans.prefix_rows)
+                - 100.0 * plans.prefix_dead)
+    else:
+        base = T.heuristic_score_rows(plans.prefix_rows, plans.prefix_lines, plans.prefix_dead,
+                                      100.0)
+    deaths = (plans.leaf_dead & ~plans.prefix_dead[:, None]).mean(axis=1)
+    ok = plans.usable
+    np.testing.assert_allclose(rollout[ok], (base - 100.0 * deaths)[ok])
+    assert np.all(np.isneginf(rollout[~ok]))
+    assert deaths[ok].max() > 0  # the board makes some tails die
+    leaf = PlannerV2(model, K=16, H=4, rerank=rerank, futures=4, tail="leaf")
+    lr, _ = leaf._score(state, plans, futures)
+    assert not np.allclose(lr[ok], rollout[ok])

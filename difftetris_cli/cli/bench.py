@@ -29,6 +29,7 @@ def bench_cmd(
                                f"{', '.join(RERANKS)})."),
     futures: int = typer.Option(_B.futures, help="v2: imagined futures per candidate."),
     gamma: float = typer.Option(_B.gamma, help="v2 --rerank mpc: discount."),
+    tail: str = typer.Option(_B.tail, help="v2: survival or leaf (see eval --help)."),
     baseline: str = typer.Option(_B.baseline, help="Also time this denoiser (a name such as "
                                  "v1, or a path) on the same states, interleaved, and report "
                                  "speedup_vs_baseline."),

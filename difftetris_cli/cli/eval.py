@@ -16,7 +16,7 @@ from ..experiments.config import BACKENDS, PLANNERS, EvalConfig
 from ..game.expert import EXPERT_EVALS
 from ..planning.diffusion import CONSTRAINTS, RERANKS
 from ..planning.inference import PRECISIONS
-from ..planning.planner_v2 import V2_RERANKS
+from ..planning.planner_v2 import TAILS, V2_RERANKS
 from .app import DB_HELP, DEFAULT_DB, DEVICE_HELP, app
 
 _E = EvalConfig()
@@ -64,6 +64,9 @@ def eval_cmd(
                                 "every candidate is scored under; its value is the mean."),
     gamma: float = typer.Option(_E.gamma, help="v2 --rerank mpc: discount of the plan's "
                                 "rewards and of the critic's leaf value."),
+    tail: str = typer.Option(_E.tail, help=f"v2: {_one_of(TAILS)}: the known prefix scored "
+                             "exactly, minus the death penalty x the share of imagined futures "
+                             "whose tail dies; or the board at the end of the tail scored."),
     label: str = typer.Option(_E.label, help="Label of the run (the report's Configuration)."),
     workers: int = typer.Option(_E.workers, help="Episode processes (0 = all cores; with "
                                 "--backend ray: Ray workers, 0 = all the cluster's CPUs)."),
@@ -88,7 +91,7 @@ def eval_cmd(
                      H=H, S=S, tau=tau, constraint=constraint, rerank=rerank, alpha=alpha,
                      death_penalty=death_penalty, oracle_pieces=oracle_pieces,
                      expert_eval=expert_eval, denoiser=denoiser, dqn=dqn,
-                     precision=precision, compile=compile, futures=futures, gamma=gamma,
+                     precision=precision, compile=compile, futures=futures, gamma=gamma, tail=tail,
                      label=label,
                      workers=workers, threads=threads, backend=backend, address=address,
                      device=device)

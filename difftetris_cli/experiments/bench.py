@@ -72,6 +72,7 @@ from ..planning.planner_v2 import (
     CRITIC_RERANKS,
     DEFAULT_FUTURES,
     DEFAULT_GAMMA,
+    DEFAULT_TAIL,
     V2_RERANKS,
     PlannerV2,
 )
@@ -106,6 +107,7 @@ class BenchConfig(PlannerOptions):
     speed ratio measured in one run (e.g. ``--denoiser v2 --baseline v1``)."""
     futures: int = DEFAULT_FUTURES
     gamma: float = DEFAULT_GAMMA
+    tail: str = DEFAULT_TAIL
     device: str = DEFAULT_DEVICE
     """Where the networks run (``planning.device.DEVICES``); the record names it."""
 
@@ -282,7 +284,7 @@ def _measure_v2(cfg: BenchConfig, model: PlanModelV2, critic: Any, states: list[
     reference and no separate forward floor (its passes are the cached steps)."""
     planner = PlannerV2(model, K=cfg.K, H=cfg.H, tau=cfg.tau, constraint=cfg.constraint,
                         rerank=cfg.rerank, alpha=cfg.alpha, death_penalty=cfg.death_penalty,
-                        critic=critic, futures=cfg.futures, gamma=cfg.gamma)
+                        critic=critic, futures=cfg.futures, gamma=cfg.gamma, tail=cfg.tail)
     n = len(states)
     for i in range(min(cfg.warmup, n)):
         planner.start_episode(cfg.seed, i)

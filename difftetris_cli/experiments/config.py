@@ -29,7 +29,14 @@ from ..planning.checkpoints import HINTS, WHAT, read_metadata
 from ..planning.device import DEFAULT_DEVICE, DEVICES, resolve_device
 from ..planning.diffusion import CONSTRAINTS, RERANKS
 from ..planning.inference import PRECISIONS
-from ..planning.planner_v2 import CRITIC_RERANKS, DEFAULT_FUTURES, DEFAULT_GAMMA, V2_RERANKS
+from ..planning.planner_v2 import (
+    CRITIC_RERANKS,
+    DEFAULT_FUTURES,
+    DEFAULT_GAMMA,
+    DEFAULT_TAIL,
+    TAILS,
+    V2_RERANKS,
+)
 from .registry import Registry, sha256_file
 
 PLANNERS = ("diffusion", "expert", "dqn")
@@ -82,6 +89,8 @@ class EvalConfig(PlannerOptions):
     """v2 only: imagined futures each candidate is scored under (its expectation)."""
     gamma: float = DEFAULT_GAMMA
     """v2 ``--rerank mpc`` only: the discount of the plan's rewards and the leaf value."""
+    tail: str = DEFAULT_TAIL
+    """v2 only: how the imagined tail enters a candidate's value (``planner_v2.TAILS``)."""
     backend: str = "local"
     address: str | None = None  # a Ray cluster (``--backend ray``); None starts one here
     device: str = DEFAULT_DEVICE
@@ -128,6 +137,7 @@ def validate(cfg: EvalConfig) -> None:
     check_choice("rerank", cfg.rerank, V2_RERANKS)
     check_int("futures", cfg.futures, 1, LIMITS["futures"])
     check_float("gamma", cfg.gamma, 0.0, 1.0)
+    check_choice("tail", cfg.tail, TAILS)
     check_choice("expert_eval", cfg.expert_eval, EXPERT_EVALS)
     check_choice("precision", cfg.precision, PRECISIONS)
     check_float("tau", cfg.tau, 0.0, lo_open=True)
@@ -288,7 +298,7 @@ def build_planner(cfg: EvalConfig):
         from ..planning.planner_v2 import PlannerV2
 
         return PlannerV2(load_plan_model_v2(path).to(device), oracle_pieces=cfg.oracle_pieces,
-                         critic=critic, futures=cfg.futures, gamma=cfg.gamma,
+                         critic=critic, futures=cfg.futures, gamma=cfg.gamma, tail=cfg.tail,
                          **cfg.planner_options())
     from ..planning.denoiser import load_denoiser
     from ..planning.diffusion import DiffusionPlanner

@@ -47,7 +47,13 @@ V2_RERANKS = ("heuristic", "dqn", "hybrid", "eltetris", "mpc")
 CRITIC_RERANKS = ("dqn", "hybrid", "mpc")
 SEED_SALT = 2
 """The planner's generator is ``default_rng([seed, episode, SEED_SALT])`` (v1 uses 1)."""
-DEFAULT_FUTURES = 2
+DEFAULT_FUTURES = 1
+"""One imagined future: the speed target holds at K=64, H=8 (11.0 vs 17.3 ms with two)."""
+TAILS = ("survival", "leaf")
+"""How the imagined tail enters a candidate's value. ``survival`` (the default): the value
+is the known prefix's leaf score minus the death penalty times the share of futures in
+which the greedy tail dies; ``leaf``: the score of the board at the end of the tail."""
+DEFAULT_TAIL = "survival"
 DEFAULT_GAMMA = 0.9
 """MPC discount: the shipped critic's training gamma."""
 
@@ -59,7 +65,7 @@ class PlannerV2:
                  constraint: str = "mask", rerank: str = "heuristic", alpha: float = 0.05,
                  death_penalty: float = T.DEFAULT_DEATH_PENALTY, oracle_pieces: bool = False,
                  critic=None, futures: int = DEFAULT_FUTURES, gamma: float = DEFAULT_GAMMA,
-                 critic_reward: str = "shaped", **_ignored):
+                 critic_reward: str = "shaped", tail: str = DEFAULT_TAIL, **_ignored):
         if H > model.cfg.horizon:
             raise OptionError("H", f"{H} exceeds the denoiser's trained horizon "
                                    f"{model.cfg.horizon}; use at most {model.cfg.horizon}")
@@ -75,6 +81,9 @@ class PlannerV2:
         self.critic = critic if rerank in CRITIC_RERANKS else None
         self.M = 1 if oracle_pieces else int(futures)
         self.gamma, self.critic_reward = float(gamma), critic_reward
+        if tail not in TAILS:
+            raise OptionError("tail", f"must be one of {', '.join(TAILS)} (got {tail!r})")
+        self.tail = tail
         self.rng = np.random.default_rng(0)
         self.timer: NullTimer | StageTimer = NO_TIMER
 
@@ -117,6 +126,46 @@ class PlannerV2:
     def _score(self, state: PlanState, plans, futures: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray | None]:
         """``(rollout (K,), critic value (K,) or None)``, both -inf where unusable."""
+        if self.tail == "survival":
+            return self._score_survival(state, plans, futures)
+        return self._score_leaf(state, plans, futures)
+
+    def _score_survival(self, state: PlanState, plans, futures: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray | None]:
+        """The known prefix is scored exactly (its pieces are the real c and n); the tail
+        under each imagined future only says whether the plan survives it: the value is
+        the prefix leaf's score minus ``death_penalty`` x (share of futures whose tail
+        dies). With H <= 2 there is no tail and this is the prefix's score."""
+        K, M = self.K, plans.leaf_rows.shape[1]
+        usable = plans.usable
+        if self.rerank_mode == "eltetris":
+            base = (plans.prefix_terms + eltetris_board_terms(plans.prefix_rows)
+                    - self.death_penalty * plans.prefix_dead)
+        else:
+            base = T.heuristic_score_rows(plans.prefix_rows, plans.prefix_lines,
+                                          plans.prefix_dead, self.death_penalty)
+        tail_death = (plans.leaf_dead & ~plans.prefix_dead[:, None]).mean(axis=1)
+        rollout = np.where(usable, base - self.death_penalty * tail_death, -np.inf)
+        if self.critic is None:
+            return rollout, None
+        L = min(self.H, 2)
+        seq = np.concatenate([np.full((M, 1), state.piece), np.full((M, 1), state.next_piece),
+                              futures], axis=1)
+        nxt = seq[:, L:L + 2]  # the (imagined) pieces after the prefix, per future
+        rows = np.repeat(plans.prefix_rows, M, axis=0)
+        v = self.critic.values(rows, np.tile(nxt[:, 0], K), np.tile(nxt[:, 1], K))
+        v = np.where(np.repeat(plans.prefix_dead, M), NO_MOVE_VALUE, v.astype(np.float64))
+        if self.rerank_mode == "mpc":
+            pieces = np.repeat(seq[None, :, : L + 1], K, axis=0).reshape(K * M, -1)
+            acts = np.repeat(plans.actions[:, :L], M, axis=0)
+            r = replay(state.rows, acts, pieces, self.gamma, self.critic_reward)
+            v = mpc_values(r, v, self.gamma)
+        value = v.reshape(K, M).mean(axis=1) - self.death_penalty * tail_death
+        return rollout, np.where(usable, value, -np.inf)
+
+    def _score_leaf(self, state: PlanState, plans, futures: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Every (candidate, future) leaf at the end of the tail is scored; the mean."""
         K, M = self.K, plans.leaf_rows.shape[1]
         usable = plans.usable
         leaf_rows = plans.leaf_rows.reshape(K * M, T.ROWS)

@@ -57,6 +57,7 @@ class PlansV2:
     forward_calls: int  # model calls (start_first + steps)
     logits: np.ndarray | None = None  # (K, M, H, 40) float32 cached logits, NaN where not run
     leaf_terms: np.ndarray | None = None  # (K, M) El-Tetris placement terms (``eltetris``)
+    prefix_terms: np.ndarray | None = None  # (K,) the same over the prefix only
 
 
 def _place(rows: np.ndarray, pieces: np.ndarray, actions: np.ndarray):
@@ -368,7 +369,7 @@ def sample_plans_v2(model: PlanModelV2, rows: np.ndarray, piece: int, next_piece
         actions=future_actions[:, 0].copy(), exists=exists, usable=usable, prefix_rows=p_rows,
         prefix_lines=p_lines, prefix_dead=p_dead, leaf_rows=leaf_rows, leaf_lines=leaf_lines,
         leaf_dead=leaf_dead, leaf_usable=leaf_usable, leaf_pieces=leaf_pieces,
-        leaf_terms=leaf_terms,
+        leaf_terms=leaf_terms, prefix_terms=p_terms,
         future_actions=future_actions, prefix_logp=p_logp, prefix_gumbel=p_gumbel,
         masked_fraction=masked_sum / masked_n if masked_n else 0.0,
         forward_rows=n_rows, forward_calls=calls, logits=logits_out,
@@ -393,5 +394,5 @@ def _empty(actions: np.ndarray, exists: np.ndarray, usable: np.ndarray, p_rows: 
         leaf_pieces=leaf_pieces, future_actions=np.full((K, M, H), -1, np.int64),
         prefix_logp=np.full(K, -np.inf), prefix_gumbel=np.full(K, -np.inf),
         masked_fraction=1.0, forward_rows=0, forward_calls=0, logits=logits_out,
-        leaf_terms=np.zeros((K, M), np.float64),
+        leaf_terms=np.zeros((K, M), np.float64), prefix_terms=np.zeros(K, np.float64),
     )
