@@ -16,7 +16,7 @@ object on stdout.
     .venv/bin/python benchmarks/gemm_floor.py [--K 64] [--H 8] [--rows-per-pass 46]
                                               [--denoiser PATH]
 
-The shapes are those of ``--denoiser`` (default: the shipped checkpoint, as in ``bench``).
+The shapes are those of ``--denoiser`` (default: v1, as in ``bench``).
 """
 
 from __future__ import annotations
@@ -30,6 +30,7 @@ import torch.nn.functional as F
 
 from difftetris_cli.experiments.bench import load_bench_denoiser
 from difftetris_cli.planning.denoiser import DenoiserConfig
+from difftetris_cli.weights import BENCH_DENOISER
 
 
 def block_shapes(cfg: DenoiserConfig) -> list[tuple[int, int]]:
@@ -72,7 +73,8 @@ def main(argv: list[str] | None = None) -> None:
                     help="mean unique rows per pass (bench's unique_rows_per_pass); "
                          "default K, i.e. no de-duplication")
     ap.add_argument("--seconds", type=float, default=2.0)
-    ap.add_argument("--denoiser", default=None, help="checkpoint whose shapes to use")
+    ap.add_argument("--denoiser", default=BENCH_DENOISER,
+                    help="v1 checkpoint (a name or a path) whose shapes to use")
     args = ap.parse_args(argv)
     old_threads = torch.get_num_threads()
     torch.set_num_threads(1)

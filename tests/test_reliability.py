@@ -200,7 +200,7 @@ def test_resume_warns_when_it_falls_back_to_the_shipped_checkpoint(tmp_path, cap
     (run_id,) = run_ids(db)
     emulate_crash(db, run_id, keep=2)
     old.unlink()
-    monkeypatch.setitem(weights.DENOISERS, "v1", shipped)
+    monkeypatch.setitem(weights.DENOISERS, weights.DEFAULT_DENOISER, shipped)
     code, _, err = run_cli(["eval", "--resume", run_id, "--db", db, "--K", "16"], capsys)
     assert code == 0, err
     warnings = [ln for ln in err.splitlines() if ln.startswith("Warning:")]
@@ -342,7 +342,7 @@ def _other_given(c: Ctx) -> list:
 
 def _shipped_changed(c: Ctx) -> list:
     shipped = tiny_denoiser(c.root / "shipped.safetensors")
-    c.monkeypatch.setitem(weights.DENOISERS, "v1", shipped)
+    c.monkeypatch.setitem(weights.DENOISERS, weights.DEFAULT_DENOISER, shipped)
     run_id = c.interrupted(None)
     tiny_denoiser(shipped, seed=3)  # a new release of the shipped weights
     return ["eval", "--resume", run_id, "--db", c.db]

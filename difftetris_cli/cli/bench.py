@@ -31,8 +31,8 @@ def bench_cmd(
     gamma: float = typer.Option(_B.gamma, help="v2 --rerank mpc: discount."),
     tail: str = typer.Option(_B.tail, help="v2: survival or leaf (see eval --help)."),
     baseline: str = typer.Option(_B.baseline, help="Also time this denoiser (a name such as "
-                                 "v1, or a path) on the same states, interleaved, and report "
-                                 "speedup_vs_baseline."),
+                                 "v1, or a path) on the same states in the same process, "
+                                 "and report speedup_vs_baseline."),
     alpha: float = typer.Option(_B.alpha, help="Hybrid weight of the z-scored critic."),
     decisions: int = typer.Option(_B.decisions, help="Bench states (decisions timed per method)."),
     sequential_decisions: int = typer.Option(
@@ -44,7 +44,8 @@ def bench_cmd(
     device: str = typer.Option(_B.device, help=DEVICE_HELP),
     seed: int = typer.Option(_B.seed, help="Seed of the bench states and the planner's draws."),
     denoiser: str = typer.Option(_B.denoiser, help="Denoiser checkpoint: a shipped name "
-                                 "(v1, v2) or a path (default: the shipped default)."),
+                                 "(v1, v2) or a path (default: v1, the paper's, whose grid "
+                                 "the docs track)."),
     dqn: str = typer.Option(_B.dqn, help="Critic checkpoint for --rerank dqn/hybrid (default: "
                             "the shipped one)."),
     precision: str = typer.Option(_B.precision, help=f"Denoiser arithmetic "

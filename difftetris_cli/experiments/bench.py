@@ -78,6 +78,7 @@ from ..planning.planner_v2 import (
 )
 from ..planning.sequential import SequentialReference
 from ..planning.timing import NO_TIMER, StageTimer
+from ..weights import BENCH_DENOISER
 from .config import checkpoint_path, denoiser_arch
 
 PAPER_GRID: tuple[tuple[int, int], ...] = tuple((k, h) for h in (8, 4) for k in (16, 32, 64))
@@ -100,7 +101,7 @@ class BenchConfig(PlannerOptions):
     threads: int = 1
     seed: int = 0
     warmup: int = 2
-    denoiser: str | None = None
+    denoiser: str | None = BENCH_DENOISER
     dqn: str | None = None
     baseline: str | None = None
     """Another denoiser (a name or a path) timed on the same states, interleaved, for a

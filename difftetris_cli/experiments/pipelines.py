@@ -228,31 +228,31 @@ def run_train_denoiser(cfg: DenoiserTrainConfig, db: str) -> dict[str, Any]:
         checkpoint_path(cfg.init, "denoiser")) if cfg.init else None}
     run_id = registry.start_run("train-denoiser", config, label="denoiser",
                                 hash_config=hash_config(config))
-    torch.manual_seed(cfg.seed)
-    torch.set_num_threads(cfg.threads or (os.cpu_count() or 1))
-    gen = torch.Generator().manual_seed(cfg.seed)
-    model = PlanDenoiser(mcfg)  # initialised on the CPU: the same weights on every device
-    if start is not None:
-        model.load_state_dict(start.state_dict())
-    model.to(device)
-    ep_ids = arrays.get("episode", np.zeros(len(arrays["pieces"]), np.int32))
-    tr_idx, va_idx = _split_by_episode(ep_ids, cfg.val_frac, cfg.seed)
-    train = _tensors(arrays, tr_idx, horizon)
-    val = _tensors(arrays, va_idx, horizon) if len(va_idx) else None
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    n = len(tr_idx)
-    steps_per_epoch = (n + cfg.batch_size - 1) // cfg.batch_size
-    total = steps_per_epoch * cfg.epochs
-
-    def lr_factor(s: int) -> float:  # linear warm-up, then cosine decay to 0
-        warm = min(1.0, (s + 1) / max(1, cfg.warmup_steps))
-        return warm * 0.5 * (1 + math.cos(math.pi * min(s, total) / total))
-
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_factor)
-    t0 = time.perf_counter()
-    history: list[dict[str, float]] = []
-    step = 0
     with run_lifecycle(registry, run_id):
+        torch.manual_seed(cfg.seed)
+        torch.set_num_threads(cfg.threads or (os.cpu_count() or 1))
+        gen = torch.Generator().manual_seed(cfg.seed)
+        model = PlanDenoiser(mcfg)  # initialised on the CPU: the same weights on every device
+        if start is not None:
+            model.load_state_dict(start.state_dict())
+        model.to(device)
+        ep_ids = arrays.get("episode", np.zeros(len(arrays["pieces"]), np.int32))
+        tr_idx, va_idx = _split_by_episode(ep_ids, cfg.val_frac, cfg.seed)
+        train = _tensors(arrays, tr_idx, horizon)
+        val = _tensors(arrays, va_idx, horizon) if len(va_idx) else None
+        opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        n = len(tr_idx)
+        steps_per_epoch = (n + cfg.batch_size - 1) // cfg.batch_size
+        total = steps_per_epoch * cfg.epochs
+
+        def lr_factor(s: int) -> float:  # linear warm-up, then cosine decay to 0
+            warm = min(1.0, (s + 1) / max(1, cfg.warmup_steps))
+            return warm * 0.5 * (1 + math.cos(math.pi * min(s, total) / total))
+
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_factor)
+        t0 = time.perf_counter()
+        history: list[dict[str, float]] = []
+        step = 0
         with make_progress() as progress:
             task = progress.add_task("train-denoiser", total=total, info="")
             for epoch in range(cfg.epochs):
@@ -390,12 +390,12 @@ def run_train_v2(cfg: DenoiserTrainConfig, db: str, arrays: dict[str, np.ndarray
         checkpoint_path(cfg.init, "denoiser")) if cfg.init else None}
     run_id = registry.start_run("train-denoiser", config, label="denoiser-v2",
                                 hash_config=hash_config(config))
-    torch.manual_seed(cfg.seed)
-    torch.set_num_threads(cfg.threads or (os.cpu_count() or 1))
-    gen = torch.Generator().manual_seed(cfg.seed)
-    t0 = time.perf_counter()
-    history: list[dict[str, float]] = []
     with run_lifecycle(registry, run_id):
+        torch.manual_seed(cfg.seed)
+        torch.set_num_threads(cfg.threads or (os.cpu_count() or 1))
+        gen = torch.Generator().manual_seed(cfg.seed)
+        t0 = time.perf_counter()
+        history: list[dict[str, float]] = []
         rows = T.pack_rows(arrays["boards"].astype(bool)).astype(np.int32)
         feasible = window_feasibility(rows, arrays["plan_pieces"][:, :horizon],
                                       arrays["actions"][:, :horizon],

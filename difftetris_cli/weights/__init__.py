@@ -14,8 +14,12 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 DENOISERS = {"v1": HERE / "denoiser.safetensors", "v2": HERE / "denoiser_v2.safetensors"}
 CRITICS = {"dqn": HERE / "dqn.safetensors"}
-DEFAULT_DENOISER = "v1"
-"""The denoiser ``eval`` and ``bench`` use without ``--denoiser``."""
+DEFAULT_DENOISER = "v2"
+"""The denoiser ``eval`` uses without ``--denoiser``: v2, the stronger and faster one
+(docs/reproduction.md §6). The paper's rows and ``bench`` pin v1."""
+BENCH_DENOISER = "v1"
+"""``bench``'s default: the paper's denoiser, whose speed grid docs/reproduction.md §5
+tracks (``--denoiser v2`` times v2)."""
 DEFAULT_DQN = "dqn"
 DENOISER = DENOISERS["v1"]
 DQN = CRITICS["dqn"]
