@@ -65,51 +65,57 @@ def run_arch(run: dict[str, Any]) -> str:
     return "v1"
 
 
-LABEL_OFFSETS = [(dx * r, dy * r) for r in (1, 2, 3, 4.5, 6, 8)
+LABEL_OFFSETS = [(dx * r, dy * r) for r in (1, 2, 3, 4.5, 6, 8, 10, 13)
                  for dx, dy in ((1, 1), (1, -1), (-1, 1), (-1, -1), (1, 0), (-1, 0), (0, 1),
-                                (0, -1))]
-"""Offsets (points, times the radius) tried in turn for a label, nearest first."""
+                                (0, -1), (2, 1), (-2, 1), (2, -1), (-2, -1))]
+"""Offsets (units of 6 points) tried in turn for a label, nearest first."""
+
+
+def _overlap(a, b) -> float:
+    w = min(a.x1, b.x1) - max(a.x0, b.x0)
+    h = min(a.y1, b.y1) - max(a.y0, b.y0)
+    return w * h if w > 0 and h > 0 else 0.0
 
 
 def place_labels(ax, points: Sequence[tuple[float, float]], texts: Sequence[str],
                  fontsize: float = 7) -> list:
-    """Annotate each point with its text where the text overlaps no label placed before it
-    and no other point (greedy, nearest free offset first; a thin leader line when the
-    label had to move away). Returns the annotations."""
+    """Annotate each point with its text where the text overlaps no label placed before it,
+    no other point and stays inside the axes (greedy, nearest free offset first; where no
+    offset is free, the one with the least overlap). A thin leader line joins a label
+    that had to move away to its point. Returns the annotations."""
     fig = ax.figure
     renderer = fig.canvas.get_renderer()
     disp = ax.transData.transform(np.asarray(points, dtype=np.float64))
+    frame = ax.get_window_extent(renderer)
     placed: list = []
     out = []
     scale = fig.dpi / 72.0
-    frame = ax.get_window_extent(renderer)
     for (px, py), text, (x, y) in zip(disp, texts, points, strict=True):
-        best = None
+        best, best_cost = None, None
         for dx, dy in LABEL_OFFSETS:
             ann = ax.annotate(text, (x, y), xytext=(dx * 6, dy * 6), textcoords="offset points",
                               fontsize=fontsize, ha="left" if dx >= 0 else "right",
                               va="bottom" if dy >= 0 else "top")
             box = ann.get_window_extent(renderer).expanded(1.05, 1.15)
-            hits_label = any(box.overlaps(b) for b in placed)
-            hits_point = any(box.contains(qx, qy) for qx, qy in disp)
-            inside = (frame.x0 <= box.x0 and box.x1 <= frame.x1 and frame.y0 <= box.y0
-                      and box.y1 <= frame.y1)
-            if inside and not hits_label and not hits_point:
-                best = (ann, box, dx, dy)
-                break
-            ann.remove()
-        if best is None:  # crowded: the nearest offset, overlapping
-            dx, dy = LABEL_OFFSETS[0]
-            ann = ax.annotate(text, (x, y), xytext=(dx * 6, dy * 6), textcoords="offset points",
-                              fontsize=fontsize)
-            best = (ann, ann.get_window_extent(renderer), dx, dy)
+            outside = not (frame.x0 <= box.x0 and box.x1 <= frame.x1 and frame.y0 <= box.y0
+                           and box.y1 <= frame.y1)
+            cost = (sum(_overlap(box, b) for b in placed)
+                    + sum(box.width * box.height * 0.2 for qx, qy in disp
+                          if box.contains(qx, qy))
+                    + (1e9 if outside else 0.0))
+            if best_cost is None or cost < best_cost:
+                if best is not None:
+                    best[0].remove()
+                best, best_cost = (ann, box, dx, dy), cost
+                if cost == 0.0:
+                    break
+            else:
+                ann.remove()
         ann, box, dx, dy = best
-        if max(abs(dx), abs(dy)) * 6 * scale > 20:
-            ax.plot([x, ax.transData.inverted().transform((px + dx * 6 * scale,
-                                                            py + dy * 6 * scale))[0]],
-                    [y, ax.transData.inverted().transform((px + dx * 6 * scale,
-                                                            py + dy * 6 * scale))[1]],
-                    lw=0.5, color="0.6", zorder=1)
+        if max(abs(dx), abs(dy)) * 6 * scale > 20:  # moved away: a leader line
+            tx, ty = ax.transData.inverted().transform((px + dx * 6 * scale,
+                                                         py + dy * 6 * scale))
+            ax.plot([x, tx], [y, ty], lw=0.5, color="0.6", zorder=1)
         placed.append(box)
         out.append(ann)
     return out
