@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import typer
 
+from ..experiments.compare import FORMATS, METRICS
 from .app import DEFAULT_DB, _choice, app
 
 READ_DB_HELP = "Run registry (SQLite) to read."
@@ -20,8 +21,8 @@ def compare_cmd(
                                     "with the most finished episodes; ties: the latest)."),
     run: list[str] = typer.Option(None, "--run", help="Give twice instead of --label: "
                                   "eval runs A and B by id."),
-    metric: str = typer.Option("score", help="Episode figure compared: score or steps."),
-    format: str = typer.Option("markdown", "--format", help="Output format: markdown or "
+    metric: str = typer.Option(METRICS[0], help="Episode figure compared: score or steps."),
+    format: str = typer.Option(FORMATS[0], "--format", help="Output format: markdown or "
                                "json."),
     db: str = typer.Option(DEFAULT_DB, help=READ_DB_HELP),
 ) -> None:

@@ -14,8 +14,13 @@ import numpy as np
 import typer
 
 from ..errors import UserError
+from ..experiments.figures import GIF_FPS, GIF_MAX_FRAMES
+from ..experiments.formats import FORMATS
 from ..game import engine as T
 from .app import DEFAULT_DB, _check_out_path, _choice, app
+
+SHOW_TOP = 5
+"""Candidates ``show`` lists (by rollout score) unless ``--top`` says otherwise."""
 
 READ_DB_HELP = "Run registry (SQLite) to read."
 FORMAT_HELP = "Output format: markdown, csv, latex or json."
@@ -40,7 +45,7 @@ def _emit(text: str, out: str | None) -> None:
 @app.command("report")
 def report_cmd(
     db: str = typer.Option(DEFAULT_DB, help=READ_DB_HELP),
-    format: str = typer.Option("markdown", "--format", help=FORMAT_HELP),
+    format: str = typer.Option(FORMATS[0], "--format", help=FORMAT_HELP),
     label: list[str] = typer.Option(None, "--label", help="Report the latest complete run "
                                     "of this label (repeatable)."),
     run: list[str] = typer.Option(None, "--run", help="Report this eval run, whatever its "
@@ -89,7 +94,7 @@ def regret_cmd(
     run: list[str] = typer.Option(None, "--run", help="Analyse this eval run (repeatable)."),
     label: list[str] = typer.Option(None, "--label", help="Analyse the latest complete run "
                                     "of this label (repeatable)."),
-    format: str = typer.Option("markdown", "--format", help=FORMAT_HELP),
+    format: str = typer.Option(FORMATS[0], "--format", help=FORMAT_HELP),
     out: str = typer.Option(None, help="Write the analysis to this file instead of stdout."),
 ) -> None:
     """Decision regret (paper §5.3): quantiles, share > 0 and > 10, by episode quartile,
@@ -133,7 +138,7 @@ def _piece_shape(piece: int) -> list[str]:
 
 
 def render_decision(run: dict[str, Any], episode_row: dict[str, Any] | None,
-                    decisions: list[dict], index: int, top: int = 5):
+                    decisions: list[dict], index: int, top: int = SHOW_TOP):
     """A Rich renderable of decision ``decisions[index]``."""
     import json
 
@@ -236,9 +241,10 @@ def show_cmd(
     step: int = typer.Option(None, help="Decision step (0-based; default: the first "
                              "recorded). With --gif: the first frame."),
     gif: str = typer.Option(None, help="Write the episode as an animated GIF to this file."),
-    max_frames: int = typer.Option(300, help="With --gif: at most this many decisions."),
-    fps: float = typer.Option(4.0, help="With --gif: frames per second."),
-    top: int = typer.Option(5, help="Candidates listed (by rollout score; the chosen one "
+    max_frames: int = typer.Option(GIF_MAX_FRAMES, help="With --gif: at most this many "
+                                   "decisions."),
+    fps: float = typer.Option(GIF_FPS, help="With --gif: frames per second."),
+    top: int = typer.Option(SHOW_TOP, help="Candidates listed (by rollout score; the chosen one "
                             "is always listed)."),
     db: str = typer.Option(DEFAULT_DB, help=READ_DB_HELP),
 ) -> None:

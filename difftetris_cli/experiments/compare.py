@@ -52,7 +52,6 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-from scipy import stats
 
 from ..errors import UserError
 from .registry import Registry
@@ -84,6 +83,8 @@ STAT_KEYS = ("n_pairs", "mean_a", "mean_b", "mean_diff", "ci_low", "ci_high", "p
 def _seed_kwarg(seed: int) -> dict[str, Any]:
     """The generator argument of ``scipy.stats.bootstrap``: ``rng`` (scipy >= 1.15) or
     ``random_state`` (older), both given ``default_rng(seed)`` so the stream is the same."""
+    from scipy import stats
+
     name = "rng" if "rng" in inspect.signature(stats.bootstrap).parameters else "random_state"
     return {name: np.random.default_rng(seed)}
 
@@ -102,6 +103,8 @@ def bootstrap_mean_ci(
     if d.size < 2:
         return None
     batch = max(1, min(resamples, 2_000_000 // d.size))  # bounded memory for long runs
+    from scipy import stats
+
     res = stats.bootstrap((d,), np.mean, n_resamples=resamples, batch=batch,
                           vectorized=True, confidence_level=level, method=CI_METHOD,
                           **_seed_kwarg(seed))
@@ -124,6 +127,8 @@ def wilcoxon_p(diffs: np.ndarray) -> float | None:
     try:
         with warnings.catch_warnings():  # small-sample / tie notes from scipy: not errors
             warnings.simplefilter("ignore")
+            from scipy import stats
+
             p = float(stats.wilcoxon(d, alternative="two-sided").pvalue)
     except ValueError:
         return None

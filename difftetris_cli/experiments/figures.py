@@ -20,10 +20,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
-from matplotlib.lines import Line2D
-from matplotlib.ticker import FuncFormatter
 
 from ..experiments import formats as FM
 from ..experiments import statistics as ST
@@ -35,6 +31,10 @@ MASKING_LABELS = ("No Mask + Heur", "Mask + Heur", "Mask + DQN (H=8)")
 K_SCALING_LABELS = ("Mask + Heur (K=16)", "Mask + Heur (K=32)", "Mask + Heur")
 FIGURE_NAMES = ("masking_effect.png", "compute_frontier.png", "k_scaling.png")
 DPI = 120
+GIF_FPS = 4.0
+"""Frames per second of ``show --gif``."""
+GIF_MAX_FRAMES = 300
+"""Decisions ``show --gif`` animates at most (a 2000-step episode would be a huge file)."""
 
 _RERANK_COLORS = {"heuristic": "#1f77b4", "dqn": "#d62728", "hybrid": "#9467bd",
                   "eltetris": "#ff7f0e", "mpc": "#8c564b"}
@@ -121,7 +121,10 @@ def place_labels(ax, points: Sequence[tuple[float, float]], texts: Sequence[str]
     return out
 
 
-def _new_figure(ncols: int, width: float = 10.0, height: float = 4.2) -> tuple[Figure, list]:
+def _new_figure(ncols: int, width: float = 10.0, height: float = 4.2) -> tuple[Any, list]:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
     fig = Figure(figsize=(width, height), dpi=DPI)
     FigureCanvasAgg(fig)
     axes = [fig.add_subplot(1, ncols, i + 1) for i in range(ncols)]
@@ -235,6 +238,8 @@ def compute_frontier(rows: Sequence[dict[str, Any]], path: Path) -> Path:
                         color=_color(r), capsize=4, markersize=7, zorder=3,
                         mfc="white" if hollow else _color(r))
         ax.set_xscale("log")
+        from matplotlib.ticker import FuncFormatter
+
         ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
         ax.xaxis.set_minor_formatter(FuncFormatter(_minor_tick))
         ax.tick_params(axis="x", which="minor", labelsize=7)
@@ -247,6 +252,8 @@ def compute_frontier(rows: Sequence[dict[str, Any]], path: Path) -> Path:
         ax.set_ylim(lo_y, hi_y + 0.12 * (hi_y - lo_y))  # headroom for labels at the top
         place_labels(ax, list(zip(ms, ys, strict=True)), [FM.display_name(r) for r in usable])
         reranks = sorted({r.get("rerank") or "" for r in usable})
+        from matplotlib.lines import Line2D
+
         handles = [Line2D([], [], ls="-", lw=2.2, color="#2ca02c", label="Pareto frontier")]
         handles += [Line2D([], [], ls="", marker="o", color=_RERANK_COLORS.get(rr, "#7f7f7f"),
                            label=rr or "other") for rr in reranks]
@@ -310,7 +317,7 @@ def write_figures(registry: Registry, runs: Sequence[dict[str, Any]],
 
 
 # ---------------------------------------------------------------------------- episode GIF
-def episode_gif(decisions: Sequence[dict[str, Any]], path: str | Path, fps: float = 4.0,
+def episode_gif(decisions: Sequence[dict[str, Any]], path: str | Path, fps: float = GIF_FPS,
                 title: str = "", start_score: int = 0) -> int:
     """Animate recorded decisions (``decisions`` rows, step order) as a GIF at ``path``.
 
@@ -324,6 +331,9 @@ def episode_gif(decisions: Sequence[dict[str, Any]], path: str | Path, fps: floa
     from ..game import engine as T
 
     cmap = ListedColormap(["#f4f4f4", "#6b6b6b", "#f2b705", "#d62728"])  # empty/filled/new/bad
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
     fig = Figure(figsize=(2.6, 4.6), dpi=80)
     FigureCanvasAgg(fig)
     ax = fig.add_axes((0.05, 0.02, 0.9, 0.82))
