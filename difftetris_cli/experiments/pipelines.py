@@ -11,6 +11,7 @@ import json
 import math
 import os
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -195,6 +196,84 @@ def evaluate_denoiser(model, batch, generator, batch_size: int = 1024) -> dict[s
             "val_first_acc_masked": hits_masked / max(1, n)}
 
 
+def _fit(cfg: DenoiserTrainConfig, model, train: list, registry: Registry, run_id: str,
+         t0: float, title: str, loss: Callable, validate: Callable[[], dict[str, float]],
+         shown: tuple[str, ...], gen, has_val: bool) -> list[dict[str, float]]:
+    """The denoisers' shared loop: AdamW, linear warm-up then cosine decay, shuffled
+    batches from ``gen``, gradient clipping, per-epoch metrics (``validate()`` when there
+    is a held-out split) to the registry and the progress bar; ``max_minutes`` stops after
+    a whole epoch. ``loss(batch)`` is the architecture's objective. Returns the history."""
+    import torch
+
+    device = next(model.parameters()).device
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    n = len(train[0])
+    steps_per_epoch = (n + cfg.batch_size - 1) // cfg.batch_size
+    total = steps_per_epoch * cfg.epochs
+
+    def lr_factor(s: int) -> float:  # linear warm-up, then cosine decay to 0
+        warm = min(1.0, (s + 1) / max(1, cfg.warmup_steps))
+        return warm * 0.5 * (1 + math.cos(math.pi * min(s, total) / total))
+
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_factor)
+    history: list[dict[str, float]] = []
+    step = 0
+    with make_progress() as progress:
+        task = progress.add_task(title, total=total, info="")
+        for epoch in range(cfg.epochs):
+            model.train()
+            perm = torch.randperm(n, generator=gen)
+            run_loss, seen = 0.0, 0
+            for s in range(steps_per_epoch):
+                idx = perm[s * cfg.batch_size:(s + 1) * cfg.batch_size]
+                value = loss([t[idx].to(device) for t in train])
+                opt.zero_grad(set_to_none=True)
+                value.backward()
+                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+                opt.step()
+                sched.step()
+                step += 1
+                run_loss += float(value.detach()) * len(idx)
+                seen += len(idx)
+                if step % 20 == 0:
+                    progress.update(task, completed=step,
+                                    info=f"epoch {epoch + 1} loss {run_loss / seen:.3f}")
+            row = {"epoch": epoch + 1, "train_loss": run_loss / max(1, seen),
+                   "seconds": time.perf_counter() - t0}
+            if has_val:
+                row |= validate()
+            history.append(row)
+            registry.add_metrics(run_id, epoch + 1, {k: v for k, v in row.items()
+                                                     if k != "epoch"})
+            progress.update(task, completed=step, info=" ".join(
+                f"{k} {v:.3f}" for k, v in row.items() if k in shown))
+            if cfg.max_minutes and (time.perf_counter() - t0) > 60 * cfg.max_minutes:
+                break
+    return history
+
+
+def _finish_training(cfg: DenoiserTrainConfig, registry: Registry, run_id: str,
+                     config: dict[str, Any], data_sha: str, model, history: list,
+                     n_train: int, n_val: int, t0: float, horizon: int, save: Callable,
+                     artifact_extra: dict[str, Any]) -> dict[str, Any]:
+    """Save the checkpoint, register it, write its JSON sidecar; the run's summary."""
+    train_meta = config | {"run_id": run_id, "history": history,
+                           "params": model.n_params(), "train_windows": n_train,
+                           "val_windows": int(n_val),
+                           "seconds": round(time.perf_counter() - t0, 1)}
+    model.eval()
+    save(model, cfg.out, train_meta, data_sha)
+    final = history[-1] if history else {}
+    digest = registry.add_artifact(cfg.out, "denoiser", run_id, {
+        "dataset_sha256": data_sha, "horizon": horizon, "params": model.n_params(),
+        **artifact_extra, "final": final})
+    sidecar = Path(cfg.out).with_suffix(".json")
+    sidecar.write_text(json.dumps(train_meta | {"sha256": digest}, indent=2,
+                                  default=str) + "\n")
+    return {"run_id": run_id, "out": cfg.out, "sha256": digest, "params": model.n_params(),
+            "seconds": train_meta["seconds"], "final": final}
+
+
 def run_train_denoiser(cfg: DenoiserTrainConfig, db: str) -> dict[str, Any]:
     """MaskGIT training (DESIGN §4) with a held-out split by episode; registers the artifact."""
     import torch
@@ -240,63 +319,15 @@ def run_train_denoiser(cfg: DenoiserTrainConfig, db: str) -> dict[str, Any]:
         tr_idx, va_idx = _split_by_episode(ep_ids, cfg.val_frac, cfg.seed)
         train = _tensors(arrays, tr_idx, horizon)
         val = _tensors(arrays, va_idx, horizon) if len(va_idx) else None
-        opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-        n = len(tr_idx)
-        steps_per_epoch = (n + cfg.batch_size - 1) // cfg.batch_size
-        total = steps_per_epoch * cfg.epochs
-
-        def lr_factor(s: int) -> float:  # linear warm-up, then cosine decay to 0
-            warm = min(1.0, (s + 1) / max(1, cfg.warmup_steps))
-            return warm * 0.5 * (1 + math.cos(math.pi * min(s, total) / total))
-
-        sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_factor)
         t0 = time.perf_counter()
-        history: list[dict[str, float]] = []
-        step = 0
-        with make_progress() as progress:
-            task = progress.add_task("train-denoiser", total=total, info="")
-            for epoch in range(cfg.epochs):
-                perm = torch.randperm(n, generator=gen)
-                run_loss, seen = 0.0, 0
-                for s in range(steps_per_epoch):
-                    idx = perm[s * cfg.batch_size:(s + 1) * cfg.batch_size]
-                    batch = [t[idx].to(device) for t in train]
-                    loss, _ = maskgit_loss(model, *batch, generator=gen)
-                    opt.zero_grad(set_to_none=True)
-                    loss.backward()
-                    torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-                    opt.step()
-                    sched.step()
-                    step += 1
-                    run_loss += float(loss.detach()) * len(idx)
-                    seen += len(idx)
-                    if step % 20 == 0:
-                        progress.update(task, completed=step,
-                                        info=f"epoch {epoch + 1} loss {run_loss / seen:.3f}")
-                row = {"epoch": epoch + 1, "train_loss": run_loss / max(1, seen),
-                       "seconds": time.perf_counter() - t0}
-                if val is not None:
-                    row |= evaluate_denoiser(model, val, torch.Generator().manual_seed(1))
-                history.append(row)
-                registry.add_metrics(run_id, epoch + 1, {k: v for k, v in row.items()
-                                                         if k != "epoch"})
-                progress.update(task, completed=step, info=" ".join(
-                    f"{k} {v:.3f}" for k, v in row.items() if k.startswith(("train", "val"))))
-                if cfg.max_minutes and (time.perf_counter() - t0) > 60 * cfg.max_minutes:
-                    break
-        train_meta = config | {"run_id": run_id, "history": history,
-                               "params": model.n_params(), "train_windows": n,
-                               "val_windows": int(len(va_idx)),
-                               "seconds": round(time.perf_counter() - t0, 1)}
-        model.eval()
-        save_denoiser(model, cfg.out, train_meta, data_sha)
-        digest = registry.add_artifact(cfg.out, "denoiser", run_id, {
-            "dataset_sha256": data_sha, "horizon": horizon, "params": model.n_params(),
-            "final": history[-1] if history else {}})
-        sidecar = Path(cfg.out).with_suffix(".json")
-        sidecar.write_text(json.dumps(train_meta | {"sha256": digest}, indent=2) + "\n")
-    return {"run_id": run_id, "out": cfg.out, "sha256": digest, "params": model.n_params(),
-            "seconds": train_meta["seconds"], "final": history[-1] if history else {}}
+        history = _fit(
+            cfg, model, train, registry, run_id, t0, "train-denoiser",
+            loss=lambda batch: maskgit_loss(model, *batch, generator=gen)[0],
+            validate=lambda: evaluate_denoiser(model, val, torch.Generator().manual_seed(1)),
+            shown=("train_loss", "val_loss", "val_first_acc", "val_first_acc_masked"),
+            gen=gen, has_val=val is not None)
+        return _finish_training(cfg, registry, run_id, config, data_sha, model, history,
+                                len(tr_idx), len(va_idx), t0, horizon, save_denoiser, {})
 
 
 # ============================================================================ train-dqn
@@ -395,7 +426,6 @@ def run_train_v2(cfg: DenoiserTrainConfig, db: str, arrays: dict[str, np.ndarray
         torch.set_num_threads(cfg.threads or (os.cpu_count() or 1))
         gen = torch.Generator().manual_seed(cfg.seed)
         t0 = time.perf_counter()
-        history: list[dict[str, float]] = []
         rows = T.pack_rows(arrays["boards"].astype(bool)).astype(np.int32)
         feasible = window_feasibility(rows, arrays["plan_pieces"][:, :horizon],
                                       arrays["actions"][:, :horizon],
@@ -411,65 +441,19 @@ def run_train_v2(cfg: DenoiserTrainConfig, db: str, arrays: dict[str, np.ndarray
         train = _v2_tensors(arrays, tr_idx, horizon, feasible)
         val = _v2_tensors(arrays, va_idx, horizon, feasible) if len(va_idx) else None
         del feasible
-        opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-        n = len(tr_idx)
-        steps_per_epoch = (n + cfg.batch_size - 1) // cfg.batch_size
-        total = steps_per_epoch * cfg.epochs
 
-        def lr_factor(s: int) -> float:  # linear warm-up, then cosine decay to 0
-            warm = min(1.0, (s + 1) / max(1, cfg.warmup_steps))
-            return warm * 0.5 * (1 + math.cos(math.pi * min(s, total) / total))
+        def validate() -> dict[str, float]:
+            model.eval()
+            with torch.no_grad():
+                row = {"val_loss": float(v2_loss(model, *[t.to(device) for t in val]))}
+            fm = first_action_metrics(model, val[0], val[1], val[2], val[4], val[6])
+            return row | {f"val_first_{k}": v for k, v in fm.items() if k != "n"}
 
-        sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_factor)
-        step = 0
-        with make_progress() as progress:
-            task = progress.add_task("train-denoiser v2", total=total, info="")
-            for epoch in range(cfg.epochs):
-                model.train()
-                perm = torch.randperm(n, generator=gen)
-                run_loss, seen = 0.0, 0
-                for s in range(steps_per_epoch):
-                    idx = perm[s * cfg.batch_size:(s + 1) * cfg.batch_size]
-                    loss = v2_loss(model, *[t[idx].to(device) for t in train])
-                    opt.zero_grad(set_to_none=True)
-                    loss.backward()
-                    torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-                    opt.step()
-                    sched.step()
-                    step += 1
-                    run_loss += float(loss.detach()) * len(idx)
-                    seen += len(idx)
-                    if step % 20 == 0:
-                        progress.update(task, completed=step,
-                                        info=f"epoch {epoch + 1} loss {run_loss / seen:.3f}")
-                row = {"epoch": epoch + 1, "train_loss": run_loss / max(1, seen),
-                       "seconds": time.perf_counter() - t0}
-                if val is not None:
-                    model.eval()
-                    with torch.no_grad():
-                        row["val_loss"] = float(v2_loss(model, *[t.to(device) for t in val]))
-                    fm = first_action_metrics(model, val[0], val[1], val[2], val[4],
-                                              val[6])
-                    row |= {f"val_first_{k}": v for k, v in fm.items() if k != "n"}
-                history.append(row)
-                registry.add_metrics(run_id, epoch + 1, {k: v for k, v in row.items()
-                                                         if k != "epoch"})
-                progress.update(task, completed=step, info=" ".join(
-                    f"{k} {v:.3f}" for k, v in row.items()
-                    if k in ("train_loss", "val_loss", "val_first_accuracy", "val_first_top5")))
-                if cfg.max_minutes and (time.perf_counter() - t0) > 60 * cfg.max_minutes:
-                    break
-        train_meta = config | {"run_id": run_id, "history": history,
-                               "params": model.n_params(), "train_windows": n,
-                               "val_windows": int(len(va_idx)),
-                               "seconds": round(time.perf_counter() - t0, 1)}
-        model.eval()
-        save_plan_model_v2(model, cfg.out, train_meta, data_sha)
-        digest = registry.add_artifact(cfg.out, "denoiser", run_id, {
-            "dataset_sha256": data_sha, "horizon": horizon, "params": model.n_params(),
-            "arch": "v2", "final": history[-1] if history else {}})
-        sidecar = Path(cfg.out).with_suffix(".json")
-        sidecar.write_text(json.dumps(train_meta | {"sha256": digest}, indent=2,
-                                      default=str) + "\n")
-    return {"run_id": run_id, "out": cfg.out, "sha256": digest, "params": model.n_params(),
-            "seconds": train_meta["seconds"], "final": history[-1] if history else {}}
+        history = _fit(
+            cfg, model, train, registry, run_id, t0, "train-denoiser v2",
+            loss=lambda batch: v2_loss(model, *batch), validate=validate,
+            shown=("train_loss", "val_loss", "val_first_accuracy", "val_first_top5"),
+            gen=gen, has_val=val is not None)
+        return _finish_training(cfg, registry, run_id, config, data_sha, model, history,
+                                len(tr_idx), len(va_idx), t0, horizon, save_plan_model_v2,
+                                {"arch": "v2"})
