@@ -196,6 +196,30 @@ def evaluate_denoiser(model, batch, generator, batch_size: int = 1024) -> dict[s
             "val_first_acc_masked": hits_masked / max(1, n)}
 
 
+def _init_model(cfg: DenoiserTrainConfig, mcfg: Any, load: Callable[[str], Any]):
+    """The ``--init`` model (a shipped name or a path), checked to have the architecture the
+    options ask for before anything is registered; None without ``--init``."""
+    if not cfg.init:
+        return None
+    start = load(checkpoint_path(cfg.init, "denoiser"))
+    if start.cfg != mcfg:
+        raise UserError(f"--init {cfg.init} has another architecture than the options ask "
+                        f"for ({start.cfg} vs {mcfg})")
+    return start
+
+
+def _start_training_run(cfg: DenoiserTrainConfig, db: str, label: str
+                        ) -> tuple[Registry, str, dict[str, Any], str]:
+    """Register the train-denoiser run: ``(registry, run_id, config, dataset sha256)``."""
+    registry = Registry(db)
+    data_sha = sha256_file(cfg.data)
+    config = asdict(cfg) | {"dataset_sha256": data_sha, "init_sha256": sha256_file(
+        checkpoint_path(cfg.init, "denoiser")) if cfg.init else None}
+    run_id = registry.start_run("train-denoiser", config, label=label,
+                                hash_config=hash_config(config))
+    return registry, run_id, config, data_sha
+
+
 def _fit(cfg: DenoiserTrainConfig, model, train: list, registry: Registry, run_id: str,
          t0: float, title: str, loss: Callable, validate: Callable[[], dict[str, float]],
          shown: tuple[str, ...], gen, has_val: bool) -> list[dict[str, float]]:
@@ -293,20 +317,10 @@ def run_train_denoiser(cfg: DenoiserTrainConfig, db: str) -> dict[str, Any]:
     if horizon > arrays["actions"].shape[1]:
         raise OptionError("horizon", f"{horizon} exceeds the dataset's window {meta['horizon']}")
     if cfg.arch == "v2":
-        return run_train_v2(cfg, db, arrays, meta, horizon)
+        return run_train_v2(cfg, db, arrays, meta, horizon, device)
     mcfg = replace(cfg.model, horizon=horizon)
-    start = None
-    if cfg.init:  # checked before anything is registered
-        start, _ = load_denoiser(checkpoint_path(cfg.init, "denoiser"))
-        if start.cfg != mcfg:
-            raise UserError(f"--init {cfg.init} has another architecture than the options ask "
-                            f"for ({start.cfg} vs {mcfg})")
-    registry = Registry(db)
-    data_sha = sha256_file(cfg.data)
-    config = asdict(cfg) | {"dataset_sha256": data_sha, "init_sha256": sha256_file(
-        checkpoint_path(cfg.init, "denoiser")) if cfg.init else None}
-    run_id = registry.start_run("train-denoiser", config, label="denoiser",
-                                hash_config=hash_config(config))
+    start = _init_model(cfg, mcfg, lambda path: load_denoiser(path)[0])
+    registry, run_id, config, data_sha = _start_training_run(cfg, db, "denoiser")
     with run_lifecycle(registry, run_id):
         torch.manual_seed(cfg.seed)
         torch.set_num_threads(cfg.threads or (os.cpu_count() or 1))
@@ -386,7 +400,7 @@ def _v2_tensors(arrays: dict[str, np.ndarray], idx: np.ndarray, horizon: int,
 
 
 def run_train_v2(cfg: DenoiserTrainConfig, db: str, arrays: dict[str, np.ndarray],
-                 meta: dict[str, Any], horizon: int) -> dict[str, Any]:
+                 meta: dict[str, Any], horizon: int, device) -> dict[str, Any]:
     """Teacher forcing of the v2 plan model (``planning.denoiser_v2``): feasibility-masked
     cross-entropy at every valid position, held-out split by episode, AdamW with warm-up
     and cosine decay; held-out first-action accuracy and top-k coverage per epoch."""
@@ -408,19 +422,8 @@ def run_train_v2(cfg: DenoiserTrainConfig, db: str, arrays: dict[str, np.ndarray
                            f"{meta.get('format')}); v2 needs the piece of every window "
                            "position: make the dataset again with this version's gen-data")
     mcfg = replace(cfg.model, horizon=horizon)
-    start = None
-    if cfg.init:
-        start = load_plan_model_v2(checkpoint_path(cfg.init, "denoiser"))
-        if start.cfg != mcfg:
-            raise UserError(f"--init {cfg.init} has another architecture than the options ask "
-                            f"for ({start.cfg} vs {mcfg})")
-    device = resolve_device(cfg.device)
-    registry = Registry(db)
-    data_sha = sha256_file(cfg.data)
-    config = asdict(cfg) | {"dataset_sha256": data_sha, "init_sha256": sha256_file(
-        checkpoint_path(cfg.init, "denoiser")) if cfg.init else None}
-    run_id = registry.start_run("train-denoiser", config, label="denoiser-v2",
-                                hash_config=hash_config(config))
+    start = _init_model(cfg, mcfg, load_plan_model_v2)
+    registry, run_id, config, data_sha = _start_training_run(cfg, db, "denoiser-v2")
     with run_lifecycle(registry, run_id):
         torch.manual_seed(cfg.seed)
         torch.set_num_threads(cfg.threads or (os.cpu_count() or 1))
