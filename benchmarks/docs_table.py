@@ -20,11 +20,11 @@ import shlex
 import sys
 from pathlib import Path
 
+from difftetris_cli.analysis import formats as FM
+from difftetris_cli.analysis import statistics as ST
+from difftetris_cli.analysis import table as TB
 from difftetris_cli.errors import UserError
-from difftetris_cli.experiments import formats as FM
-from difftetris_cli.experiments import statistics as ST
-from difftetris_cli.experiments import table as TB
-from difftetris_cli.experiments.registry import Registry, git_commit
+from difftetris_cli.runs.registry import Registry, git_commit
 
 
 def cpu_model() -> str:
@@ -74,7 +74,7 @@ def runs_table(runs: list[dict]) -> str:
 
 def figures_section(out: Path) -> list[str]:
     """Links to the figures of ``make figures`` when they sit in ``figures/`` beside ``out``."""
-    from difftetris_cli.experiments.figures import FIGURE_NAMES
+    from difftetris_cli.analysis.figures import FIGURE_NAMES
 
     present = [n for n in FIGURE_NAMES if (out.parent / "figures" / n).is_file()]
     if not present:

@@ -28,8 +28,8 @@ import time
 import torch
 import torch.nn.functional as F
 
-from difftetris_cli.experiments.bench import load_bench_denoiser
-from difftetris_cli.planning.denoiser import DenoiserConfig
+from difftetris_cli.benchmarking.bench import load_bench_denoiser
+from difftetris_cli.planning.maskgit.model import DenoiserConfig
 from difftetris_cli.weights import BENCH_DENOISER
 
 

@@ -34,15 +34,15 @@ import numpy as np
 import torch
 
 from difftetris_cli import weights
+from difftetris_cli.benchmarking.bench import BenchConfig, cpu_name, load_bench_denoiser, run_bench
 from difftetris_cli.errors import OptionError
-from difftetris_cli.experiments.bench import BenchConfig, cpu_name, load_bench_denoiser, run_bench
-from difftetris_cli.experiments.pipelines import DenoiserTrainConfig
 from difftetris_cli.game import engine as T
+from difftetris_cli.planning.causal.model import PlanModelV2, PlanModelV2Config, v2_loss
 from difftetris_cli.planning.critic import DQNConfig, QNetwork
-from difftetris_cli.planning.denoiser import DenoiserConfig, PlanDenoiser, maskgit_loss
-from difftetris_cli.planning.denoiser_v2 import PlanModelV2, PlanModelV2Config, v2_loss
 from difftetris_cli.planning.device import DEVICES, resolve_device, synchronize
 from difftetris_cli.planning.dqn_training import DQNTrainConfig, dqn_loss
+from difftetris_cli.planning.maskgit.model import DenoiserConfig, PlanDenoiser, maskgit_loss
+from difftetris_cli.runs.jobs import DenoiserTrainConfig
 
 BATCHES = 4
 """Random batches per network, reused in turn (built once, on the CPU)."""

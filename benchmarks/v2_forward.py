@@ -24,8 +24,8 @@ import torch
 import torch.nn.functional as F
 
 from difftetris_cli.game import engine as T
-from difftetris_cli.planning.denoiser_v2 import PlanModelV2, PlanModelV2Config
-from difftetris_cli.planning.sampler_v2 import sample_plans_v2
+from difftetris_cli.planning.causal.model import PlanModelV2, PlanModelV2Config
+from difftetris_cli.planning.causal.sampler import sample_plans_v2
 
 GRID = ((64, 4, 2), (64, 8, 2), (16, 8, 2), (64, 4, 4))
 """(K, H, M) timed."""

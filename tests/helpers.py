@@ -9,8 +9,10 @@ from pathlib import Path
 import torch
 
 from difftetris_cli.cli import main
-from difftetris_cli.experiments.registry import DECISION_COLUMNS
+from difftetris_cli.runs.registry import DECISION_COLUMNS
 
+ROOT = Path(__file__).resolve().parents[1]
+"""The repository root (tests live in folders of their own depth)."""
 TINY = {"horizon": 4, "d_model": 32, "n_layers": 1, "n_heads": 2, "d_ff": 64}
 COMPARED = tuple(c for c in DECISION_COLUMNS if c not in ("run_id", "latency_ms"))
 """Every decisions column that must be identical between equal runs."""
@@ -19,7 +21,7 @@ EPISODE_COLUMNS = ("episode", "seed", "score", "lines", "steps", "termination")
 
 def tiny_denoiser(path: Path, seed: int = 0, horizon: int = 4) -> Path:
     """An untrained PlanDenoiser checkpoint (~40k parameters), deterministic in ``seed``."""
-    from difftetris_cli.planning.denoiser import DenoiserConfig, PlanDenoiser, save_denoiser
+    from difftetris_cli.planning.maskgit.model import DenoiserConfig, PlanDenoiser, save_denoiser
 
     torch.manual_seed(seed)
     model = PlanDenoiser(DenoiserConfig(**(TINY | {"horizon": horizon})))

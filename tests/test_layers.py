@@ -1,5 +1,6 @@
-"""The folder list is the architecture: imports point only down (game <- planning <-
-experiments <- cli), read from the source with ``ast`` (no module is imported)."""
+"""The folder list is the architecture: imports point only down (game <- planning <- runs
+<- evaluation <- analysis <- benchmarking <- cli) and never in a circle, read from the source
+with ``ast`` (no module is imported)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ from pathlib import Path
 import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "difftetris_cli"
-LAYERS = ("game", "planning", "experiments", "cli")
+LAYERS = ("game", "planning", "runs", "evaluation", "analysis", "benchmarking", "cli")
 """Bottom to top: a layer may import the layers before it, never those after it."""
 TOP_LEVEL_ALLOWED = {"__init__.py", "__main__.py", "errors.py"}
 
@@ -63,15 +64,63 @@ def test_imports_point_only_down(path):
 def test_the_import_reader_sees_relative_and_absolute_imports():
     """The checker itself: a planning module importing the CLI is caught either way."""
     probe = PACKAGE / "planning" / "_probe_for_test.py"
-    probe.write_text("from ..cli import app\nimport difftetris_cli.experiments.registry\n"
-                     "from . import diffusion\n")
+    probe.write_text("from ..cli import app\nimport difftetris_cli.runs.registry\n"
+                     "from . import scoring\n")
     try:
         mods = imported_modules(probe)
     finally:
         probe.unlink()
-    assert "difftetris_cli.cli" in mods and "difftetris_cli.experiments.registry" in mods
-    assert "difftetris_cli.planning.diffusion" in mods
-    assert {layer_of(m) for m in mods} >= {"cli", "experiments", "planning"}
+    assert "difftetris_cli.cli" in mods and "difftetris_cli.runs.registry" in mods
+    assert "difftetris_cli.planning.scoring" in mods
+    assert {layer_of(m) for m in mods} >= {"cli", "runs", "planning"}
+
+
+def module_name(path: Path) -> str:
+    parts = list(path.relative_to(PACKAGE.parent).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def import_graph() -> dict[str, set[str]]:
+    """Module -> the package modules it imports (names that are not modules dropped)."""
+    modules = {module_name(p): p for p in SOURCES}
+    return {m: {i for i in imported_modules(p) if i in modules and i != m}
+            for m, p in modules.items()}
+
+
+def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    """One import circle in ``graph`` (a list of modules, first == last), or None."""
+    state: dict[str, int] = {}
+    stack: list[str] = []
+
+    def visit(m: str) -> list[str] | None:
+        state[m] = 1
+        stack.append(m)
+        for n in sorted(graph.get(m, ())):
+            if state.get(n) == 1:
+                return stack[stack.index(n):] + [n]
+            if n not in state and (found := visit(n)):
+                return found
+        stack.pop()
+        state[m] = 2
+        return None
+
+    for m in sorted(graph):
+        if m not in state and (found := visit(m)):
+            return found
+    return None
+
+
+def test_no_import_circle_anywhere():
+    """Inside a layer too: no module reaches itself through the package's imports (package
+    ``__init__`` modules count as modules, as Python imports them)."""
+    cycle = find_cycle(import_graph())
+    assert cycle is None, " -> ".join(cycle)
+
+
+def test_the_circle_finder_finds_a_circle():
+    graph = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}
+    assert find_cycle(graph) == ["a", "b", "c", "a"]
+    assert find_cycle({"a": {"b"}, "b": set()}) is None
 
 
 def test_method_code_raises_its_own_errors_not_the_clis():

@@ -17,8 +17,8 @@ except ImportError:  # pragma: no cover - older typer
     from click import exceptions as click_exc
 
 from ..errors import OptionError, UserError
-from ..experiments.registry import DEFAULT_DB  # noqa: F401  (the --db default of every command)
 from ..planning.device import DEVICES
+from ..runs.registry import DEFAULT_DB  # noqa: F401  (the --db default of every command)
 
 app = typer.Typer(
     name="difftetris",

@@ -8,10 +8,10 @@ from __future__ import annotations
 
 import typer
 
-from ..experiments.bench import BenchConfig
-from ..planning.diffusion import CONSTRAINTS, RERANKS
-from ..planning.inference import PRECISIONS
-from ..planning.planner_v2 import V2_RERANKS
+from ..benchmarking.bench import BenchConfig
+from ..planning.causal.planner import V2_RERANKS
+from ..planning.maskgit.inference import PRECISIONS
+from ..planning.maskgit.planner import CONSTRAINTS, RERANKS
 from .app import DEVICE_HELP, app
 
 _B = BenchConfig()
@@ -63,7 +63,7 @@ def bench_cmd(
 ) -> None:
     """Time one planning step: batched (what eval runs) vs one candidate at a time vs
     the bare forward passes, with a breakdown of where the batched time goes."""
-    from ..experiments.bench import dumps, render_table, run_bench, run_grid
+    from ..benchmarking.bench import dumps, render_table, run_bench, run_grid
 
     cfg = BenchConfig(K=K, H=H, S=S, constraint=constraint, rerank=rerank, alpha=alpha,
                       decisions=decisions, sequential_decisions=sequential_decisions,

@@ -1,14 +1,14 @@
 """``difftetris compare``: a paired comparison of two eval runs (same seed, same pieces).
 
 Thin: parse the options, open the existing registry (nothing is written to it), call
-:mod:`difftetris_cli.experiments.compare`, print. The definitions are in that module.
+:mod:`difftetris_cli.analysis.compare`, print. The definitions are in that module.
 """
 
 from __future__ import annotations
 
 import typer
 
-from ..experiments.compare import FORMATS, METRICS
+from ..analysis.compare import FORMATS, METRICS
 from .app import DEFAULT_DB, _choice, app
 
 READ_DB_HELP = "Run registry (SQLite) to read."
@@ -31,8 +31,8 @@ def compare_cmd(
     (percentile) bootstrap CI, the Wilcoxon signed-rank p-value, and the share of
     pairs A wins and ties. Only episodes both runs finished are paired.
     """
-    from ..experiments import compare as C
-    from ..experiments.registry import Registry
+    from ..analysis import compare as C
+    from ..runs.registry import Registry
 
     _choice("--metric", metric, C.METRICS)
     _choice("--format", format, C.FORMATS)

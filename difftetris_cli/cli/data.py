@@ -36,7 +36,7 @@ def gen_data(
                                 "(0 = all cores)."),
 ) -> None:
     """Play expert episodes and save the best as H-step training windows."""
-    from ..experiments.pipelines import run_gen_data
+    from ..runs.jobs import run_gen_data
 
     cfg = GenDataConfig(episodes=episodes, max_steps=max_steps, horizon=horizon, variant=variant,
                         top_pct=top_pct, board_health=board_health, seed=seed,

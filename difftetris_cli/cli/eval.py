@@ -12,11 +12,11 @@ import json
 
 import typer
 
-from ..experiments.config import BACKENDS, PLANNERS, EvalConfig
+from ..evaluation.config import BACKENDS, PLANNERS, EvalConfig
 from ..game.expert import EXPERT_EVALS
-from ..planning.diffusion import CONSTRAINTS, RERANKS
-from ..planning.inference import PRECISIONS
-from ..planning.planner_v2 import TAILS, V2_RERANKS
+from ..planning.causal.planner import TAILS, V2_RERANKS
+from ..planning.maskgit.inference import PRECISIONS
+from ..planning.maskgit.planner import CONSTRAINTS, RERANKS
 from .app import DB_HELP, DEFAULT_DB, DEVICE_HELP, app
 
 _E = EvalConfig()
@@ -85,7 +85,7 @@ def eval_cmd(
     db: str = typer.Option(DEFAULT_DB, help=DB_HELP),
 ) -> None:
     """Play episodes with a planner and record every decision in the registry."""
-    from ..experiments.runner import evaluate
+    from ..evaluation.runner import evaluate
 
     cfg = EvalConfig(planner=planner, episodes=episodes, seed=seed, max_steps=max_steps, K=K,
                      H=H, S=S, tau=tau, constraint=constraint, rerank=rerank, alpha=alpha,

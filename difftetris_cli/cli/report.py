@@ -13,9 +13,9 @@ from typing import Any
 import numpy as np
 import typer
 
+from ..analysis.figures import GIF_FPS, GIF_MAX_FRAMES
+from ..analysis.formats import FORMATS
 from ..errors import UserError
-from ..experiments.figures import GIF_FPS, GIF_MAX_FRAMES
-from ..experiments.formats import FORMATS
 from ..game import engine as T
 from .app import DEFAULT_DB, _check_out_path, _choice, app
 
@@ -27,7 +27,7 @@ FORMAT_HELP = "Output format: markdown, csv, latex or json."
 
 
 def _open(db: str):
-    from ..experiments.registry import Registry
+    from ..runs.registry import Registry
 
     return Registry(db, create=False)
 
@@ -63,8 +63,8 @@ def report_cmd(
     By default the latest complete eval run of each label, the paper's eight labels
     first. Every figure is computed from the episodes and decisions tables.
     """
-    from ..experiments import formats as FM
-    from ..experiments import table as TB
+    from ..analysis import formats as FM
+    from ..analysis import table as TB
 
     _choice("--format", format, FM.FORMATS)
     if out is not None:
@@ -75,7 +75,7 @@ def report_cmd(
                              all_runs=all_runs)
         rows = TB.table_rows(registry, runs)
         if figures is not None:
-            from ..experiments.figures import write_figures
+            from ..analysis.figures import write_figures
 
             fig_dir = Path(figures)
             if fig_dir.exists() and not fig_dir.is_dir():
@@ -102,8 +102,8 @@ def regret_cmd(
 
     Without --run or --label: the latest complete eval run of each label.
     """
-    from ..experiments import formats as FM
-    from ..experiments import table as TB
+    from ..analysis import formats as FM
+    from ..analysis import table as TB
 
     _choice("--format", format, FM.FORMATS)
     if out is not None:
@@ -120,7 +120,7 @@ def regret_cmd(
 # ============================================================================ show
 def load_episode(registry, run_id: str, episode: int) -> tuple[dict[str, Any], list[dict]]:
     """The eval run's row and the episode's decision rows (step order), or a UserError."""
-    from ..experiments.table import decision_rows, get_eval_run, recorded_episodes
+    from ..analysis.table import decision_rows, get_eval_run, recorded_episodes
 
     run = get_eval_run(registry, run_id)
     decisions = decision_rows(registry, run_id, episode)
@@ -147,7 +147,7 @@ def render_decision(run: dict[str, Any], episode_row: dict[str, Any] | None,
     from rich.table import Table
     from rich.text import Text
 
-    from ..experiments.statistics import decode_scores
+    from ..analysis.statistics import decode_scores
     from ..game.engine import action_text, placement
 
     d = decisions[index]
@@ -260,7 +260,7 @@ def show_cmd(
         _check_out_path(gif)
     registry = _open(db)
     try:
-        from ..experiments.table import episode_row as read_episode_row
+        from ..analysis.table import episode_row as read_episode_row
 
         run, decisions = load_episode(registry, run_id, episode)
         episode_row = read_episode_row(registry, run_id, episode)
@@ -275,7 +275,7 @@ def show_cmd(
         raise UserError(f"step {step} is not recorded for episode {episode} of run {run_id} "
                         f"(recorded steps: {steps[0]}..{steps[-1]})")
     if gif is not None:
-        from ..experiments.figures import episode_gif
+        from ..analysis.figures import episode_gif
 
         start_score = sum(int(d["points"]) for d in decisions[:index])
         frames = episode_gif(decisions[index:index + max_frames], gif, fps=fps,

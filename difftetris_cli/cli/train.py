@@ -9,7 +9,7 @@ from dataclasses import fields
 
 import typer
 
-from ..experiments.pipelines import ARCHS, MODEL_CONFIGS, DenoiserTrainConfig
+from ..runs.jobs import ARCHS, MODEL_CONFIGS, DenoiserTrainConfig
 from .app import DB_HELP, DEFAULT_DB, DEVICE_HELP, _check_out_path, app
 
 _T = DenoiserTrainConfig()
@@ -56,7 +56,7 @@ def train_denoiser(
 ) -> None:
     """Train a plan denoiser (v1: the MaskGIT objective of DESIGN §4; v2: teacher forcing)."""
     from ..errors import check_choice
-    from ..experiments.pipelines import run_train_denoiser
+    from ..runs.jobs import run_train_denoiser
 
     check_choice("arch", arch, ARCHS)
     given = {"d_model": d_model, "layers": layers, "heads": heads, "ff": ff, "dropout": dropout}

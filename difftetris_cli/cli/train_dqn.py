@@ -85,7 +85,7 @@ def train_dqn_cmd(
     head: str = typer.Option(_M.head, help=f"Q head: {' or '.join(HEADS)}."),
 ) -> None:
     """Train the DQN critic (double DQN, replay, target network; DESIGN §6)."""
-    from ..experiments.pipelines import run_train_dqn
+    from ..runs.jobs import run_train_dqn
 
 
     model = DQNConfig(conv_channels=_parse_channels(conv_channels), row_channels=row_channels,

@@ -1,0 +1,551 @@
+"""``difftetris bench``: how fast is one planning step, and where does its time go.
+
+On a fixed set of realistic states (boards from seeded expert play, taken at
+several stack heights) it times, in one process and interleaved state by state
+(the order of the methods rotates, so load drift hits every method alike):
+
+* ``batched_ms``: ``DiffusionPlanner.plan``, exactly the code ``eval`` runs, with
+  ``start_episode(seed, i)`` before state ``i`` so every decision is reproducible;
+* ``sequential_ms``: the same sampler run the paper's way, one candidate at a time
+  (K x H forward passes of batch 1, the condition token recomputed in every pass,
+  as the original code rebuilt everything per call), then scored one candidate at
+  a time: a reference kept only for this comparison;
+* ``forward_ms``: the bare denoiser floor of the batched design: the board CNN
+  once and H passes on a batch of K (``none``: S passes), tokens shaped like each
+  step, under ``torch.inference_mode``, nothing else;
+* ``speedup = sequential_ms / batched_ms`` and ``overhead = batched_ms / forward_ms``;
+* a ``breakdown`` of ``batched_ms`` into forward (the model's own calls), masks
+  (``engine.valid_mask_rows``), simulation (``engine.place_rows``), scoring
+  (rollout score, critic, rerank) and bookkeeping (everything else: row
+  de-duplication, tensor conversion, sampling). It comes from a separate,
+  instrumented run of the same decisions through the planner's own stage timers
+  (``planner.timer = StageTimer()``, ``planning.timing``), and is scaled so its
+  parts add up to ``batched_ms``.
+
+The ms figures are medians over decisions (the breakdown: the instrumented run's
+mean shares times ``batched_ms``). ``decisions_digest`` hashes the batched
+planner's (action, chosen) on every state: with the same checkpoint and options
+it must not change when the planner only gets faster (fp32 eager is the
+reference). Timings on a shared machine are noisy; compare only numbers measured
+in the same run, on the same machine.
+
+``--precision bf16`` and ``--compile`` time the planner's optional fast modes
+(``DenoiserRunner``): ``batched_ms`` and ``forward_ms`` are then measured in that
+mode (the sequential reference stays the paper's fp32 eager way), ``compile_s`` is the
+planner's construction time (graphs compiled there, never inside a timed decision),
+``compiled`` says whether the compiled graphs actually ran (False after a fallback),
+and ``fp32_agreement`` is the share of states whose chosen action equals the fp32
+eager planner's (an untimed extra run): their ``decisions_digest`` differs from the
+fp32 one by design, and this says by how much.
+
+``--device cuda|mps`` runs the networks there (``device`` in the record): the
+``decisions_digest`` is then the GPU's, which need not equal the CPU's (docs/device.md).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from ..errors import OptionError, check_choice, check_float, check_int
+from ..evaluation.config import checkpoint_path, denoiser_arch
+from ..game import engine as T
+from ..game.states import realistic_states as game_states
+from ..planning.base import PlannerOptions, PlanState
+from ..planning.causal.model import PlanModelV2, load_plan_model_v2
+from ..planning.causal.planner import (
+    CRITIC_RERANKS,
+    DEFAULT_FUTURES,
+    DEFAULT_GAMMA,
+    DEFAULT_TAIL,
+    V2_RERANKS,
+    PlannerV2,
+)
+from ..planning.checkpoints import read_metadata
+from ..planning.critic import DQNCritic, load_dqn
+from ..planning.device import DEFAULT_DEVICE, DEVICES, resolve_device, synchronize
+from ..planning.maskgit import planner as D
+from ..planning.maskgit.inference import PRECISIONS, DenoiserRunner
+from ..planning.maskgit.model import ROT_MASK, X_MASK, PlanDenoiser, load_denoiser
+from ..planning.maskgit.planner import CONSTRAINTS, RERANKS
+from ..planning.timing import NO_TIMER, StageTimer
+from ..weights import BENCH_DENOISER
+from .sequential import SequentialReference
+
+PAPER_GRID: tuple[tuple[int, int], ...] = tuple((k, h) for h in (8, 4) for k in (16, 32, 64))
+"""The paper's K x H grid: K 16/32/64 at H 8 and 4."""
+BREAKDOWN_KEYS = ("forward", "masks", "simulation", "scoring", "bookkeeping")
+"""The planner's timed stages (``planning.timing``) and the rest of ``batched_ms``."""
+FLOOR_STATES = 8
+"""Token batches drawn for the forward floor (reused cyclically over the states)."""
+
+
+@dataclass
+class BenchConfig(PlannerOptions):
+    """Every option of ``difftetris bench``: the planner's (``PlannerOptions``, with the
+    paper's H=8 as the default horizon) and these."""
+
+    H: int = 8
+    decisions: int = 50
+    sequential_decisions: int = 5
+    sequential: bool = True
+    threads: int = 1
+    seed: int = 0
+    warmup: int = 2
+    denoiser: str | None = BENCH_DENOISER
+    dqn: str | None = None
+    baseline: str | None = None
+    """Another denoiser (a name or a path) timed on the same states, interleaved, for a
+    speed ratio measured in one run (e.g. ``--denoiser v2 --baseline v1``)."""
+    futures: int = DEFAULT_FUTURES
+    gamma: float = DEFAULT_GAMMA
+    tail: str = DEFAULT_TAIL
+    device: str = DEFAULT_DEVICE
+    """Where the networks run (``planning.device.DEVICES``); the record names it."""
+
+    def validate(self) -> None:
+        """One ``OptionError`` per bad option (the device's availability: ``run_bench``)."""
+        for name, hi in (("K", 65_536), ("H", 64), ("S", 64), ("decisions", 100_000),
+                         ("threads", 1024)):
+            check_int(name, getattr(self, name), 1, hi)
+        check_int("sequential_decisions", self.sequential_decisions, 0, 100_000)
+        check_int("warmup", self.warmup, 0, 100_000)
+        check_int("seed", self.seed, 0)
+        check_choice("constraint", self.constraint, CONSTRAINTS)
+        check_choice("rerank", self.rerank, V2_RERANKS)
+        check_int("futures", self.futures, 1, 64)
+        check_float("gamma", self.gamma, 0.0, 1.0)
+        check_choice("precision", self.precision, PRECISIONS)
+        check_float("alpha", self.alpha, 0.0)
+        check_float("tau", self.tau, 0.0, lo_open=True)
+        check_float("death_penalty", self.death_penalty, 0.0)
+        check_choice("device", self.device, DEVICES)
+
+
+def _note(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+# ============================================================================ models and states
+def load_bench_denoiser(name_or_path: str | None) -> tuple[PlanDenoiser | PlanModelV2, str]:
+    """The denoiser to time (a shipped name, a path, or the shipped default) and its file:
+    a v1 ``PlanDenoiser`` or a v2 ``PlanModelV2``, by the checkpoint's format."""
+    path = checkpoint_path(name_or_path, "denoiser")
+    if denoiser_arch(read_metadata(path, "denoiser"), path) == "v2":
+        return load_plan_model_v2(path), path
+    model, _ = load_denoiser(path)
+    return model.eval(), path
+
+
+def load_bench_critic(name_or_path: str | None) -> tuple[DQNCritic, str]:
+    """The critic for ``--rerank dqn|hybrid`` (a path or the shipped one) and its file."""
+    path = checkpoint_path(name_or_path, "dqn")
+    return DQNCritic(load_dqn(path)), path
+
+
+def realistic_states(n: int, seed: int = 0) -> list[PlanState]:
+    """``game.states.realistic_states`` as the planner's ``PlanState`` objects."""
+    return [PlanState(rows, piece, nxt) for rows, piece, nxt in game_states(n, seed)]
+
+
+# ============================================================================ forward floor
+def floor_tokens(K: int, H: int, constraint: str, S: int,
+                 rng: np.random.Generator) -> list[tuple[torch.Tensor, torch.Tensor, int | None]]:
+    """The token batches of one decision's passes: ``(rot (K,H), x (K,H), position)``.
+
+    ``mask``: step h has h known (random) placements, the rest [MASK]. ``none``: each
+    MaskGIT step has as many known positions as the cosine schedule leaves.
+    """
+    out = []
+    if constraint == "mask":
+        plan = [(h, h) for h in range(H)]
+    else:
+        masked, plan = H, []
+        for n_masked in D.maskgit_schedule(H, S):
+            if masked == 0:
+                break
+            plan.append((H - masked, None))
+            masked = n_masked
+    for n_known, position in plan:
+        known = np.zeros((K, H), dtype=bool)
+        known[:, :n_known] = True
+        rot = np.where(known, rng.integers(4, size=(K, H)), ROT_MASK)
+        xs = np.where(known, rng.integers(10, size=(K, H)), X_MASK)
+        out.append((torch.from_numpy(rot), torch.from_numpy(xs), position))
+    return out
+
+
+@torch.inference_mode()
+def forward_floor_ms(runner: DenoiserRunner, state: PlanState,
+                     tokens: list[tuple[torch.Tensor, torch.Tensor, int | None]]) -> float:
+    """ms of the bare passes of one decision: the condition once, then every token batch
+    through the runner's forward (encode and both heads, at ``position`` when given).
+
+    ``runner`` is the planner's ``DenoiserRunner``, so the floor is measured in the
+    planner's own mode (precision, compiled or not).
+    """
+    t0 = time.perf_counter()
+    cond = runner.condition(state.rows, state.piece, state.next_piece)
+    for rot, xs, position in tokens:
+        runner.forward(cond, rot, xs, position)
+    synchronize(runner.device)  # a GPU's passes are queued: wait for them
+    return (time.perf_counter() - t0) * 1e3
+
+
+# ============================================================================ the bench
+def _median(values: Sequence[float]) -> float | None:
+    return float(np.median(values)) if len(values) else None
+
+
+def _round(v: float | None, nd: int = 3) -> float | None:
+    return None if v is None else round(float(v), nd)
+
+
+def _spread(n: int, m: int) -> set[int]:
+    """``m`` state indices spread evenly over ``range(n)`` (every height bin is hit)."""
+    if m <= 0:
+        return set()
+    return {int(i) for i in np.linspace(0, n - 1, num=min(m, n)).round()}
+
+
+def run_bench(cfg: BenchConfig, model: PlanDenoiser | None = None, critic: Any = None,
+              states: list[PlanState] | None = None, source: str | None = None,
+              critic_source: str | None = None,
+              progress: Callable[[str], None] | None = _note) -> dict[str, Any]:
+    """Measure one configuration; the result is the ``--json`` record (see module doc).
+
+    ``model``/``critic``/``states`` may be passed in to share them across a grid; the
+    networks are moved to ``cfg.device`` (an ``OptionError`` if this machine lacks it).
+    """
+    device = resolve_device(cfg.device)
+    if model is None:
+        model, source = load_bench_denoiser(cfg.denoiser)
+    model.to(device)
+    if cfg.H > model.cfg.horizon:
+        raise OptionError("H", f"{cfg.H} exceeds the denoiser's trained horizon "
+                               f"{model.cfg.horizon}; use at most {model.cfg.horizon}")
+    if cfg.rerank in CRITIC_RERANKS and critic is None:
+        critic, critic_source = load_bench_critic(cfg.dqn)
+    if cfg.rerank not in CRITIC_RERANKS:
+        critic, critic_source = None, None
+    if isinstance(critic, DQNCritic):
+        critic.net.to(device)
+    if states is None:
+        states = realistic_states(cfg.decisions, cfg.seed)
+    states = states[: cfg.decisions]
+    old_threads = torch.get_num_threads()
+    torch.set_num_threads(cfg.threads)
+    try:
+        if isinstance(model, PlanModelV2):
+            result = _measure_v2(cfg, model, critic, states, source, critic_source, progress)
+        else:
+            if cfg.rerank not in RERANKS:
+                raise OptionError("rerank", f"{cfg.rerank} needs a v2 denoiser")
+            result = _measure(cfg, model, critic, states, source, critic_source, progress)
+        if cfg.baseline is not None:
+            base_cfg = BenchConfig(**{**asdict(cfg), "denoiser": cfg.baseline, "baseline": None,
+                                      "sequential": False})
+            result |= _baseline(base_cfg, result, states, critic, progress)
+        return result | {"device": str(device)}
+    finally:
+        torch.set_num_threads(old_threads)
+
+
+def _baseline(cfg: BenchConfig, result: dict[str, Any], states: list[PlanState], critic: Any,
+              progress: Callable[[str], None] | None) -> dict[str, Any]:
+    """The baseline denoiser's record on the same states; the ratio of the medians."""
+    model, source = load_bench_denoiser(cfg.denoiser)
+    model.to(resolve_device(cfg.device))
+    if isinstance(model, PlanModelV2):
+        base = _measure_v2(cfg, model, critic, states, source, None, progress)
+    else:
+        base = _measure(cfg, model, critic, states, source, None, progress)
+    ratio = (base["batched_ms"] / result["batched_ms"]
+             if base["batched_ms"] and result["batched_ms"] else None)
+    return {"baseline": source, "baseline_ms": base["batched_ms"],
+            "speedup_vs_baseline": _round(ratio, 2),
+            "baseline_digest": base["decisions_digest"]}
+
+
+def _measure_v2(cfg: BenchConfig, model: PlanModelV2, critic: Any, states: list[PlanState],
+                source: str | None, critic_source: str | None,
+                progress: Callable[[str], None] | None) -> dict[str, Any]:
+    """``PlannerV2.plan`` timed on every state (after ``warmup`` untimed calls), with the
+    breakdown from its stage timers (``forward``: the sampler, model and engine steps
+    inside it; ``scoring``: leaf scores, critic, rerank). v2 has no one-candidate-at-a-time
+    reference and no separate forward floor (its passes are the cached steps)."""
+    planner = PlannerV2(model, K=cfg.K, H=cfg.H, tau=cfg.tau, constraint=cfg.constraint,
+                        rerank=cfg.rerank, alpha=cfg.alpha, death_penalty=cfg.death_penalty,
+                        critic=critic, futures=cfg.futures, gamma=cfg.gamma, tail=cfg.tail)
+    n = len(states)
+    for i in range(min(cfg.warmup, n)):
+        planner.start_episode(cfg.seed, i)
+        planner.plan(states[i])
+    batched: list[float] = []
+    chosen: dict[int, tuple[int, int]] = {}
+    parts = {k: 0.0 for k in BREAKDOWN_KEYS}
+    for i in range(n):
+        planner.start_episode(cfg.seed, i)
+        t0 = time.perf_counter()
+        d = planner.plan(states[i])
+        batched.append((time.perf_counter() - t0) * 1e3)
+        chosen[i] = (d.action, d.chosen)
+        timer = StageTimer()
+        planner.timer = timer
+        planner.start_episode(cfg.seed, i)
+        t0 = time.perf_counter()
+        planner.plan(states[i])
+        total = time.perf_counter() - t0
+        planner.timer = NO_TIMER
+        for k in BREAKDOWN_KEYS[:-1]:
+            parts[k] += timer.stages.get(k, 0.0) * 1e3
+        parts["bookkeeping"] += (total - sum(timer.stages.values())) * 1e3
+    batched_ms = _median(batched)
+    total_parts = sum(parts.values())
+    scale = batched_ms / total_parts if total_parts > 0 else 0.0
+    result = {
+        "K": cfg.K, "H": cfg.H, "constraint": cfg.constraint, "rerank": cfg.rerank,
+        "arch": "v2", "futures": planner.M,
+        "batched_ms": _round(batched_ms), "sequential_ms": None, "forward_ms": None,
+        "speedup": None, "overhead": None,
+        "breakdown": {k: _round(v * scale) for k, v in parts.items()},
+        "decisions": n, "sequential_decisions": 0,
+        "decisions_digest": hashlib.sha256(
+            json.dumps([chosen[i] for i in range(n)]).encode()).hexdigest()[:16],
+        "precision": "fp32", "compile": False, "compiled": False,
+        "batched_p90_ms": _round(float(np.percentile(batched, 90))),
+        "row_hours": _round(estimate_table_hours({"row": batched_ms}, workers=2), 2),
+        "threads": cfg.threads, "torch": torch.__version__, "cpu_count": os.cpu_count(),
+        "cpu": cpu_name(), "denoiser": source, "critic": critic_source,
+    }
+    if progress is not None:
+        progress(f"bench v2 K={cfg.K} H={cfg.H} {cfg.constraint}/{cfg.rerank}: "
+                 f"{result['batched_ms']} ms per decision")
+    return result
+
+
+def cpu_name() -> str | None:
+    """The CPU's model name (``/proc/cpuinfo``), for speed figures that name their CPU."""
+    try:
+        for line in open("/proc/cpuinfo", encoding="utf-8"):
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        return None
+    return None
+
+
+def _measure(cfg: BenchConfig, model: PlanDenoiser, critic: Any, states: list[PlanState],
+             source: str | None, critic_source: str | None,
+             progress: Callable[[str], None] | None) -> dict[str, Any]:
+    def make_planner(precision: str, compile: bool) -> D.DiffusionPlanner:
+        options = {**cfg.planner_options(), "precision": precision, "compile": compile}
+        return D.DiffusionPlanner(model, critic=critic, **options)
+
+    fast_mode = cfg.precision != "fp32" or cfg.compile
+    t_build = time.perf_counter()
+    planner = make_planner(cfg.precision, cfg.compile)
+    planner.prepare()  # compiles here (never timed below)
+    build_s = time.perf_counter() - t_build
+    reference = SequentialReference(model, cfg.K, cfg.H, cfg.S, cfg.tau, cfg.constraint,
+                                    cfg.rerank, cfg.alpha, cfg.death_penalty, critic)
+    token_rng = np.random.default_rng([cfg.seed, 0xF10])
+    tokens = [floor_tokens(cfg.K, cfg.H, cfg.constraint, cfg.S, token_rng)
+              for _ in range(min(len(states), FLOOR_STATES))]
+    n = len(states)
+    seq_idx = _spread(n, cfg.sequential_decisions) if cfg.sequential else set()
+    label = f"K={cfg.K} H={cfg.H} {cfg.constraint}/{cfg.rerank}"
+    if fast_mode:
+        label += f" {cfg.precision}{' compiled' if cfg.compile else ''}"
+
+    for i in range(min(cfg.warmup, n)):  # first calls allocate; never timed
+        planner.start_episode(cfg.seed, i)
+        planner.plan(states[i])
+        forward_floor_ms(planner.runner, states[i], tokens[i % len(tokens)])
+        if seq_idx:
+            reference._pass(states[i], np.zeros(cfg.H, np.int64), np.zeros(cfg.H, bool), 0)
+
+    batched: list[float] = []
+    sequential: list[float] = []
+    forward: list[float] = []
+    parts = {k: 0.0 for k in BREAKDOWN_KEYS}
+    detail = {"sampling": 0.0, "runner_overhead": 0.0}
+    unique_rows, passes, mismatches = 0, 0, 0
+    actions: dict[int, int] = {}
+    chosen: dict[int, tuple[int, int]] = {}
+
+    def run_batched(i: int) -> None:
+        planner.start_episode(cfg.seed, i)
+        c0, r0 = planner.runner.forward_calls, planner.runner.forward_rows
+        t0 = time.perf_counter()
+        d = planner.plan(states[i])
+        batched.append((time.perf_counter() - t0) * 1e3)
+        nonlocal unique_rows, passes
+        passes += planner.runner.forward_calls - c0
+        unique_rows += planner.runner.forward_rows - r0
+        actions.setdefault(i, d.action)
+        chosen.setdefault(i, (d.action, d.chosen))
+
+    def run_instrumented(i: int) -> None:
+        nonlocal mismatches
+        timer = StageTimer()
+        planner.start_episode(cfg.seed, i)
+        planner.timer = timer
+        try:
+            t0 = time.perf_counter()
+            d = planner.plan(states[i])
+            total = time.perf_counter() - t0
+        finally:
+            planner.timer = NO_TIMER
+        if actions.setdefault(i, d.action) != d.action:
+            mismatches += 1
+        for k in BREAKDOWN_KEYS[:-1]:
+            parts[k] += timer.stages.get(k, 0.0) * 1e3
+        parts["bookkeeping"] += (total - sum(timer.stages.values())) * 1e3
+        detail["sampling"] += timer.details.get("sampling", 0.0) * 1e3
+        # the runner's own work around its passes: row keys, unique, tensor conversion
+        inner = timer.details.get("runner_logits", 0.0) - timer.stages.get("forward", 0.0)
+        detail["runner_overhead"] += max(inner, 0.0) * 1e3
+
+    def run_forward(i: int) -> None:
+        forward.append(forward_floor_ms(planner.runner, states[i], tokens[i % len(tokens)]))
+
+    def run_sequential(i: int) -> None:
+        reference.start_episode(cfg.seed, i)
+        t0 = time.perf_counter()
+        d = reference.plan(states[i])
+        sequential.append((time.perf_counter() - t0) * 1e3)
+        feasible = T.valid_mask_rows(states[i].rows, np.array([states[i].piece]))[0]
+        if cfg.constraint == "mask" and not feasible[d.action]:  # `none` may fail to act
+            raise RuntimeError("sequential reference chose an infeasible action")
+
+    t_start = time.perf_counter()
+    for i in range(n):
+        methods: list[Callable[[int], None]] = [run_batched, run_instrumented, run_forward]
+        if i in seq_idx:
+            methods.append(run_sequential)
+        shift = i % len(methods)
+        for fn in methods[shift:] + methods[:shift]:
+            fn(i)
+        if progress is not None and (i + 1) % 10 == 0 and i + 1 < n:
+            progress(f"bench {label}: {i + 1}/{n} states ({time.perf_counter() - t_start:.0f} s)")
+    if mismatches:
+        _note(f"warning: {mismatches} instrumented decisions differ from the plain ones")
+    agreement = None
+    if fast_mode:  # untimed: the fp32 eager reference's decisions on the same states
+        exact = make_planner("fp32", False)
+        same = 0
+        for i in range(n):
+            exact.start_episode(cfg.seed, i)
+            same += int(exact.plan(states[i]).action == chosen[i][0])
+        agreement = same / n
+
+    batched_ms = _median(batched)
+    sequential_ms = _median(sequential)
+    forward_ms = _median(forward)
+    total_parts = sum(parts.values())
+    scale = batched_ms / total_parts if total_parts > 0 else 0.0
+    breakdown = {k: _round(v * scale) for k, v in parts.items()}
+    result: dict[str, Any] = {
+        "K": cfg.K, "H": cfg.H, "constraint": cfg.constraint, "rerank": cfg.rerank,
+        "batched_ms": _round(batched_ms), "sequential_ms": _round(sequential_ms),
+        "forward_ms": _round(forward_ms),
+        "speedup": _round(sequential_ms / batched_ms if sequential_ms and batched_ms else None, 2),
+        "overhead": _round(batched_ms / forward_ms if forward_ms else None, 2),
+        "breakdown": breakdown,
+        "breakdown_detail": {
+            "sampling": _round(detail["sampling"] * scale),
+            "runner_overhead": _round(detail["runner_overhead"] * scale),
+            "unique_rows_per_pass": _round(unique_rows / passes if passes else None, 1),
+        },
+        "decisions": n, "sequential_decisions": len(sequential),
+        "decisions_digest": hashlib.sha256(
+            json.dumps([chosen[i] for i in range(n)]).encode()).hexdigest()[:16],
+        "precision": cfg.precision, "compile": cfg.compile,
+        "compiled": planner.runner.compiled,
+        "compile_s": _round(build_s if cfg.compile else 0.0, 1),
+        "fp32_agreement": _round(agreement, 3),
+        "batched_p90_ms": _round(float(np.percentile(batched, 90))),
+        "row_hours": _round(estimate_table_hours({"row": batched_ms}, workers=2), 2),
+        "S": cfg.S, "threads": cfg.threads, "torch": torch.__version__,
+        "cpu_count": os.cpu_count(), "cpu": cpu_name(), "denoiser": source,
+        "critic": critic_source,
+    }
+    if progress is not None:
+        progress(f"bench {label}: batched {result['batched_ms']} ms, forward "
+                 f"{result['forward_ms']} ms, sequential {result['sequential_ms']} ms")
+    return result
+
+
+def run_grid(cfg: BenchConfig, grid: Sequence[tuple[int, int]] = PAPER_GRID,
+             progress: Callable[[str], None] | None = _note) -> list[dict[str, Any]]:
+    """``run_bench`` over a K x H grid, sharing the model, the critic and the states.
+
+    Configurations whose H exceeds the denoiser's horizon are skipped with a note.
+    """
+    resolve_device(cfg.device)  # a missing device is refused before anything loads
+    model, source = load_bench_denoiser(cfg.denoiser)
+    critic, critic_source = (None, None)
+    if cfg.rerank in CRITIC_RERANKS:
+        critic, critic_source = load_bench_critic(cfg.dqn)
+    states = realistic_states(cfg.decisions, cfg.seed)
+    out = []
+    for K, H in grid:
+        if H > model.cfg.horizon:
+            _note(f"note: skipping K={K} H={H}: above the denoiser's horizon "
+                  f"{model.cfg.horizon}")
+            continue
+        one = BenchConfig(**{**asdict(cfg), "K": K, "H": H})
+        out.append(run_bench(one, model, critic, states, source, critic_source, progress))
+    return out
+
+
+# ============================================================================ estimates and output
+def estimate_table_hours(ms_per_decision_by_row: Mapping[str, float] | Sequence[float],
+                         episodes: int = 100, steps: int = 2000, workers: int = 2) -> float:
+    """Wall hours of the table if every episode reaches the step cap (an upper bound).
+
+    ``ms_per_decision_by_row``: ms per decision of each row (a mapping label -> ms, or a
+    sequence). One decision per placement; ``workers`` processes of one thread each,
+    assumed to run at the measured single-process speed.
+    """
+    values = (ms_per_decision_by_row.values() if isinstance(ms_per_decision_by_row, Mapping)
+              else ms_per_decision_by_row)
+    total_ms = sum(float(v) for v in values) * episodes * steps
+    return total_ms / 1e3 / 3600 / max(1, workers)
+
+
+def render_table(results: Sequence[dict[str, Any]]):
+    """A Rich table of bench records (one row per configuration)."""
+    from rich.table import Table
+
+    def f(v: Any, nd: int = 1) -> str:
+        return "-" if v is None else f"{v:.{nd}f}"
+
+    table = Table(title="difftetris bench (median ms per decision)")
+    for col in ("config", "batched", "sequential", "forward", "speedup", "overhead",
+                "fwd", "masks", "sim", "score", "book", "row h"):
+        table.add_column(col, justify="left" if col == "config" else "right")
+    for r in results:
+        name = f"K={r['K']} H={r['H']} {r['constraint']}/{r['rerank']}"
+        if r.get("skipped"):
+            table.add_row(name, *["-"] * 10, "skipped")
+            continue
+        b = r["breakdown"]
+        table.add_row(name, f(r["batched_ms"]), f(r["sequential_ms"]), f(r["forward_ms"]),
+                      f(r["speedup"]), f(r["overhead"], 2),
+                      *(f(b[k]) for k in BREAKDOWN_KEYS), f(r.get("row_hours"), 2))
+    return table
+
+
+def dumps(record: Any) -> str:
+    return json.dumps(record, sort_keys=False)

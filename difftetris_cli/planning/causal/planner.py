@@ -1,0 +1,208 @@
+"""``PlannerV2``: the Diffusion-MPC planner on the v2 plan model (issue 12).
+
+One decision:
+
+1. draw M imagined futures (the pieces after n) from the planner's own generator, shared
+   by every candidate (common random numbers: candidates are compared on the same
+   futures); ``oracle_pieces`` uses the game's true future instead (M = 1);
+2. ``sample_plans_v2``: K *distinct* prefixes over the known pieces c, n by stochastic
+   beam search without replacement, each continued greedily by the model under every
+   future (one cached step per horizon step);
+3. score every (candidate, future) leaf and average over the futures, i.e. the unknown
+   pieces are handled as an expectation, not as one draw;
+4. play the first action of the best candidate (ties to the lowest index).
+
+Reranks (``--rerank``): ``heuristic`` (DESIGN §2's score at the leaf), ``eltetris``
+(El-Tetris per-placement and board terms at the leaf, the same death penalty),
+``dqn`` (the critic's value of the leaf, the paper's rule), ``hybrid`` (heuristic plus
+alpha times the z-scored critic over the alive candidates) and ``mpc`` (the plan's
+discounted rewards, in the critic's own reward, plus gamma^L times the critic's value
+of the leaf).
+
+What is recorded (DESIGN §10): ``rollout_scores`` is the leaf score the heuristic-family
+reranks rank by (the heuristic's expectation; El-Tetris' under ``eltetris``), -inf for
+slots that hold no usable plan; ``dqn_values`` the critic-based value (dqn, hybrid: the
+critic's expected leaf value; mpc: the MPC value) when a critic took part; ``regret``
+against ``rollout_scores`` as §6 defines it.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ...errors import OptionError
+from ...game import engine as T
+from ...game.expert import eltetris_board_terms
+from ..base import Decision, PlanState, decision_regret
+from ..critic import NO_MOVE_VALUE
+from ..maskgit.planner import zscore
+from ..scoring import mpc_values, replay
+from ..timing import NO_TIMER, NullTimer, StageTimer
+from .model import PlanModelV2
+from .sampler import sample_plans_v2
+
+V2_RERANKS = ("heuristic", "dqn", "hybrid", "eltetris", "mpc")
+CRITIC_RERANKS = ("dqn", "hybrid", "mpc")
+SEED_SALT = 2
+"""The planner's generator is ``default_rng([seed, episode, SEED_SALT])`` (v1 uses 1)."""
+DEFAULT_FUTURES = 1
+"""One imagined future: the speed target holds at K=64, H=8 (11.0 vs 17.3 ms with two)."""
+TAILS = ("survival", "leaf")
+"""How the imagined tail enters a candidate's value. ``survival`` (the default): the value
+is the known prefix's leaf score minus the death penalty times the share of futures in
+which the greedy tail dies; ``leaf``: the score of the board at the end of the tail."""
+DEFAULT_TAIL = "survival"
+DEFAULT_GAMMA = 0.9
+"""MPC discount: the shipped critic's training gamma."""
+
+
+class PlannerV2:
+    """K distinct plans of horizon H from the v2 model, scored in expectation over futures."""
+
+    def __init__(self, model: PlanModelV2, K: int = 64, H: int = 4, tau: float = 1.0,
+                 constraint: str = "mask", rerank: str = "heuristic", alpha: float = 0.05,
+                 death_penalty: float = T.DEFAULT_DEATH_PENALTY, oracle_pieces: bool = False,
+                 critic=None, futures: int = DEFAULT_FUTURES, gamma: float = DEFAULT_GAMMA,
+                 critic_reward: str = "shaped", tail: str = DEFAULT_TAIL, **_ignored):
+        if H > model.cfg.horizon:
+            raise OptionError("H", f"{H} exceeds the denoiser's trained horizon "
+                                   f"{model.cfg.horizon}; use at most {model.cfg.horizon}")
+        if rerank not in V2_RERANKS:
+            raise OptionError("rerank", f"must be one of {', '.join(V2_RERANKS)} "
+                                        f"(got {rerank!r})")
+        if rerank in CRITIC_RERANKS and critic is None:
+            raise OptionError("rerank", f"{rerank} needs a critic checkpoint")
+        self.model = model.eval()
+        self.K, self.H, self.tau = K, H, tau
+        self.constraint, self.rerank_mode, self.alpha = constraint, rerank, alpha
+        self.death_penalty, self.oracle = death_penalty, oracle_pieces
+        self.critic = critic if rerank in CRITIC_RERANKS else None
+        self.M = 1 if oracle_pieces else int(futures)
+        self.gamma, self.critic_reward = float(gamma), critic_reward
+        if tail not in TAILS:
+            raise OptionError("tail", f"must be one of {', '.join(TAILS)} (got {tail!r})")
+        self.tail = tail
+        self.rng = np.random.default_rng(0)
+        self.timer: NullTimer | StageTimer = NO_TIMER
+
+    def start_episode(self, seed: int, episode: int) -> None:
+        self.rng = np.random.default_rng([int(seed), int(episode), SEED_SALT])
+
+    def prepare(self) -> None:  # nothing to compile (the bench calls it on every planner)
+        return None
+
+    def _futures(self, state: PlanState) -> np.ndarray:
+        """``(M, F)`` imagined pieces after n: F = H (the tail, then two after the plan)."""
+        F = self.H if self.H >= 2 else 1
+        if self.oracle:
+            return state.true_future(F)[None, :]
+        return self.rng.integers(T.N_PIECES, size=(self.M, F))
+
+    def plan(self, state: PlanState) -> Decision:
+        t0 = time.perf_counter()
+        timer = self.timer
+        futures = self._futures(state)
+        with timer.stage("forward"):
+            plans = sample_plans_v2(self.model, state.rows, state.piece, state.next_piece,
+                                    self.K, self.H, self.tau, self.rng, futures,
+                                    masked=self.constraint == "mask",
+                                    eltetris=self.rerank_mode == "eltetris")
+        with timer.stage("scoring"):
+            rollout, critic_value = self._score(state, plans, futures)
+            chosen = self._choose(rollout, critic_value, plans)
+        action = int(plans.actions[chosen, 0])
+        latency = (time.perf_counter() - t0) * 1e3
+        scores = rollout.astype(np.float32)
+        return Decision(
+            action=action if action >= 0 else 0, chosen=chosen,
+            n_usable=int(plans.usable.sum()), masked_fraction=plans.masked_fraction,
+            rollout_scores=scores,
+            dqn_values=None if critic_value is None else critic_value.astype(np.float32),
+            regret=decision_regret(scores, chosen), latency_ms=latency)
+
+    # ------------------------------------------------------------------ scoring
+    def _score(self, state: PlanState, plans, futures: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray | None]:
+        """``(rollout (K,), critic value (K,) or None)``, both -inf where unusable."""
+        if self.tail == "survival":
+            return self._score_survival(state, plans, futures)
+        return self._score_leaf(state, plans, futures)
+
+    def _score_survival(self, state: PlanState, plans, futures: np.ndarray
+                        ) -> tuple[np.ndarray, np.ndarray | None]:
+        """The known prefix is scored exactly (its pieces are the real c and n); the tail
+        under each imagined future only says whether the plan survives it: the value is
+        the prefix leaf's score minus ``death_penalty`` x (share of futures whose tail
+        dies). With H <= 2 there is no tail and this is the prefix's score."""
+        K, M = self.K, plans.leaf_rows.shape[1]
+        usable = plans.usable
+        if self.rerank_mode == "eltetris":
+            base = (plans.prefix_terms + eltetris_board_terms(plans.prefix_rows)
+                    - self.death_penalty * plans.prefix_dead)
+        else:
+            base = T.heuristic_score_rows(plans.prefix_rows, plans.prefix_lines,
+                                          plans.prefix_dead, self.death_penalty)
+        tail_death = (plans.leaf_dead & ~plans.prefix_dead[:, None]).mean(axis=1)
+        rollout = np.where(usable, base - self.death_penalty * tail_death, -np.inf)
+        if self.critic is None:
+            return rollout, None
+        L = min(self.H, 2)
+        seq = np.concatenate([np.full((M, 1), state.piece), np.full((M, 1), state.next_piece),
+                              futures], axis=1)
+        nxt = seq[:, L:L + 2]  # the (imagined) pieces after the prefix, per future
+        rows = np.repeat(plans.prefix_rows, M, axis=0)
+        v = self.critic.values(rows, np.tile(nxt[:, 0], K), np.tile(nxt[:, 1], K))
+        v = np.where(np.repeat(plans.prefix_dead, M), NO_MOVE_VALUE, v.astype(np.float64))
+        if self.rerank_mode == "mpc":
+            pieces = np.repeat(seq[None, :, : L + 1], K, axis=0).reshape(K * M, -1)
+            acts = np.repeat(plans.actions[:, :L], M, axis=0)
+            r = replay(state.rows, acts, pieces, self.gamma, self.critic_reward)
+            v = mpc_values(r, v, self.gamma)
+        value = v.reshape(K, M).mean(axis=1) - self.death_penalty * tail_death
+        return rollout, np.where(usable, value, -np.inf)
+
+    def _score_leaf(self, state: PlanState, plans, futures: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Every (candidate, future) leaf at the end of the tail is scored; the mean."""
+        K, M = self.K, plans.leaf_rows.shape[1]
+        usable = plans.usable
+        leaf_rows = plans.leaf_rows.reshape(K * M, T.ROWS)
+        if self.rerank_mode == "mpc":  # the critic's reward along the plan: replay it
+            seq = np.concatenate([np.full((M, 1), state.piece), np.full((M, 1), state.next_piece),
+                                  futures], axis=1)  # (M, >= H+1)
+            pieces = np.repeat(seq[None, :, : self.H + 1], K, axis=0).reshape(K * M, -1)
+            r = replay(state.rows, plans.future_actions.reshape(K * M, self.H), pieces,
+                       self.gamma, self.critic_reward)
+        if self.rerank_mode == "eltetris":  # the sampler summed the placement terms
+            per = (plans.leaf_terms.reshape(-1) + eltetris_board_terms(leaf_rows)
+                   - self.death_penalty * plans.leaf_dead.reshape(-1)).reshape(K, M)
+        else:
+            per = T.heuristic_score_rows(leaf_rows, plans.leaf_lines.reshape(-1),
+                                         plans.leaf_dead.reshape(-1),
+                                         self.death_penalty).reshape(K, M)
+        rollout = np.where(usable, per.mean(axis=1), -np.inf)
+        if self.critic is None:
+            return rollout, None
+        nxt = np.repeat(plans.leaf_pieces[None], K, axis=0).reshape(K * M, 2)
+        nxt = np.where(nxt < 0, 0, nxt)
+        v = self.critic.values(leaf_rows, nxt[:, 0], nxt[:, 1]).astype(np.float64)
+        v = np.where(plans.leaf_dead.reshape(-1), NO_MOVE_VALUE, v)
+        if self.rerank_mode == "mpc":
+            per_c = mpc_values(r, v, self.gamma).reshape(K, M)
+        else:
+            per_c = v.reshape(K, M)
+        return rollout, np.where(usable, per_c.mean(axis=1), -np.inf)
+
+    def _choose(self, rollout: np.ndarray, critic: np.ndarray | None, plans) -> int:
+        """k* = argmax of the rerank value over usable candidates, ties to the lowest index."""
+        mode = self.rerank_mode
+        if mode in ("heuristic", "eltetris"):
+            return int(np.argmax(rollout))
+        alive = plans.usable & ~plans.leaf_dead.all(axis=1)
+        if mode in ("dqn", "mpc"):
+            if alive.any():
+                return int(np.argmax(np.where(alive, critic, -np.inf)))
+            return int(np.argmax(rollout))
+        return int(np.argmax(rollout + self.alpha * zscore(np.where(alive, critic, 0.0), alive)))
