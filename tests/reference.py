@@ -164,3 +164,138 @@ def expert_scores(board: list[list[bool]], piece: int, next_piece: int,
             best = max(best, heuristic_score(b2, l1 + l2, over2, death_penalty))
         scores.append(best)
     return scores
+
+
+# --------------------------------------------------------------------------- El-Tetris features
+# The six features of the El-Tetris evaluation (game/expert.py), one cell at a time.
+# Conventions: heights count from the floor, the bottom row (index 19) being height 1;
+# the side walls count as filled cells; the floor counts as a filled row below row 19.
+
+def _piece_cells(piece: int, action: int, y: int) -> list[tuple[int, int]]:
+    """Board cells ``(row, col)`` of the piece with its bounding box's top at row ``y``."""
+    r, x = divmod(action, 10)
+    mask = rotation_mask(piece, r)
+    return [(y + i, x + j) for i, row in enumerate(mask) for j, cell in enumerate(row) if cell]
+
+
+def landing_height(board: list[list[bool]], piece: int, action: int) -> float:
+    """Height of the middle of the dropped piece: the mean of its lowest and highest cell's
+    heights (a flat I on the floor is 1.0, an upright I on the floor 2.5)."""
+    y = landing_row(board, piece, action)
+    heights = [ROWS - i for i, _ in _piece_cells(piece, action, y)]
+    return (min(heights) + max(heights)) / 2
+
+
+def eroded_cells(board: list[list[bool]], piece: int, action: int) -> int:
+    """(rows cleared by the placement) x (cells of the piece that lie in those rows)."""
+    y = landing_row(board, piece, action)
+    cells = _piece_cells(piece, action, y)
+    locked = [list(row) for row in board]
+    for i, j in cells:
+        locked[i][j] = True
+    full = [i for i in range(ROWS) if all(locked[i])]
+    removed = sum(1 for i, _ in cells if i in full)
+    return len(full) * removed
+
+
+def row_transitions(board: list[list[bool]]) -> int:
+    """Filled/empty changes between horizontal neighbours, walls filled, over all 20 rows
+    (so an empty row counts 2)."""
+    total = 0
+    for i in range(ROWS):
+        line = [True] + list(board[i]) + [True]
+        total += sum(1 for j in range(COLS + 1) if line[j] != line[j + 1])
+    return total
+
+
+def column_transitions(board: list[list[bool]]) -> int:
+    """Filled/empty changes between vertical neighbours, the floor filled; nothing is
+    counted above row 0."""
+    total = 0
+    for c in range(COLS):
+        column = [board[i][c] for i in range(ROWS)] + [True]
+        total += sum(1 for i in range(ROWS) if column[i] != column[i + 1])
+    return total
+
+
+def holes(board: list[list[bool]]) -> int:
+    """Empty cells with a filled cell somewhere above them in their column."""
+    return features(board)[0]
+
+
+def cumulative_wells(board: list[list[bool]]) -> int:
+    """Sum over wells of 1 + 2 + ... + depth. A well cell is an empty cell whose left and
+    right neighbours are filled (walls count as filled); a well is a vertical run of well
+    cells, and its depth is the run's length."""
+    def filled(i: int, j: int) -> bool:
+        return j < 0 or j >= COLS or board[i][j]
+
+    total = 0
+    for c in range(COLS):
+        i = 0
+        while i < ROWS:
+            depth = 0
+            while i < ROWS and not board[i][c] and filled(i, c - 1) and filled(i, c + 1):
+                depth += 1
+                i += 1
+            total += depth * (depth + 1) // 2
+            i += 1
+    return total
+
+
+ELTETRIS_WEIGHTS = {
+    "landing_height": -4.500158825082766,
+    "eroded_cells": 3.4181268101392694,
+    "row_transitions": -3.2178882868487753,
+    "col_transitions": -9.348695305445199,
+    "holes": -7.899265427351652,
+    "wells": -3.3855972247263626,
+}
+"""El-Tetris' published weights (typed in from its write-up)."""
+
+
+def eltetris_board_features(board: list[list[bool]]) -> dict[str, int]:
+    """The four board features of El-Tetris, by name."""
+    return {"row_transitions": row_transitions(board), "col_transitions": column_transitions(board),
+            "holes": holes(board), "wells": cumulative_wells(board)}
+
+
+def eltetris_placement_features(board: list[list[bool]], piece: int, action: int
+                                ) -> dict[str, float]:
+    """The two per-placement features of El-Tetris, by name (``action`` feasible)."""
+    return {"landing_height": landing_height(board, piece, action),
+            "eroded_cells": eroded_cells(board, piece, action)}
+
+
+def weighted(features_by_name: dict[str, float]) -> float:
+    return sum(ELTETRIS_WEIGHTS[k] * v for k, v in features_by_name.items())
+
+
+def eltetris_expert_scores(board: list[list[bool]], piece: int, next_piece: int,
+                           death_penalty: float = 1.0e4) -> list[float]:
+    """Brute-force two-piece search with the El-Tetris evaluation, per first action.
+
+    A surviving pair scores both placements' terms plus the final board's terms, minus
+    the penalty if the second placement fills row 0. A first placement that fills row 0,
+    or leaves no feasible action for the next piece, scores its own placement and board
+    terms minus the penalty. Infeasible first actions score ``-inf``.
+    """
+    scores = []
+    for a1 in range(40):
+        if not feasible(board, piece, a1):
+            scores.append(-math.inf)
+            continue
+        t1 = weighted(eltetris_placement_features(board, piece, a1))
+        b1, _, over1 = place(board, piece, a1)
+        seconds = [a2 for a2 in range(40) if feasible(b1, next_piece, a2)]
+        if over1 or not seconds:
+            scores.append(t1 + weighted(eltetris_board_features(b1)) - death_penalty)
+            continue
+        best = -math.inf
+        for a2 in seconds:
+            t2 = weighted(eltetris_placement_features(b1, next_piece, a2))
+            b2, _, over2 = place(b1, next_piece, a2)
+            v = t1 + t2 + weighted(eltetris_board_features(b2)) - (death_penalty if over2 else 0)
+            best = max(best, v)
+        scores.append(best)
+    return scores
