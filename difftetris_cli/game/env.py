@@ -12,7 +12,9 @@ Spaces (single env)::
 
 ``info`` carries ``action_mask`` ((40,) int8, the feasible actions of the current piece),
 ``score``, ``lines``, ``steps`` and ``termination`` (None while the episode runs, else
-``"game_over"``, ``"max_steps"`` or ``"infeasible_action"``).
+``"game_over"``, ``"max_steps"`` or ``"infeasible_action"``). ``action_masks()`` returns
+the same mask as bool, the method sb3-contrib's ``MaskablePPO`` looks for (single env:
+``(40,)``; vector env: ``(N, 40)``, the shape MaskablePPO stacks from an sb3 ``VecEnv``).
 
 Piece sequences are those of ``difftetris eval``: ``reset(seed=s, options={"episode": i})``
 plays the pieces of ``engine.episode_rng(s, i)``, i.e. episode ``i`` of an eval run seeded
@@ -162,6 +164,17 @@ class DiffTetrisEnv(gym.Env[dict[str, Any], int]):
         terminated = result.done and not truncated
         return self._obs(), float(reward), terminated, truncated, self._info()
 
+    def action_masks(self) -> np.ndarray:
+        """``(40,)`` bool: the feasible actions of the current piece on the current board.
+
+        The same mask as ``info["action_mask"]`` (there int8), under the name sb3-contrib's
+        ``MaskablePPO`` looks up through wrappers (``env.get_wrapper_attr("action_masks")``),
+        so no ``ActionMasker`` wrapper is needed. A fresh array each call (safe to keep).
+        Raises ``ResetNeeded`` before the first ``reset()``.
+        """
+        self.game  # noqa: B018  (raises ResetNeeded before reset)
+        return self._mask.copy()
+
     def render(self) -> str | None:
         """``"ansi"``: the board as 20 lines of ``#``/``.`` plus a status line; else None."""
         if self.render_mode != "ansi":
@@ -248,6 +261,21 @@ class DiffTetrisVectorEnv(VectorEnv):
         return {"action_mask": self._mask.astype(np.int8), "score": self.score.copy(),
                 "lines": self.lines.copy(), "steps": self.steps.copy(),
                 "termination": self.termination.copy()}
+
+    def action_masks(self) -> np.ndarray:
+        """``(N, 40)`` bool: row ``j`` is the feasible actions of sub-env ``j``'s current
+        piece on its current board (``info["action_mask"]`` as bool).
+
+        The shape sb3-contrib's ``get_action_masks`` builds from an sb3 ``VecEnv`` (one
+        ``action_masks()`` per sub-env, stacked), so ``MaskablePPO.predict(obs,
+        action_masks=envs.action_masks())`` acts on all N boards at once. A sub-env that
+        has just ended has the mask of its final board (possibly all False); its next
+        action is ignored by the autoreset, so any action will do there.
+        Raises ``ResetNeeded`` before the first ``reset()``.
+        """
+        if self.run_seed is None:
+            raise ResetNeeded("call reset() before action_masks()")
+        return self._mask.copy()
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
