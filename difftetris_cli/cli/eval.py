@@ -9,6 +9,9 @@ evaluations).
 from __future__ import annotations
 
 import json
+import shlex
+import sys
+from typing import Any
 
 import typer
 
@@ -17,9 +20,11 @@ from ..game.expert import EXPERT_EVALS
 from ..planning.causal.planner import TAILS, V2_RERANKS
 from ..planning.maskgit.inference import PRECISIONS
 from ..planning.maskgit.planner import CONSTRAINTS, RERANKS
-from .app import DB_HELP, DEFAULT_DB, DEVICE_HELP, app
+from .app import DB_HELP, DEFAULT_DB, DEVICE_HELP, _choice, app
 
 _E = EvalConfig()
+
+OUTPUT_FORMATS = ("text", "json")
 
 
 def _one_of(choices) -> str:
@@ -83,9 +88,18 @@ def eval_cmd(
     resume: str = typer.Option(None, help="Continue an unfinished run by id (its options are "
                                "taken from the registry)."),
     db: str = typer.Option(DEFAULT_DB, help=DB_HELP),
+    format: str = typer.Option(None, "--format", help=f"The closing summary "
+                               f"({_one_of(OUTPUT_FORMATS)}): a few lines for a person, or one "
+                               "line of JSON for scripts. Default: text when stdout is a "
+                               "terminal, JSON when it is a pipe or a file."),
 ) -> None:
     """Play episodes with a planner and record every decision in the registry."""
     from ..evaluation.runner import evaluate
+
+    if format is not None:
+        _choice("--format", format, OUTPUT_FORMATS)
+    else:
+        format = "text" if sys.stdout.isatty() else "json"
 
     cfg = EvalConfig(planner=planner, episodes=episodes, seed=seed, max_steps=max_steps, K=K,
                      H=H, S=S, tau=tau, constraint=constraint, rerank=rerank, alpha=alpha,
@@ -95,4 +109,53 @@ def eval_cmd(
                      label=label,
                      workers=workers, threads=threads, backend=backend, address=address,
                      device=device)
-    typer.echo(json.dumps(evaluate(cfg, db, resume=resume)))
+    summary = evaluate(cfg, db, resume=resume)
+    if format == "json":
+        typer.echo(json.dumps(summary))
+    else:
+        typer.echo(summary_text(summary, db, _stored_config(db, summary["run_id"])))
+
+
+def _stored_config(db: str, run_id: str) -> dict[str, Any]:
+    """The run's config as the registry holds it (a resumed run's, not the flags')."""
+    from ..runs.registry import Registry
+
+    registry = Registry(db, create=False)
+    try:
+        run = registry.get_run(run_id) or {}
+    finally:
+        registry.close()
+    return json.loads(run.get("config") or "{}")
+
+
+def summary_text(summary: dict[str, Any], db: str, config: dict[str, Any]) -> str:
+    """The end of ``eval`` on a terminal: the run's few headline figures and the commands
+    that look further (the table, a replay of an episode, the same summary as JSON)."""
+    run_id = summary["run_id"]
+    n = summary["episodes"]
+    label = config.get("label")
+    what = [config.get("planner", "?")]
+    if config.get("planner") == "diffusion":
+        what += [f"denoiser {config.get('denoiser') or 'default'}", f"K={config.get('K')}",
+                 f"H={config.get('H')}", f"constraint {config.get('constraint')}",
+                 f"rerank {config.get('rerank')}"]
+    cap = config.get("max_steps")
+    at_cap = f"{summary['at_cap']} of {n} episodes ({summary['pct_at_cap']:.0f}%)"
+    if cap is not None:
+        at_cap += f" reached the {cap}-placement cap"
+    q_db = shlex.quote(db)
+    lines = [
+        f"{run_id}" + (f" ({label})" if label else "") + f": {n} episodes of "
+        + ", ".join(what),
+        f"  mean score   {summary['mean_score']:.1f}  (median {summary['median_score']:.1f}; "
+        f"{summary['mean_steps']:.0f} placements per episode on average)",
+        f"  at the cap   {at_cap}",
+        f"  ms/decision  {summary['ms_per_decision']:.2f}",
+        "Look further:",
+        "  the run's row of the table:",
+        f"    difftetris report --db {q_db} --run {run_id}",
+        "  episode 0, decision by decision, in a browser:",
+        f"    difftetris show {run_id} --episode 0 --html replay.html --db {q_db}",
+        "This summary as one line of JSON (what a pipe gets): eval ... --format json",
+    ]
+    return "\n".join(lines)

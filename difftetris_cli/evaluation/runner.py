@@ -102,6 +102,8 @@ def summarize_run(registry: Registry, run_id: str) -> dict[str, Any]:
         "mean_steps": float(steps.mean()) if len(rows) else 0.0,
         "pct_pos": float(100 * np.mean(scores > 0)) if len(rows) else 0.0,
         "at_cap": int(sum(r["termination"] == "max_steps" for r in rows)),
+        "pct_at_cap": float(100 * np.mean([r["termination"] == "max_steps" for r in rows]))
+        if len(rows) else 0.0,
         "ms_per_decision": float(lat["ms"] or 0.0), "mask_pct": 100 * float(lat["mask"] or 0.0),
     }
 

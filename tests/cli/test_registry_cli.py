@@ -34,7 +34,8 @@ SPEC_COLUMNS = {
 }
 SPEC_KEYS = {"runs": ["run_id"], "episodes": ["run_id", "episode"],
              "decisions": ["run_id", "episode", "step"]}
-NOT_CONFIG = {"db", "resume"}  # where the run is stored / which run to continue
+NOT_CONFIG = {"db", "resume", "format"}  # where the run is stored / which run to continue /
+# how eval prints its closing summary
 
 
 def connect(db: Path) -> sqlite3.Connection:
