@@ -380,6 +380,13 @@ def registry_runs(db: Path) -> list[tuple] | None:
         return None
 
 
+def _no_shipped_critic(c: Ctx) -> list:
+    """``--rerank dqn`` without ``--dqn`` where no critic was shipped: the shipped name
+    points at a file that does not exist (the real shipped file is left alone)."""
+    c.monkeypatch.setitem(weights.CRITICS, weights.DEFAULT_DQN, c.root / "dqn.safetensors")
+    return _good(c, "--rerank", "dqn")
+
+
 def _has_command(name: str) -> bool:
     return name in typer.main.get_command(app).commands
 
@@ -389,8 +396,6 @@ def _has_dqn() -> bool:
 
     return importlib.util.find_spec("difftetris_cli.planning.critic") is not None
 
-
-SHIPPED_DQN = Path(weights.default_dqn_path()).exists()
 
 # (id, builder(ctx) -> argv, words the message must contain, skip reason or None)
 BAD: list[tuple[str, Callable[[Ctx], list], tuple[str, ...], str | None]] = [
@@ -420,8 +425,8 @@ BAD: list[tuple[str, Callable[[Ctx], list], tuple[str, ...], str | None]] = [
     ("rerank-dqn-critic-missing",
      lambda c: _good(c, "--rerank", "dqn", "--dqn", c.root / "nope.safetensors"),
      ("critic", "does not exist"), None),
-    ("rerank-dqn-no-shipped-critic", lambda c: _good(c, "--rerank", "dqn"),
-     ("critic", "does not exist"), "a shipped critic exists" if SHIPPED_DQN else None),
+    ("rerank-dqn-no-shipped-critic", _no_shipped_critic,
+     ("critic", "does not exist", "train-dqn", "--dqn PATH"), None),
     ("rerank-hybrid-critic-text-file",
      lambda c: _good(c, "--rerank", "hybrid", "--dqn", _text(c, "q.safetensors")),
      ("critic",), None if _has_dqn() else "dqn.py not written yet"),
