@@ -241,6 +241,10 @@ def show_cmd(
     step: int = typer.Option(None, help="Decision step (0-based; default: the first "
                              "recorded). With --gif: the first frame."),
     gif: str = typer.Option(None, help="Write the episode as an animated GIF to this file."),
+    html: str = typer.Option(None, "--html", help="Write the episode's replay page to this "
+                             "file: one self-contained HTML file (board, candidates, scores; "
+                             "step slider, play, arrow keys), opens from disk. With --step: "
+                             "the step it opens at. See docs/replay.md."),
     max_frames: int = typer.Option(GIF_MAX_FRAMES, help="With --gif: at most this many "
                                    "decisions."),
     fps: float = typer.Option(GIF_FPS, help="With --gif: frames per second."),
@@ -256,8 +260,11 @@ def show_cmd(
         raise UserError(f"--fps must be > 0 (got {fps})")
     if top < 0:
         raise UserError(f"--top must be >= 0 (got {top})")
-    if gif is not None:
-        _check_out_path(gif)
+    if gif is not None and html is not None:
+        raise UserError("give one of --gif and --html")
+    for out_path in (gif, html):
+        if out_path is not None:
+            _check_out_path(out_path)
     registry = _open(db)
     try:
         from ..analysis.table import episode_row as read_episode_row
@@ -274,6 +281,13 @@ def show_cmd(
     else:
         raise UserError(f"step {step} is not recorded for episode {episode} of run {run_id} "
                         f"(recorded steps: {steps[0]}..{steps[-1]})")
+    if html is not None:
+        from ..analysis.replay import write_replay
+
+        size = write_replay(html, run, episode_row, decisions, top=top, start=index)
+        typer.echo(f"wrote {html} ({size / 1e6:.2f} MB, {len(decisions)} decisions, "
+                   f"episode {episode}; open it in a browser)", err=True)
+        return
     if gif is not None:
         from ..analysis.figures import episode_gif
 
