@@ -84,6 +84,22 @@ def _render_ansi(board: np.ndarray, piece: int, next_piece: int, score: int, ste
     return "\n".join(lines) + "\n"
 
 
+RGB_CELL = 16
+"""Pixels per board cell of the ``"rgb_array"`` frame (the last one a dark grid line)."""
+_RGB_EMPTY, _RGB_FILLED, _RGB_GRID = (24, 24, 32), (200, 200, 210), (56, 56, 64)
+
+
+def _render_rgb(board: np.ndarray) -> np.ndarray:
+    """The board as an ``(20 * RGB_CELL, 10 * RGB_CELL, 3)`` uint8 image, row 0 at the top:
+    light cells filled, dark cells empty, a grid line at each cell's right and bottom edge."""
+    cells = np.where(np.asarray(board, dtype=bool)[..., None],
+                     np.array(_RGB_FILLED, np.uint8), np.array(_RGB_EMPTY, np.uint8))
+    img = np.repeat(np.repeat(cells, RGB_CELL, axis=0), RGB_CELL, axis=1)
+    img[RGB_CELL - 1::RGB_CELL] = _RGB_GRID
+    img[:, RGB_CELL - 1::RGB_CELL] = _RGB_GRID
+    return img
+
+
 class DiffTetrisEnv(gym.Env[dict[str, Any], int]):
     """One episode at a time of the DESIGN §1 game (a wrapped ``engine.TetrisGame``).
 
@@ -91,14 +107,16 @@ class DiffTetrisEnv(gym.Env[dict[str, Any], int]):
         max_steps: placements after which the episode is truncated (default 2000); if that
             last placement ends the game, the episode is terminated instead.
         reward: ``"rl"`` (points + 0.2 per placement, -10 on game over) or ``"points"``.
-        render_mode: None or ``"ansi"`` (``render()`` returns the board as text).
+        render_mode: None, ``"ansi"`` (``render()`` returns the board as text) or
+            ``"rgb_array"`` (the board as an image, for video recorders; the mode
+            stable-baselines3's ``make_vec_env`` asks for by default).
 
     ``step(a)`` with an infeasible action ends the episode (terminated, reward 0, board
     unchanged, ``info["termination"] == "infeasible_action"``); an action outside
     ``action_space`` raises ``ValueError``.
     """
 
-    metadata = {"render_modes": ["ansi"], "render_fps": 4}  # fps: only to satisfy the checker
+    metadata = {"render_modes": ["ansi", "rgb_array"], "render_fps": 4}  # fps: of recorded video
 
     def __init__(
         self, max_steps: int = DEFAULT_MAX_STEPS, reward: str = "rl", render_mode: str | None = None
@@ -106,7 +124,8 @@ class DiffTetrisEnv(gym.Env[dict[str, Any], int]):
         self.max_steps = _check_max_steps(max_steps)
         self.reward_mode = _check_reward(reward)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"unknown render_mode {render_mode!r}; choose None or 'ansi'")
+            raise ValueError(f"unknown render_mode {render_mode!r}; "
+                             "choose None, 'ansi' or 'rgb_array'")
         self.render_mode = render_mode
         self.observation_space = observation_space()
         self.action_space = spaces.Discrete(T.N_ACTIONS)
@@ -175,11 +194,14 @@ class DiffTetrisEnv(gym.Env[dict[str, Any], int]):
         self.game  # noqa: B018  (raises ResetNeeded before reset)
         return self._mask.copy()
 
-    def render(self) -> str | None:
-        """``"ansi"``: the board as 20 lines of ``#``/``.`` plus a status line; else None."""
-        if self.render_mode != "ansi":
+    def render(self) -> str | np.ndarray | None:
+        """``"ansi"``: the board as 20 lines of ``#``/``.`` plus a status line;
+        ``"rgb_array"``: the board as a ``(320, 160, 3)`` uint8 image; else None."""
+        if self.render_mode is None:
             return None
         g = self.game
+        if self.render_mode == "rgb_array":
+            return _render_rgb(g.board)
         return _render_ansi(g.board, g.piece, g.next_piece, g.score, g.steps)
 
 

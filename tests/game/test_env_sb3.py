@@ -1,5 +1,7 @@
-"""The envs' ``action_masks()``: the mask of the current state, and what sb3-contrib's
-MaskablePPO finds and obeys on ``DiffTetris-v0`` without an ``ActionMasker`` wrapper."""
+"""The envs in RL libraries: ``action_masks()`` is the mask of the current state, the
+``"rgb_array"`` frame draws the board, and sb3-contrib's MaskablePPO, on an env built by
+stable-baselines3's ``make_vec_env``, finds the masks without an ``ActionMasker`` wrapper and
+never acts outside them."""
 
 from __future__ import annotations
 
@@ -9,7 +11,7 @@ import pytest
 from gymnasium.error import ResetNeeded
 
 import difftetris_cli  # noqa: F401  (registers DiffTetris-v0)
-from difftetris_cli.game.env import DiffTetrisEnv, DiffTetrisVectorEnv
+from difftetris_cli.game.env import RGB_CELL, DiffTetrisEnv, DiffTetrisVectorEnv
 
 
 class RecordMasks(gym.Wrapper):
@@ -89,19 +91,34 @@ def test_vector_env_action_masks_is_the_batched_mask():
     assert ended >= n  # the autoreset path was taken
 
 
+def test_rgb_array_render_draws_the_board():
+    env = gym.make("DiffTetris-v0", render_mode="rgb_array")
+    env.reset(seed=2)
+    rng = np.random.default_rng(2)
+    for _ in range(6):
+        env.step(random_legal(env.unwrapped.action_masks(), rng))
+    board = env.unwrapped.game.board
+    img = env.render()
+    assert img.dtype == np.uint8 and img.shape == (20 * RGB_CELL, 10 * RGB_CELL, 3)
+    centres = img[RGB_CELL // 2::RGB_CELL, RGB_CELL // 2::RGB_CELL].astype(int).sum(axis=-1)
+    assert board.any() and not board.all()
+    filled, empty = centres[board.astype(bool)], centres[~board.astype(bool)]
+    assert filled.min() > empty.max()  # filled cells drawn light, empty ones dark
+    with pytest.raises(ValueError, match="render_mode"):
+        DiffTetrisEnv(render_mode="human")
+
+
 def test_maskable_ppo_takes_only_masked_actions():
     pytest.importorskip("sb3_contrib", reason="sb3-contrib not installed (pip install -e '.[dev]')")
     from sb3_contrib import MaskablePPO
     from sb3_contrib.common.maskable.utils import get_action_masks, is_masking_supported
-    from stable_baselines3.common.vec_env import DummyVecEnv
+    from stable_baselines3.common.env_util import make_vec_env
 
-    recorders: list[RecordMasks] = []
-
-    def make() -> gym.Env:
-        recorders.append(RecordMasks(gym.make("DiffTetris-v0", max_steps=40)))
-        return recorders[-1]
-
-    venv = DummyVecEnv([make, make])
+    # sb3's usual constructor (it asks for render_mode="rgb_array"): Monitor, then RecordMasks
+    venv = make_vec_env("DiffTetris-v0", n_envs=2, seed=0, env_kwargs={"max_steps": 40},
+                        wrapper_class=RecordMasks)
+    recorders = venv.envs
+    assert all(isinstance(r, RecordMasks) for r in recorders)
     assert is_masking_supported(venv)  # the env's own method: no ActionMasker
     model = MaskablePPO("MultiInputPolicy", venv, n_steps=64, batch_size=64, n_epochs=2,
                         seed=0, device="cpu")
