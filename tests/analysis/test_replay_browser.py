@@ -162,6 +162,14 @@ def test_slider_buttons_and_keys_show_the_registry(context, recorded, tmp_path, 
     check(s)
     assert page.key("ArrowRight")["index"] == n - 1  # stays at the end
     assert page.key("Home")["index"] == 0
+    # every decision, one key press at a time (line clears included: they change the score
+    # and make the next board more than this one plus the piece)
+    assert any(d["lines"] for d in decs)
+    for i in range(1, n):
+        s = page.key("ArrowRight")
+        assert s["index"] == i
+        check(s)
+    page.key("Home")
 
     # the slider, clicked in its middle, and then stepped by a key while it has the focus
     box = page.page.locator("#slider").bounding_box()
