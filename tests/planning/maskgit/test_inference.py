@@ -7,13 +7,14 @@
   only feasible actions under the mask, and fall back to eager (with one warning)
   when compiling fails.
 
-Compiling for real takes tens of seconds; that test runs only with
-``DIFFTETRIS_COMPILE_TESTS=1``.
+One tiny real compile (one graph, one decision) runs in the normal suite; the longer
+compiled-mode check is marked ``slow`` (deselect it with ``-m "not slow"``).
 """
 
 from __future__ import annotations
 
 import os
+import shutil
 
 import numpy as np
 import pytest
@@ -362,9 +363,69 @@ def test_padding_rows_do_not_change_real_rows(model):
     torch.testing.assert_close(padded[1], other[1][:5], rtol=0, atol=0)
 
 
+class CompiledSpy:
+    """Wraps a runner's compiled forwards and records each call: rows, whether it ran."""
+
+    def __init__(self, inner):
+        self.inner, self.calls = inner, []
+
+    def __getattr__(self, name):  # failed, compile_s, ...: the wrapped object's
+        return getattr(self.inner, name)
+
+    def __call__(self, cond, rot, xs, position, buckets):
+        out = self.inner(cond, rot, xs, position, buckets)
+        self.calls.append((len(rot), out is not None))
+        return out
+
+
+def has_cxx() -> bool:
+    """A C++ compiler inductor can use (it reads $CXX, else looks for g++ / clang++)."""
+    return any(shutil.which(c) for c in (os.environ.get("CXX", ""), "g++", "c++", "clang++")
+               if c)
+
+
+def test_compiled_planner_makes_one_decision(capsys):
+    """``compile=True`` for real, as small as it gets: K = 16 (the smallest bucket, one
+    graph), H = 2, the masked sampler's one-position forward, one decision. With a C++
+    compiler present the planner must report ``compiled``, the decision's wide pass must
+    have run through the graph, and the graph's logits must match eager fp32; without one,
+    it must say so (one warning) and report eager."""
+    torch.manual_seed(0)
+    m = PlanDenoiser(DenoiserConfig(horizon=2, d_model=16, n_layers=1, n_heads=2, d_ff=32,
+                                    conv_channels=4)).eval()
+    planner = D.DiffusionPlanner(m, K=16, H=2, compile=True)
+    capsys.readouterr()
+    spy = planner.runner._compiled = CompiledSpy(planner.runner._compiled)
+    state = a_state()
+    planner.start_episode(0, 0)
+    d = planner.plan(state)
+    err = capsys.readouterr().err
+    assert T.valid_mask_rows(state.rows, np.array([state.piece]))[0, d.action]
+    assert d.n_usable == 16 and np.isfinite(d.rollout_scores).all()
+    if not has_cxx():
+        assert err.count("Warning:") == 1 and "--compile" in err
+        assert not planner.runner.compiled
+        return
+    assert "Warning" not in err, err
+    assert planner.runner.compiled and planner.runner.compile_s > 0
+    wide = [ok for n, ok in spy.calls if n > I.REFERENCE_ROWS]
+    assert wide and all(wide), spy.calls  # the warm-up and the decision's wide pass ran
+    # the compiled graph against eager fp32, on a wide pass of the same shape
+    cond = planner.runner.condition(state.rows, state.piece, state.next_piece)
+    actions, known = token_rows(13, 2, 1, seed=0)
+    actions[:, 0] = np.arange(13)  # 13 distinct rows: more than the eager reference's 8
+    rot = torch.from_numpy(np.where(known, actions // 10, ROT_MASK))
+    xs = torch.from_numpy(np.where(known, actions % 10, X_MASK))
+    n_calls = len(spy.calls)
+    with torch.inference_mode():
+        fast = planner.runner.forward(cond, rot, xs, 1)
+        eager = I.DenoiserRunner(m).forward(cond, rot, xs, 1)
+    assert spy.calls[n_calls:] == [(13, True)]  # the same graph, no recompile
+    np.testing.assert_allclose(fast[0].numpy(), eager[0].numpy(), atol=1e-4)
+    np.testing.assert_allclose(fast[1].numpy(), eager[1].numpy(), atol=1e-4)
+
+
 @pytest.mark.slow
-@pytest.mark.skipif(not os.environ.get("DIFFTETRIS_COMPILE_TESTS"),
-                    reason="compiling takes tens of seconds: set DIFFTETRIS_COMPILE_TESTS=1")
 def test_compiled_mode_runs_and_padding_is_exact():
     """Real compile: the real rows' logits do not depend on what fills the bucket (bit
     for bit: same graph, same row positions), and are close to eager fp32."""
