@@ -14,7 +14,7 @@ FLAGS   ?=
 DATA    ?= data/teacher.npz
 PIPEDB  ?= data/pipeline.db
 
-.PHONY: install test eval lint data denoiser dqn table figures smoke docs-table bench clean \
+.PHONY: install test eval lint data denoiser dqn table figures smoke docs-table bench clean browser-deps \
 	data-v2 denoiser-v2 table-v2 \
 	row-nomask-heur row-mask-heur row-mask-heur-k16 row-mask-heur-k32 row-mask-heur-h4 \
 	row-mask-dqn-h8 row-mask-dqn-h4 row-mask-hybrid
@@ -147,3 +147,19 @@ bench: install
 
 clean:
 	rm -rf scratch .pytest_cache .ruff_cache
+
+# ---------------------------------------------------------------- the replay page's browser
+# tests/analysis/test_replay_browser.py drives Debian's chromium with Playwright for Python.
+# Installs what is missing, nothing else: chromium from apt (only where apt-get exists and
+# we are root; elsewhere those tests skip unless DIFFTETRIS_REQUIRE_BROWSER=1), Playwright
+# into the venv. Playwright's own browser download (`playwright install`) is never used.
+CHROMIUM ?= /usr/bin/chromium
+browser-deps: install
+	@if [ -x $(CHROMIUM) ]; then \
+		echo "browser-deps: chromium at $(CHROMIUM)"; \
+	elif command -v apt-get >/dev/null 2>&1 && [ "$$(id -u)" = 0 ]; then \
+		apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q chromium; \
+	else \
+		echo "browser-deps: no $(CHROMIUM) and no apt-get as root: install chromium yourself" >&2; \
+	fi
+	@$(BIN)/python -c "import playwright.sync_api" 2>/dev/null || $(BIN)/pip install -q 'playwright==1.66.0'
