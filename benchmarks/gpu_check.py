@@ -37,12 +37,13 @@ from difftetris_cli import weights
 from difftetris_cli.benchmarking.bench import BenchConfig, cpu_name, load_bench_denoiser, run_bench
 from difftetris_cli.errors import OptionError
 from difftetris_cli.game import engine as T
+from difftetris_cli.planning.architectures import architecture
 from difftetris_cli.planning.causal.model import PlanModelV2, PlanModelV2Config, v2_loss
 from difftetris_cli.planning.critic import DQNConfig, QNetwork
+from difftetris_cli.planning.denoiser_training import DenoiserTrainConfig
 from difftetris_cli.planning.device import DEVICES, resolve_device, synchronize
 from difftetris_cli.planning.dqn_training import DQNTrainConfig, dqn_loss
 from difftetris_cli.planning.maskgit.model import DenoiserConfig, PlanDenoiser, maskgit_loss
-from difftetris_cli.runs.jobs import DenoiserTrainConfig
 
 BATCHES = 4
 """Random batches per network, reused in turn (built once, on the CPU)."""
@@ -66,6 +67,10 @@ def steps_per_second(step, steps: int, warmup: int, device: torch.device) -> flo
 
 def _boards(rng: np.random.Generator, b: int) -> torch.Tensor:
     return torch.from_numpy((rng.random((b, T.ROWS, T.COLS)) < 0.3).astype(np.float32))
+
+
+MODELS = {"maskgit": PlanDenoiser, "causal": PlanModelV2}
+"""The model class of each architecture (an untrained one when no checkpoint is shipped)."""
 
 
 def denoiser_step(arch: str, device: torch.device, rng: np.random.Generator):
@@ -139,24 +144,30 @@ def critic_step(device: torch.device, rng: np.random.Generator):
     return step
 
 
+def record_model(record):
+    """An untrained model of the architecture's default shape."""
+    return MODELS[record.name](record.model_config()())
+
+
 def bench(arch: str, device: str, decisions: int, threads: int) -> dict:
     """``run_bench`` at K=64, H=8 for one architecture on ``device`` (and, off the CPU,
     the CPU's decisions digest for comparison)."""
     trained = weights.DENOISERS[arch].is_file()
+    record = architecture(arch)
     if trained:
-        model, source = load_bench_denoiser(arch)
+        model, source, record = load_bench_denoiser(arch)
     else:
         torch.manual_seed(0)
-        net = PlanDenoiser(DenoiserConfig()) if arch == "v1" else PlanModelV2(PlanModelV2Config())
-        model, source = net.eval(), None
+        model, source = record_model(record).eval(), None
     cfg = BenchConfig(K=64, H=8, decisions=decisions, sequential=False, threads=threads,
                       device=device)
-    r = run_bench(cfg, model=model, source=source, progress=None)
+    r = run_bench(cfg, model=model, source=source, progress=None, arch=record)
     out = {k: r.get(k) for k in ("batched_ms", "batched_p90_ms", "forward_ms", "breakdown",
                                  "decisions", "decisions_digest", "device", "denoiser")}
     out["trained"] = trained
     if resolve_device(device).type != "cpu":
-        cpu = run_bench(replace(cfg, device="cpu"), model=model, source=source, progress=None)
+        cpu = run_bench(replace(cfg, device="cpu"), model=model, source=source, progress=None,
+                        arch=record)
         out["cpu_digest"] = cpu["decisions_digest"]
         out["same_decisions_as_cpu"] = cpu["decisions_digest"] == r["decisions_digest"]
     return out

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 import torch
 
@@ -13,3 +15,15 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(old)
+
+
+@pytest.fixture(scope="session")
+def dataset(tmp_path_factory) -> Path:
+    """A teacher dataset of two short episodes (windows of 4, with the plan pieces the
+    causal architecture needs), made once for the whole session."""
+    folder = tmp_path_factory.mktemp("teacher-data")
+    from difftetris_cli.cli import main
+
+    main(["gen-data", "--episodes", "2", "--max-steps", "16", "--horizon", "4",
+          "--out", str(folder / "d.npz"), "--db", str(folder / "r.db")])
+    return folder / "d.npz"

@@ -51,34 +51,33 @@ import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
 from ..errors import OptionError, check_choice, check_float, check_int
-from ..evaluation.config import checkpoint_path, denoiser_arch
 from ..game import engine as T
 from ..game.states import realistic_states as game_states
-from ..planning.base import PlannerOptions, PlanState
-from ..planning.causal.model import PlanModelV2, load_plan_model_v2
-from ..planning.causal.planner import (
-    CRITIC_RERANKS,
-    DEFAULT_FUTURES,
-    DEFAULT_GAMMA,
-    DEFAULT_TAIL,
-    V2_RERANKS,
-    PlannerV2,
+from ..planning.architectures import (
+    ALL_RERANKS,
+    ARCHITECTURES,
+    Architecture,
+    ArchitectureOptions,
+    check_options,
+    of_file,
+    options_for,
 )
-from ..planning.checkpoints import read_metadata
+from ..planning.base import CONSTRAINTS, CRITIC_RERANKS, PlannerOptions, PlanState
 from ..planning.critic import DQNCritic, load_dqn
 from ..planning.device import DEFAULT_DEVICE, DEVICES, resolve_device, synchronize
 from ..planning.maskgit import planner as D
-from ..planning.maskgit.inference import PRECISIONS, DenoiserRunner
-from ..planning.maskgit.model import ROT_MASK, X_MASK, PlanDenoiser, load_denoiser
-from ..planning.maskgit.planner import CONSTRAINTS, RERANKS
+from ..planning.maskgit.inference import DenoiserRunner
+from ..planning.maskgit.model import ROT_MASK, X_MASK
 from ..planning.timing import NO_TIMER, StageTimer
 from ..weights import BENCH_DENOISER
+from ..weights import resolve as checkpoint_path
 from .sequential import SequentialReference
 
 PAPER_GRID: tuple[tuple[int, int], ...] = tuple((k, h) for h in (8, 4) for k in (16, 32, 64))
@@ -90,9 +89,10 @@ FLOOR_STATES = 8
 
 
 @dataclass
-class BenchConfig(PlannerOptions):
-    """Every option of ``difftetris bench``: the planner's (``PlannerOptions``, with the
-    paper's H=8 as the default horizon) and these."""
+class BenchConfig(PlannerOptions, ArchitectureOptions):
+    """Every option of ``difftetris bench``: the planner's (``PlannerOptions`` and each
+    architecture's ``ArchitectureOptions``, with the paper's H=8 as the default horizon)
+    and these."""
 
     H: int = 8
     decisions: int = 50
@@ -106,25 +106,20 @@ class BenchConfig(PlannerOptions):
     baseline: str | None = None
     """Another denoiser (a name or a path) timed on the same states, interleaved, for a
     speed ratio measured in one run (e.g. ``--denoiser v2 --baseline v1``)."""
-    futures: int = DEFAULT_FUTURES
-    gamma: float = DEFAULT_GAMMA
-    tail: str = DEFAULT_TAIL
     device: str = DEFAULT_DEVICE
     """Where the networks run (``planning.device.DEVICES``); the record names it."""
 
     def validate(self) -> None:
         """One ``OptionError`` per bad option (the device's availability: ``run_bench``)."""
-        for name, hi in (("K", 65_536), ("H", 64), ("S", 64), ("decisions", 100_000),
-                         ("threads", 1024)):
+        for name, hi in (("K", 65_536), ("H", 64), ("decisions", 100_000), ("threads", 1024)):
             check_int(name, getattr(self, name), 1, hi)
         check_int("sequential_decisions", self.sequential_decisions, 0, 100_000)
         check_int("warmup", self.warmup, 0, 100_000)
         check_int("seed", self.seed, 0)
         check_choice("constraint", self.constraint, CONSTRAINTS)
-        check_choice("rerank", self.rerank, V2_RERANKS)
-        check_int("futures", self.futures, 1, 64)
-        check_float("gamma", self.gamma, 0.0, 1.0)
-        check_choice("precision", self.precision, PRECISIONS)
+        check_choice("rerank", self.rerank, ALL_RERANKS)
+        for arch in ARCHITECTURES.values():
+            options_for(arch, self)
         check_float("alpha", self.alpha, 0.0)
         check_float("tau", self.tau, 0.0, lo_open=True)
         check_float("death_penalty", self.death_penalty, 0.0)
@@ -136,20 +131,40 @@ def _note(msg: str) -> None:
 
 
 # ============================================================================ models and states
-def load_bench_denoiser(name_or_path: str | None) -> tuple[PlanDenoiser | PlanModelV2, str]:
-    """The denoiser to time (a shipped name, a path, or the shipped default) and its file:
-    a v1 ``PlanDenoiser`` or a v2 ``PlanModelV2``, by the checkpoint's format."""
+def load_bench_denoiser(name_or_path: str | None) -> tuple[Any, str, Architecture]:
+    """The denoiser to time (a shipped name, a path, or the shipped default), the name it
+    is recorded by (the shipped name, else the path as given) and its architecture (by
+    the checkpoint's format)."""
     path = checkpoint_path(name_or_path, "denoiser")
-    if denoiser_arch(read_metadata(path, "denoiser"), path) == "v2":
-        return load_plan_model_v2(path), path
-    model, _ = load_denoiser(path)
-    return model.eval(), path
+    arch = of_file(path)
+    return arch.load(path), checkpoint_name(name_or_path or BENCH_DENOISER), arch
+
+
+def checkpoint_name(name_or_path: str) -> str:
+    """How a record names a checkpoint: a shipped name stays a name; a path is made
+    relative to the working directory when it lies below it (no machine paths in
+    committed records)."""
+    from .. import weights
+
+    for table in (weights.DENOISERS, weights.CRITICS):
+        if name_or_path in table:
+            return name_or_path
+        for name, shipped in table.items():
+            try:
+                if Path(name_or_path).resolve() == shipped:
+                    return name
+            except (OSError, ValueError):
+                pass
+    try:
+        return str(Path(name_or_path).resolve().relative_to(Path.cwd()))
+    except ValueError:
+        return str(name_or_path)
 
 
 def load_bench_critic(name_or_path: str | None) -> tuple[DQNCritic, str]:
     """The critic for ``--rerank dqn|hybrid`` (a path or the shipped one) and its file."""
     path = checkpoint_path(name_or_path, "dqn")
-    return DQNCritic(load_dqn(path)), path
+    return DQNCritic(load_dqn(path)), checkpoint_name(name_or_path or "dqn")
 
 
 def realistic_states(n: int, seed: int = 0) -> list[PlanState]:
@@ -217,18 +232,21 @@ def _spread(n: int, m: int) -> set[int]:
     return {int(i) for i in np.linspace(0, n - 1, num=min(m, n)).round()}
 
 
-def run_bench(cfg: BenchConfig, model: PlanDenoiser | None = None, critic: Any = None,
+def run_bench(cfg: BenchConfig, model: Any = None, critic: Any = None,
               states: list[PlanState] | None = None, source: str | None = None,
               critic_source: str | None = None,
-              progress: Callable[[str], None] | None = _note) -> dict[str, Any]:
+              progress: Callable[[str], None] | None = _note,
+              arch: Architecture | None = None) -> dict[str, Any]:
     """Measure one configuration; the result is the ``--json`` record (see module doc).
 
-    ``model``/``critic``/``states`` may be passed in to share them across a grid; the
-    networks are moved to ``cfg.device`` (an ``OptionError`` if this machine lacks it).
+    ``model``/``critic``/``states`` may be passed in to share them across a grid (``arch``
+    with ``model``); the networks are moved to ``cfg.device`` (an ``OptionError`` if this
+    machine lacks it). An option the denoiser's architecture does not use is refused.
     """
     device = resolve_device(cfg.device)
     if model is None:
-        model, source = load_bench_denoiser(cfg.denoiser)
+        model, source, arch = load_bench_denoiser(cfg.denoiser)
+    check_options(arch, cfg, cfg.denoiser)
     model.to(device)
     if cfg.H > model.cfg.horizon:
         raise OptionError("H", f"{cfg.H} exceeds the denoiser's trained horizon "
@@ -245,12 +263,8 @@ def run_bench(cfg: BenchConfig, model: PlanDenoiser | None = None, critic: Any =
     old_threads = torch.get_num_threads()
     torch.set_num_threads(cfg.threads)
     try:
-        if isinstance(model, PlanModelV2):
-            result = _measure_v2(cfg, model, critic, states, source, critic_source, progress)
-        else:
-            if cfg.rerank not in RERANKS:
-                raise OptionError("rerank", f"{cfg.rerank} needs a v2 denoiser")
-            result = _measure(cfg, model, critic, states, source, critic_source, progress)
+        result = _measure_arch(cfg, arch, model, critic, states, source, critic_source,
+                               progress)
         if cfg.baseline is not None:
             base_cfg = BenchConfig(**{**asdict(cfg), "denoiser": cfg.baseline, "baseline": None,
                                       "sequential": False})
@@ -260,32 +274,51 @@ def run_bench(cfg: BenchConfig, model: PlanDenoiser | None = None, critic: Any =
         torch.set_num_threads(old_threads)
 
 
+def _measure_arch(cfg: BenchConfig, arch: Architecture, model: Any, critic: Any,
+                  states: list[PlanState], source: str | None, critic_source: str | None,
+                  progress: Callable[[str], None] | None) -> dict[str, Any]:
+    """The record of one architecture's planner: with the sequential reference and the
+    forward floor where the architecture has them, else the planner's own timings."""
+    if "sequential_reference" in arch.capabilities:
+        result = _measure(cfg, arch, model, critic, states, source, critic_source, progress)
+    else:
+        result = _measure_planner(cfg, arch, model, critic, states, source, critic_source,
+                                  progress)
+    return {"arch": arch.name, **result}
+
+
 def _baseline(cfg: BenchConfig, result: dict[str, Any], states: list[PlanState], critic: Any,
               progress: Callable[[str], None] | None) -> dict[str, Any]:
     """The baseline denoiser's record on the same states; the ratio of the medians."""
-    model, source = load_bench_denoiser(cfg.denoiser)
+    model, source, arch = load_bench_denoiser(cfg.denoiser)
+    check_options(arch, cfg, cfg.denoiser)
     model.to(resolve_device(cfg.device))
-    if isinstance(model, PlanModelV2):
-        base = _measure_v2(cfg, model, critic, states, source, None, progress)
-    else:
-        base = _measure(cfg, model, critic, states, source, None, progress)
+    base = _measure_arch(cfg, arch, model, critic, states, source, None, progress)
     ratio = (base["batched_ms"] / result["batched_ms"]
              if base["batched_ms"] and result["batched_ms"] else None)
-    return {"baseline": source, "baseline_ms": base["batched_ms"],
+    return {"baseline": source, "baseline_arch": arch.name, "baseline_ms": base["batched_ms"],
             "speedup_vs_baseline": _round(ratio, 2),
             "baseline_digest": base["decisions_digest"]}
 
 
-def _measure_v2(cfg: BenchConfig, model: PlanModelV2, critic: Any, states: list[PlanState],
-                source: str | None, critic_source: str | None,
-                progress: Callable[[str], None] | None) -> dict[str, Any]:
-    """``PlannerV2.plan`` timed on every state (after ``warmup`` untimed calls), with the
-    breakdown from its stage timers (``forward``: the sampler, model and engine steps
-    inside it; ``scoring``: leaf scores, critic, rerank). v2 has no one-candidate-at-a-time
-    reference and no separate forward floor (its passes are the cached steps)."""
-    planner = PlannerV2(model, K=cfg.K, H=cfg.H, tau=cfg.tau, constraint=cfg.constraint,
-                        rerank=cfg.rerank, alpha=cfg.alpha, death_penalty=cfg.death_penalty,
-                        critic=critic, futures=cfg.futures, gamma=cfg.gamma, tail=cfg.tail)
+def _build(cfg: BenchConfig, arch: Architecture, model: Any, critic: Any, **options: Any):
+    """The planner ``eval`` would build for these options (``options`` overrides some of
+    the architecture's own, e.g. the fp32 reference of a bf16 run)."""
+    opts = options_for(arch, cfg)
+    for k, v in options.items():
+        setattr(opts, k, v)
+    return arch.build_planner(model, cfg.planner_options(), opts, critic=critic)
+
+
+def _measure_planner(cfg: BenchConfig, arch: Architecture, model: Any, critic: Any,
+                     states: list[PlanState], source: str | None, critic_source: str | None,
+                     progress: Callable[[str], None] | None) -> dict[str, Any]:
+    """``planner.plan`` timed on every state (after ``warmup`` untimed calls), with the
+    breakdown from its stage timers (for the causal planner ``forward`` is the sampler:
+    the model and engine steps inside it; ``scoring``: leaf scores, critic, rerank). No
+    one-candidate-at-a-time reference and no separate forward floor."""
+    planner = _build(cfg, arch, model, critic)
+    planner.prepare()
     n = len(states)
     for i in range(min(cfg.warmup, n)):
         planner.start_episode(cfg.seed, i)
@@ -312,23 +345,22 @@ def _measure_v2(cfg: BenchConfig, model: PlanModelV2, critic: Any, states: list[
     batched_ms = _median(batched)
     total_parts = sum(parts.values())
     scale = batched_ms / total_parts if total_parts > 0 else 0.0
+    own = asdict(options_for(arch, cfg))
     result = {
-        "K": cfg.K, "H": cfg.H, "constraint": cfg.constraint, "rerank": cfg.rerank,
-        "arch": "v2", "futures": planner.M,
+        "K": cfg.K, "H": cfg.H, "constraint": cfg.constraint, "rerank": cfg.rerank, **own,
         "batched_ms": _round(batched_ms), "sequential_ms": None, "forward_ms": None,
         "speedup": None, "overhead": None,
         "breakdown": {k: _round(v * scale) for k, v in parts.items()},
         "decisions": n, "sequential_decisions": 0,
         "decisions_digest": hashlib.sha256(
             json.dumps([chosen[i] for i in range(n)]).encode()).hexdigest()[:16],
-        "precision": "fp32", "compile": False, "compiled": False,
         "batched_p90_ms": _round(float(np.percentile(batched, 90))),
         "row_hours": _round(estimate_table_hours({"row": batched_ms}, workers=2), 2),
         "threads": cfg.threads, "torch": torch.__version__, "cpu_count": os.cpu_count(),
         "cpu": cpu_name(), "denoiser": source, "critic": critic_source,
     }
     if progress is not None:
-        progress(f"bench v2 K={cfg.K} H={cfg.H} {cfg.constraint}/{cfg.rerank}: "
+        progress(f"bench {arch.name} K={cfg.K} H={cfg.H} {cfg.constraint}/{cfg.rerank}: "
                  f"{result['batched_ms']} ms per decision")
     return result
 
@@ -344,12 +376,12 @@ def cpu_name() -> str | None:
     return None
 
 
-def _measure(cfg: BenchConfig, model: PlanDenoiser, critic: Any, states: list[PlanState],
-             source: str | None, critic_source: str | None,
+def _measure(cfg: BenchConfig, arch: Architecture, model: Any, critic: Any,
+             states: list[PlanState], source: str | None, critic_source: str | None,
              progress: Callable[[str], None] | None) -> dict[str, Any]:
+    """The maskgit record: batched, sequential reference, forward floor, breakdown."""
     def make_planner(precision: str, compile: bool) -> D.DiffusionPlanner:
-        options = {**cfg.planner_options(), "precision": precision, "compile": compile}
-        return D.DiffusionPlanner(model, critic=critic, **options)
+        return _build(cfg, arch, model, critic, precision=precision, compile=compile)
 
     fast_mode = cfg.precision != "fp32" or cfg.compile
     t_build = time.perf_counter()
@@ -493,7 +525,8 @@ def run_grid(cfg: BenchConfig, grid: Sequence[tuple[int, int]] = PAPER_GRID,
     Configurations whose H exceeds the denoiser's horizon are skipped with a note.
     """
     resolve_device(cfg.device)  # a missing device is refused before anything loads
-    model, source = load_bench_denoiser(cfg.denoiser)
+    model, source, arch = load_bench_denoiser(cfg.denoiser)
+    check_options(arch, cfg, cfg.denoiser)
     critic, critic_source = (None, None)
     if cfg.rerank in CRITIC_RERANKS:
         critic, critic_source = load_bench_critic(cfg.dqn)
@@ -505,7 +538,8 @@ def run_grid(cfg: BenchConfig, grid: Sequence[tuple[int, int]] = PAPER_GRID,
                   f"{model.cfg.horizon}")
             continue
         one = BenchConfig(**{**asdict(cfg), "K": K, "H": H})
-        out.append(run_bench(one, model, critic, states, source, critic_source, progress))
+        out.append(run_bench(one, model, critic, states, source, critic_source, progress,
+                             arch))
     return out
 
 

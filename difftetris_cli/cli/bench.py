@@ -1,4 +1,4 @@
-"""``difftetris bench``: the planner's speed (defaults: ``experiments.bench.BenchConfig``).
+"""``difftetris bench``: the planner's speed (defaults: ``benchmarking.bench.BenchConfig``).
 
 A thin wrapper: build a ``BenchConfig``, validate it, call ``run_bench`` (or ``run_grid``),
 print a Rich table or JSON. Progress and notes go to stderr.
@@ -9,9 +9,10 @@ from __future__ import annotations
 import typer
 
 from ..benchmarking.bench import BenchConfig
-from ..planning.causal.planner import V2_RERANKS
-from ..planning.maskgit.inference import PRECISIONS
-from ..planning.maskgit.planner import CONSTRAINTS, RERANKS
+from ..planning.architectures import ALL_RERANKS
+from ..planning.base import CONSTRAINTS
+from ..planning.causal.arch import TAILS
+from ..planning.maskgit.arch import PRECISIONS, RERANKS
 from .app import DEVICE_HELP, app
 
 _B = BenchConfig()
@@ -21,15 +22,18 @@ _B = BenchConfig()
 def bench_cmd(
     K: int = typer.Option(_B.K, "--K", help="Candidates per decision."),
     H: int = typer.Option(_B.H, "--H", help="Planning horizon (<= the denoiser's)."),
-    S: int = typer.Option(_B.S, "--S", help="MaskGIT decoding steps (--constraint none)."),
+    S: int = typer.Option(_B.S, "--S", help="maskgit (v1) only: MaskGIT decoding steps "
+                   "(--constraint none)."),
     constraint: str = typer.Option(_B.constraint, help=f"{', '.join(CONSTRAINTS)}: "
                                    "feasibility-masked autoregressive sampling, or unmasked "
                                    "decoding."),
-    rerank: str = typer.Option(_B.rerank, help=f"{', '.join(V2_RERANKS)} (v1: "
+    rerank: str = typer.Option(_B.rerank, help=f"{', '.join(ALL_RERANKS)} (v1: "
                                f"{', '.join(RERANKS)})."),
-    futures: int = typer.Option(_B.futures, help="v2: imagined futures per candidate."),
-    gamma: float = typer.Option(_B.gamma, help="v2 --rerank mpc: discount."),
-    tail: str = typer.Option(_B.tail, help="v2: survival or leaf (see eval --help)."),
+    futures: int = typer.Option(_B.futures, help="causal (v2) only: imagined futures per "
+                                "candidate."),
+    gamma: float = typer.Option(_B.gamma, help="causal (v2) only, --rerank mpc: discount."),
+    tail: str = typer.Option(_B.tail, help=f"causal (v2) only: {', '.join(TAILS)} "
+                             "(see eval --help)."),
     baseline: str = typer.Option(_B.baseline, help="Also time this denoiser (a name such as "
                                  "v1, or a path) on the same states in the same process, "
                                  "and report speedup_vs_baseline."),
@@ -48,12 +52,14 @@ def bench_cmd(
                                  "the docs track)."),
     dqn: str = typer.Option(_B.dqn, help="Critic checkpoint for --rerank dqn/hybrid (default: "
                             "the shipped one)."),
-    precision: str = typer.Option(_B.precision, help=f"Denoiser arithmetic "
-                                  f"({', '.join(PRECISIONS)}): fp32 (the reference, "
+    precision: str = typer.Option(_B.precision, help=f"maskgit (v1) only: "
+                                  f"denoiser arithmetic ({', '.join(PRECISIONS)}): fp32 "
+                                  "(the reference, "
                                   "decisions unchanged) or bf16 (faster on bf16 CPUs; changes "
                                   "float results, see fp32_agreement)."),
     compile: bool = typer.Option(_B.compile, "--compile/--no-compile",
-                                 help="torch.compile the denoiser (inductor; seconds with a warm "
+                                 help="maskgit (v1) only: torch.compile the denoiser "
+                                 "(inductor; seconds with a warm "
                                  "compile cache, minutes the first time, before timing "
                                  "starts; changes float results)."),
     grid: bool = typer.Option(False, "--grid", help="The paper's grid: K 16/32/64 x H 8/4 "
@@ -69,7 +75,7 @@ def bench_cmd(
                       decisions=decisions, sequential_decisions=sequential_decisions,
                       sequential=sequential, threads=threads, seed=seed, denoiser=denoiser,
                       dqn=dqn, precision=precision, compile=compile, baseline=baseline,
-                      futures=futures, gamma=gamma, device=device)
+                      futures=futures, gamma=gamma, tail=tail, device=device)
     cfg.validate()
     results = run_grid(cfg) if grid else [run_bench(cfg)]
     if json_out:

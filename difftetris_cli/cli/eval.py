@@ -1,9 +1,9 @@
 """``difftetris eval``: play episodes with a planner, record every decision.
 
 Every default and choice list is read from where it is defined: ``EvalConfig`` (the
-defaults), ``experiments.config.PLANNERS`` and ``BACKENDS``, ``planning.diffusion``
-(constraints, reranks), ``planning.inference`` (precisions), ``game.expert`` (expert
-evaluations).
+defaults), ``evaluation.config.PLANNERS`` and ``BACKENDS``, ``planning.base`` (constraints),
+the architectures' records (``planning.maskgit.arch``, ``planning.causal.arch``: reranks,
+precisions, tails), ``game.expert`` (expert evaluations).
 """
 
 from __future__ import annotations
@@ -17,14 +17,16 @@ import typer
 
 from ..evaluation.config import BACKENDS, PLANNERS, EvalConfig
 from ..game.expert import EXPERT_EVALS
-from ..planning.causal.planner import TAILS, V2_RERANKS
-from ..planning.maskgit.inference import PRECISIONS
-from ..planning.maskgit.planner import CONSTRAINTS, RERANKS
+from ..planning.architectures import ALL_RERANKS
+from ..planning.base import CONSTRAINTS
+from ..planning.causal.arch import TAILS
+from ..planning.maskgit.arch import PRECISIONS, RERANKS
 from .app import DB_HELP, DEFAULT_DB, DEVICE_HELP, _choice, app
 
 _E = EvalConfig()
 
 OUTPUT_FORMATS = ("text", "json")
+"""``--format`` choices; without it, text on a terminal and JSON anywhere else."""
 
 
 def _one_of(choices) -> str:
@@ -41,12 +43,14 @@ def eval_cmd(
     max_steps: int = typer.Option(_E.max_steps, help="Placement cap per episode."),
     K: int = typer.Option(_E.K, "--K", help="Candidates per decision."),
     H: int = typer.Option(_E.H, "--H", help="Planning horizon (<= the denoiser's)."),
-    S: int = typer.Option(_E.S, "--S", help="MaskGIT decoding steps (--constraint none, v1)."),
+    S: int = typer.Option(_E.S, "--S", help="maskgit (v1) only: MaskGIT decoding steps "
+                          "(--constraint "
+                   "none); refused on another architecture."),
     tau: float = typer.Option(_E.tau, help="Sampling temperature."),
     constraint: str = typer.Option(_E.constraint, help=f"{_one_of(CONSTRAINTS)}: "
                                    "feasibility-masked autoregressive sampling, or unmasked "
                                    "decoding (v1: MaskGIT parallel decoding)."),
-    rerank: str = typer.Option(_E.rerank, help=f"{_one_of(V2_RERANKS)}: the section-2 score, "
+    rerank: str = typer.Option(_E.rerank, help=f"{_one_of(ALL_RERANKS)}: the section-2 score, "
                                "the critic's value, the rollout plus the z-scored critic; v2 "
                                "only: El-Tetris at the leaf, the MPC value (plan rewards + "
                                f"gamma^H x critic). v1 takes {_one_of(RERANKS)}."),
@@ -60,16 +64,21 @@ def eval_cmd(
     denoiser: str = typer.Option(_E.denoiser, help="Denoiser checkpoint: a shipped name (v1, "
                                  "v2) or a path (default: the shipped default)."),
     dqn: str = typer.Option(_E.dqn, help="Critic checkpoint: a path (default: the shipped one)."),
-    precision: str = typer.Option(_E.precision, help=f"Denoiser arithmetic "
-                                  f"({_one_of(PRECISIONS)}): fp32 is the reference; bf16 is "
-                                  "faster where the CPU has bf16 units and changes play."),
+    precision: str = typer.Option(_E.precision, help=f"maskgit (v1) only: "
+                                  f"denoiser arithmetic ({_one_of(PRECISIONS)}): fp32 is the "
+                                  "reference; bf16 is faster where the CPU has bf16 units and "
+                                  "changes play."),
     compile: bool = typer.Option(_E.compile, "--compile/--no-compile",
-                                 help="torch.compile the denoiser (changes float results)."),
-    futures: int = typer.Option(_E.futures, help="v2: imagined futures (the pieces after n) "
+                                 help="maskgit (v1) only: torch.compile the denoiser "
+                                 "(changes float results)."),
+    futures: int = typer.Option(_E.futures, help="causal (v2) only: imagined futures (the "
+                                "pieces after n) "
                                 "every candidate is scored under; its value is the mean."),
-    gamma: float = typer.Option(_E.gamma, help="v2 --rerank mpc: discount of the plan's "
+    gamma: float = typer.Option(_E.gamma, help="causal (v2) only, --rerank mpc: discount of "
+                                "the plan's "
                                 "rewards and of the critic's leaf value."),
-    tail: str = typer.Option(_E.tail, help=f"v2: {_one_of(TAILS)}: the known prefix scored "
+    tail: str = typer.Option(_E.tail, help=f"causal (v2) only: {_one_of(TAILS)}: the known "
+                             "prefix scored "
                              "exactly, minus the death penalty x the share of imagined futures "
                              "whose tail dies; or the board at the end of the tail scored."),
     label: str = typer.Option(_E.label, help="Label of the run (the report's Configuration)."),

@@ -1,6 +1,7 @@
 """``difftetris train-denoiser``: the imitation objective of a denoiser architecture on a
 teacher dataset. Defaults come from ``DenoiserTrainConfig`` and the architecture's own
-config dataclass (v1: ``DenoiserConfig``, v2: ``PlanModelV2Config``)."""
+model config (its record's ``model_config``: maskgit ``DenoiserConfig``, causal
+``PlanModelV2Config``)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,8 @@ from dataclasses import fields
 
 import typer
 
-from ..runs.jobs import ARCHS, MODEL_CONFIGS, DenoiserTrainConfig
+from ..planning.architectures import ARCH_NAMES, ARCHITECTURES, architecture
+from ..planning.denoiser_training import DenoiserTrainConfig
 from .app import DB_HELP, DEFAULT_DB, DEVICE_HELP, _check_out_path, app
 
 _T = DenoiserTrainConfig()
@@ -19,17 +21,23 @@ ARCH_OPTIONS = {"d_model": "d_model", "layers": "n_layers", "heads": "n_heads", 
 
 
 def _arch_defaults(field: str) -> str:
-    return ", ".join(f"{a} {getattr(MODEL_CONFIGS[a](), field)}" for a in ARCHS
-                     if a in MODEL_CONFIGS)
+    """Each architecture's default of a model field, for the help text (the model configs
+    are imported, with torch, only when the help is shown)."""
+    out = []
+    for a in ARCHITECTURES.values():
+        default = getattr(a.model_config()(), field, None)
+        if default is not None:
+            out.append(f"{a.name} {default}")
+    return ", ".join(out)
 
 
 @app.command("train-denoiser")
 def train_denoiser(
     data: str = typer.Option(_T.data, help="Dataset from gen-data."),
     out: str = typer.Option(_T.out, help="Checkpoint path."),
-    arch: str = typer.Option(_T.arch, help="Architecture: v1 (the paper's PlanDenoiser, "
-                             "MaskGIT objective) or v2 (piece-aware causal planner model; "
-                             "needs a dataset with plan pieces)."),
+    arch: str = typer.Option(_T.arch, help="Architecture (" + ", ".join(
+        f"{a.name} = {a.shipped}: {a.summary}" for a in ARCHITECTURES.values())
+        + "); the shipped names stand for theirs."),
     epochs: int = typer.Option(_T.epochs, help="Training epochs."),
     batch_size: int = typer.Option(_T.batch_size, help="Batch size."),
     lr: float = typer.Option(_T.lr, help="AdamW learning rate."),
@@ -54,13 +62,14 @@ def train_denoiser(
                              "architecture) instead of a fresh initialisation."),
     db: str = typer.Option(DEFAULT_DB, help=DB_HELP),
 ) -> None:
-    """Train a plan denoiser (v1: the MaskGIT objective of DESIGN §4; v2: teacher forcing)."""
+    """Train a plan model (maskgit: the MaskGIT objective of DESIGN §4; causal: teacher
+    forcing)."""
     from ..errors import check_choice
     from ..runs.jobs import run_train_denoiser
 
-    check_choice("arch", arch, ARCHS)
+    check_choice("arch", arch, ARCH_NAMES)
     given = {"d_model": d_model, "layers": layers, "heads": heads, "ff": ff, "dropout": dropout}
-    model_cls = MODEL_CONFIGS[arch]
+    model_cls = architecture(arch).model_config()
     known = {f.name for f in fields(model_cls)}
     model = model_cls(**{ARCH_OPTIONS[k]: v for k, v in given.items()
                          if v is not None and ARCH_OPTIONS[k] in known})

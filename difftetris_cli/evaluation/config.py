@@ -24,19 +24,19 @@ from .. import weights
 from ..errors import OptionError, UserError, check_choice, check_float, check_int
 from ..game.engine import DEFAULT_DEATH_PENALTY
 from ..game.expert import DEFAULT_EXPERT_EVAL, EXPERT_EVALS
-from ..planning.base import PlannerOptions
-from ..planning.causal.planner import (
-    CRITIC_RERANKS,
-    DEFAULT_FUTURES,
-    DEFAULT_GAMMA,
-    DEFAULT_TAIL,
-    TAILS,
-    V2_RERANKS,
+from ..planning.architectures import (
+    ALL_RERANKS,
+    ARCHITECTURES,
+    ArchitectureOptions,
+    architecture,
+    check_options,
+    of_checkpoint,
+    options_for,
+    stored_arch,
 )
+from ..planning.base import CONSTRAINTS, CRITIC_RERANKS, PlannerOptions
 from ..planning.checkpoints import HINTS, WHAT, read_metadata
 from ..planning.device import DEFAULT_DEVICE, DEVICES, resolve_device
-from ..planning.maskgit.inference import PRECISIONS
-from ..planning.maskgit.planner import CONSTRAINTS, RERANKS
 from ..runs.registry import Registry, sha256_file
 
 PLANNERS = ("diffusion", "expert", "dqn")
@@ -52,13 +52,16 @@ FROM_COMMAND_LINE = ("workers", "threads", "backend", "address", "device")
 LOCATION_ONLY = ("denoiser", "dqn")
 """Where the checkpoints are (a name or a path): kept for information, left out of the
 hash, where their sha256 stands for them."""
+DERIVED = ("arch",)
+"""Entries that follow from others (``arch`` from the denoiser's sha256): kept in the
+config, left out of the hash, so a run hashes as it did before the entry existed."""
 RETIRED_KEYS = {"extra": {}}
 """Keys older versions stored, with the only value they ever had: read and dropped."""
-LIMITS = {"episodes": 1_000_000, "max_steps": 10_000_000, "K": 65_536, "H": 64, "S": 64,
-          "workers": 1024, "threads": 1024, "futures": 64}
+LIMITS = {"episodes": 1_000_000, "max_steps": 10_000_000, "K": 65_536, "H": 64,
+          "workers": 1024, "threads": 1024}
 """Upper bounds of the integer options (far above any sensible run; they keep a typo from
 allocating the machine away)."""
-RESUME_KEEPS = ("denoiser_sha256", "dqn_sha256", "dataset_sha256")
+RESUME_KEEPS = ("denoiser_sha256", "dqn_sha256", "dataset_sha256", "arch")
 """Config entries no command-line option sets (never reported as ignored on resume)."""
 
 
@@ -67,9 +70,11 @@ def warn(message: str) -> None:
 
 
 @dataclass
-class EvalConfig(PlannerOptions):
-    """Every option of ``difftetris eval``: the planner's (``PlannerOptions``: K, H, S, tau,
-    constraint, rerank, alpha, death_penalty, precision, compile) and these."""
+class EvalConfig(PlannerOptions, ArchitectureOptions):
+    """Every option of ``difftetris eval``: the shared planner options (``PlannerOptions``:
+    K, H, tau, constraint, rerank, alpha, death_penalty), each architecture's own
+    (``ArchitectureOptions``: S, precision, compile for maskgit; futures, gamma, tail for
+    causal; an option of another architecture than the denoiser's is refused) and these."""
 
     planner: str = "diffusion"
     episodes: int = 5
@@ -82,15 +87,11 @@ class EvalConfig(PlannerOptions):
     dqn: str | None = None
     dqn_sha256: str | None = None
     dataset_sha256: str | None = None  # the denoiser's training data (from its metadata)
+    arch: str | None = None
+    """The denoiser's architecture (``planning.architectures``), from its checkpoint."""
     label: str | None = None
     workers: int = 1
     threads: int = 1
-    futures: int = DEFAULT_FUTURES
-    """v2 only: imagined futures each candidate is scored under (its expectation)."""
-    gamma: float = DEFAULT_GAMMA
-    """v2 ``--rerank mpc`` only: the discount of the plan's rewards and the leaf value."""
-    tail: str = DEFAULT_TAIL
-    """v2 only: how the imagined tail enters a candidate's value (``planner_v2.TAILS``)."""
     backend: str = "local"
     address: str | None = None  # a Ray cluster (``--backend ray``); None starts one here
     device: str = DEFAULT_DEVICE
@@ -102,7 +103,7 @@ class EvalConfig(PlannerOptions):
     def hash_dict(self) -> dict[str, Any]:
         """What the config hash covers: every decision option, checkpoints by sha256."""
         d = self.to_dict()
-        for k in EXECUTION_ONLY + LOCATION_ONLY:
+        for k in EXECUTION_ONLY + LOCATION_ONLY + DERIVED:
             d.pop(k, None)
         return d
 
@@ -117,12 +118,14 @@ class EvalConfig(PlannerOptions):
         if unknown:
             raise UserError(f"the stored eval config has options this version does not know: "
                             f"{', '.join(unknown)} (written by a newer version?)")
+        if "arch" not in d:  # written before the entry existed: what it was
+            d = d | {"arch": stored_arch(d)}
         return cls(**d)
 
 
 def validate(cfg: EvalConfig) -> None:
     """Every check that needs no file: one ``OptionError`` per bad option, before any write."""
-    for name in ("episodes", "max_steps", "K", "H", "S"):
+    for name in ("episodes", "max_steps", "K", "H"):
         check_int(name, getattr(cfg, name), 1, LIMITS[name])
     check_int("seed", cfg.seed, 0)
     check_int("workers", cfg.workers, 0, LIMITS["workers"])
@@ -134,12 +137,10 @@ def validate(cfg: EvalConfig) -> None:
         raise OptionError("address", "takes a Ray cluster address and needs --backend ray "
                           f"(got {cfg.address!r} with --backend {cfg.backend})")
     check_choice("constraint", cfg.constraint, CONSTRAINTS)
-    check_choice("rerank", cfg.rerank, V2_RERANKS)
-    check_int("futures", cfg.futures, 1, LIMITS["futures"])
-    check_float("gamma", cfg.gamma, 0.0, 1.0)
-    check_choice("tail", cfg.tail, TAILS)
+    check_choice("rerank", cfg.rerank, ALL_RERANKS)
+    for arch in ARCHITECTURES.values():
+        options_for(arch, cfg)
     check_choice("expert_eval", cfg.expert_eval, EXPERT_EVALS)
-    check_choice("precision", cfg.precision, PRECISIONS)
     check_float("tau", cfg.tau, 0.0, lo_open=True)
     check_float("alpha", cfg.alpha)
     check_float("death_penalty", cfg.death_penalty, 0.0)
@@ -169,14 +170,13 @@ def resolve_checkpoints(cfg: EvalConfig) -> None:
         cfg.denoiser = cfg.denoiser or weights.DEFAULT_DENOISER
         path = checkpoint_path(cfg.denoiser, "denoiser")
         meta = read_metadata(path, "denoiser")
-        arch = denoiser_arch(meta, path)
-        if arch == "v1" and cfg.rerank not in RERANKS:
-            raise OptionError("rerank", f"{cfg.rerank} needs a v2 denoiser (--denoiser v2); "
-                                        f"v1 ranks by {', '.join(RERANKS)}")
+        arch = of_checkpoint(meta, path)
+        check_options(arch, cfg, cfg.denoiser)
+        cfg.arch = arch.name
         cfg.denoiser_sha256 = sha256_file(path)
         cfg.dataset_sha256 = meta.get("dataset_sha256") or None
     else:
-        cfg.denoiser, cfg.denoiser_sha256 = None, None
+        cfg.denoiser, cfg.denoiser_sha256, cfg.arch = None, None, None
     if needs_dqn:
         cfg.dqn = cfg.dqn or weights.DEFAULT_DQN
         path = checkpoint_path(cfg.dqn, "dqn")
@@ -293,29 +293,15 @@ def build_planner(cfg: EvalConfig):
     if cfg.rerank in CRITIC_RERANKS:
         critic = DQNCritic(load_dqn(checkpoint_path(cfg.dqn, "dqn")).to(device))
     path = checkpoint_path(cfg.denoiser, "denoiser")
-    if denoiser_arch(read_metadata(path, "denoiser"), path) == "v2":
-        from ..planning.causal.model import load_plan_model_v2
-        from ..planning.causal.planner import PlannerV2
-
-        return PlannerV2(load_plan_model_v2(path).to(device), oracle_pieces=cfg.oracle_pieces,
-                         critic=critic, futures=cfg.futures, gamma=cfg.gamma, tail=cfg.tail,
-                         **cfg.planner_options())
-    from ..planning.maskgit.model import load_denoiser
-    from ..planning.maskgit.planner import DiffusionPlanner
-
-    model, _ = load_denoiser(path)
-    return DiffusionPlanner(model.to(device), oracle_pieces=cfg.oracle_pieces, critic=critic,
-                            **cfg.planner_options())
+    arch = of_checkpoint(read_metadata(path, "denoiser"), path)
+    if cfg.arch is not None and cfg.arch != arch.name:
+        raise UserError(f"denoiser checkpoint {cfg.denoiser} is a {arch.name} model; the run "
+                        f"was recorded with a {cfg.arch} model")
+    check_options(arch, cfg, cfg.denoiser)
+    model = arch.load(path).to(device)
+    return arch.build_planner(model, cfg.planner_options(), options_for(arch, cfg),
+                              critic=critic, oracle_pieces=cfg.oracle_pieces)
 
 
-def denoiser_arch(meta: dict[str, str], path: str) -> str:
-    """``v1`` or ``v2``: the architecture a denoiser checkpoint's format names."""
-    from ..planning.causal.model import CHECKPOINT_FORMAT as V2
-    from ..planning.checkpoints import check_format
-    from ..planning.maskgit.model import CHECKPOINT_FORMAT as V1
-
-    return check_format(meta, path, "denoiser", {V1: "v1", V2: "v2"})
-
-
-__all__ = ["DEFAULT_DEATH_PENALTY", "EvalConfig", "build_planner", "needs", "resolve_checkpoints",
-           "resume_config", "validate"]
+__all__ = ["DEFAULT_DEATH_PENALTY", "EvalConfig", "architecture", "build_planner", "needs",
+           "resolve_checkpoints", "resume_config", "stored_arch", "validate"]

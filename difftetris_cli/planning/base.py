@@ -1,15 +1,18 @@
 """Planners: one object, one call, ``plan(state) -> Decision`` (the registry's row).
 
-* ``ExpertPlanner``: the two-piece heuristic search of DESIGN §3.
-* ``DiffusionPlanner``: sample K candidates from the PlanDenoiser, simulate,
-  rerank (heuristic / dqn / hybrid), play the first action of the best (§5-6).
-* ``DQNPlanner``: the critic as a greedy policy (argmax over feasible Q).
+Shared by every planner: the ``Planner`` protocol, what it observes (``PlanState``), what
+it returns (``Decision``), regret, the options every plan-model planner shares
+(``PlannerOptions``), the ``Architecture`` record of a plan model (its table is
+``planning.architectures``), and ``ExpertPlanner``, the two-piece search of DESIGN §3.
+The plan-model planners are ``maskgit.planner.DiffusionPlanner`` and
+``causal.planner.PlannerV2``; ``critic.DQNPlanner`` is the critic as a greedy policy.
 """
 
 from __future__ import annotations
 
 import copy
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 from typing import Any, Protocol, runtime_checkable
 
@@ -18,6 +21,14 @@ import numpy as np
 from ..errors import UserError
 from ..game import engine as T
 from ..game.expert import DEFAULT_EXPERT_EVAL, expert_scores
+from .timing import NO_TIMER
+
+CONSTRAINTS = ("mask", "none")
+"""``--constraint``: ``mask`` masks infeasible actions' logits, so every sampled action is
+legal; ``none`` samples without the mask (a plan may hold an infeasible action)."""
+
+CRITIC_RERANKS = ("dqn", "hybrid", "mpc")
+"""The ``--rerank`` values that need the critic (``--dqn``), whichever planner ranks."""
 
 
 class PlanningError(UserError):
@@ -29,31 +40,35 @@ class Planner(Protocol):
     """What the evaluation runner needs of a planner (jannerm/diffuser's policy shape):
     ``start_episode(seed, episode)`` seeds its own randomness for that episode, and
     ``plan(state)`` returns the ``Decision`` the registry records, whose ``action`` is
-    played."""
+    played. ``prepare()`` does any one-off work (compiling graphs) outside a decision's
+    latency, and ``timer`` (a ``timing.StageTimer`` or ``NO_TIMER``) receives the stage
+    times of ``plan`` for the bench's breakdown."""
+
+    timer: Any
 
     def start_episode(self, seed: int, episode: int) -> None: ...
+
+    def prepare(self) -> None: ...
 
     def plan(self, state: PlanState) -> Decision: ...
 
 
 @dataclass
 class PlannerOptions:
-    """The diffusion planner's options: one definition for ``eval``'s config and
-    ``bench``'s (each subclasses it and adds its own)."""
+    """The options every plan-model planner shares: one definition for ``eval``'s config
+    and ``bench``'s (each subclasses it, with ``architectures.ArchitectureOptions`` for the
+    options of one architecture only)."""
 
     K: int = 64
     H: int = 4
-    S: int = 8
     tau: float = 1.0
     constraint: str = "mask"
     rerank: str = "heuristic"
     alpha: float = 0.05
     death_penalty: float = T.DEFAULT_DEATH_PENALTY
-    precision: str = "fp32"
-    compile: bool = False
 
     def planner_options(self) -> dict[str, Any]:
-        """These fields only, as keyword arguments of ``DiffusionPlanner``."""
+        """These fields only, as keyword arguments of a planner's constructor."""
         return {f.name: getattr(self, f.name) for f in fields(PlannerOptions)}
 
 
@@ -97,6 +112,18 @@ def decision_regret(rollout_scores: np.ndarray, chosen: int) -> float:
     return float(scores[usable].max() - scores[chosen])
 
 
+def zscore(values: np.ndarray, pool: np.ndarray) -> np.ndarray:
+    """z-score of ``values`` over ``pool``; 0 outside it and when the std is 0."""
+    z = np.zeros(values.shape, dtype=np.float64)
+    if pool.sum() == 0:
+        return z
+    v = values[pool].astype(np.float64)
+    std = v.std()
+    if std > 0:
+        z[pool] = (v - v.mean()) / std
+    return z
+
+
 class ExpertPlanner:
     """The heuristic expert as a planner: candidates are the 40 first actions."""
 
@@ -104,8 +131,12 @@ class ExpertPlanner:
                  death_penalty: float = T.DEFAULT_DEATH_PENALTY):
         self.evaluation = evaluation
         self.death_penalty = death_penalty
+        self.timer = NO_TIMER
 
     def start_episode(self, seed: int, episode: int) -> None:  # no randomness
+        return None
+
+    def prepare(self) -> None:  # nothing to build
         return None
 
     def plan(self, state: PlanState) -> Decision:
@@ -120,3 +151,42 @@ class ExpertPlanner:
             masked_fraction=float(1.0 - feasible.mean()), rollout_scores=scores,
             dqn_values=None, regret=decision_regret(scores, choice.action), latency_ms=latency,
         )
+
+
+@dataclass(frozen=True)
+class Architecture:
+    """What the rest of the program needs to know of one plan-model architecture."""
+
+    name: str
+    """The architecture's name (stored as ``arch`` in every eval and bench record)."""
+    summary: str
+    """One line for people: what the model is."""
+    shipped: str
+    """The name of its shipped checkpoint (``--denoiser NAME``)."""
+    checkpoint_format: str
+    """The ``format`` entry of its checkpoints' metadata: how a file names its architecture."""
+    model_config: Callable[[], type]
+    """``model_config()``: the model's config dataclass (``train-denoiser``'s model options
+    and their defaults), imported on demand."""
+    options: type
+    """The planner options it uses beyond the shared ones, a dataclass with defaults and
+    ``validate()``; an option of another architecture set away from its default is refused."""
+    reranks: tuple[str, ...]
+    """The ``--rerank`` values its planner implements."""
+    capabilities: frozenset[str]
+    """Extras other layers may ask for: ``sequential_reference`` (the bench's
+    one-candidate-at-a-time sampler and forward floor apply)."""
+    load: Callable[[str], Any]
+    """``load(path) -> model`` (eval mode), refusing another format with one line."""
+    save: Callable[..., None]
+    """``save(model, path, train_meta, dataset_sha256)``: an atomic, canonical checkpoint."""
+    build_planner: Callable[..., Any]
+    """``build_planner(model, shared, options, critic=None, oracle_pieces=False)``: the
+    planner (``shared``: the ``PlannerOptions`` fields as a dict; ``options``: an instance
+    of ``options``)."""
+    train: Callable[..., Any]
+    """``train(cfg, arrays, meta, horizon, device, start, hooks) -> TrainedModel``
+    (``planning.denoiser_training``: the config, the loop's hooks, the result)."""
+    check_data: Callable[[dict, dict, str], None]
+    """``check_data(arrays, meta, path)``: refuse, before any run is registered, a dataset
+    that lacks what ``train`` needs (``game.dataset.DatasetError``)."""

@@ -37,6 +37,7 @@ from .checkpoints import (
     save_checkpoint,
 )
 from .device import module_device
+from .timing import NO_TIMER
 
 CHECKPOINT_KIND = "dqn"
 CHECKPOINT_FORMAT = "1"
@@ -242,8 +243,12 @@ class DQNPlanner:
     def __init__(self, critic: DQNCritic, death_penalty: float = T.DEFAULT_DEATH_PENALTY):
         self.critic = critic
         self.death_penalty = death_penalty
+        self.timer = NO_TIMER
 
     def start_episode(self, seed: int, episode: int) -> None:  # greedy: no randomness
+        return None
+
+    def prepare(self) -> None:  # nothing to build
         return None
 
     def plan(self, state: PlanState) -> Decision:

@@ -21,8 +21,6 @@ BENCH_DENOISER = "v1"
 """``bench``'s default: the paper's denoiser, whose speed grid docs/reproduction.md §5
 tracks (``--denoiser v2`` times v2)."""
 DEFAULT_DQN = "dqn"
-DENOISER = DENOISERS["v1"]
-DQN = CRITICS["dqn"]
 
 
 def _table(kind: str) -> dict[str, Path]:
@@ -59,9 +57,20 @@ def shipped_with_sha256(digest: str | None, kind: str,
     return None
 
 
-def default_denoiser_path() -> str:
-    return resolve(None, "denoiser")
+_SHA256: dict[tuple[str, int, float], str] = {}
 
 
-def default_dqn_path() -> str:
-    return resolve(None, "dqn")
+def sha256(path: str | Path) -> str:
+    """The sha256 of a file, remembered per (path, size, mtime) within the process."""
+    import hashlib
+
+    p = Path(path)
+    st = p.stat()
+    key = (str(p.resolve()), st.st_size, st.st_mtime)
+    if key not in _SHA256:
+        h = hashlib.sha256()
+        with open(p, "rb") as f:
+            for block in iter(lambda: f.read(1 << 20), b""):
+                h.update(block)
+        _SHA256[key] = h.hexdigest()
+    return _SHA256[key]

@@ -35,17 +35,6 @@ TINY_NET = ["--epochs", "1", "--batch-size", "16", "--d-model", "16", "--layers"
             "--heads", "2", "--ff", "32", "--threads", "1"]
 
 
-@pytest.fixture(scope="module")
-def dataset(tmp_path_factory) -> Path:
-    """A teacher dataset of two short episodes (windows of 4, with plan pieces for v2)."""
-    folder = tmp_path_factory.mktemp("device-data")
-    from difftetris_cli.cli import main
-
-    main(["gen-data", "--episodes", "2", "--max-steps", "16", "--horizon", "4",
-          "--out", str(folder / "d.npz"), "--db", str(folder / "r.db")])
-    return folder / "d.npz"
-
-
 def _configs(db: Path) -> list[tuple[dict, str]]:
     con = connect(db)
     try:

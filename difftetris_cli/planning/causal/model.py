@@ -36,13 +36,12 @@ from torch import nn
 
 from ...game import engine as T
 from ..checkpoints import check_format, load_weights, parse_config, read_metadata, save_checkpoint
+from .arch import CHECKPOINT_FORMAT
 
 BOS = T.N_ACTIONS
 """``prev_emb`` index of the token before the first placement (there is no a_0)."""
 NEG = -1.0e9
 """Logit of an infeasible action in the loss (finite, so a row never becomes NaN)."""
-CHECKPOINT_FORMAT = "difftetris-denoiser-v2"
-"""The ``format`` of a v2 checkpoint (kind ``denoiser``; v1's loader refuses it)."""
 ARCHITECTURE = "PlanModelV2"
 
 
@@ -413,12 +412,14 @@ def window_feasibility(board_rows: np.ndarray, plan_pieces: np.ndarray, actions:
 
     ``board_rows (N,20)`` int row masks of each window's start board (``T.pack_rows`` of
     the dataset's boards), ``plan_pieces, actions, valid (N,H)``. The teacher's actions are
-    replayed from the start board with the engine (batched over windows, a loop over H):
-    position h's mask is ``valid_mask_rows`` of the board after positions < h for piece
-    ``plan_pieces[:, h]``. Positions past ``valid``, or after the window's game ended
-    (row-0 top-out), are all True (they never enter the loss). A valid teacher action that
-    is infeasible means the data does not match the engine: ``ValueError``. Windows are
-    processed ``chunk`` at a time to bound the engine's temporaries.
+    replayed from the start board by the engine (``engine.replay_plans``, batched over
+    windows, a loop over H): position h's mask is ``valid_mask_rows`` of the board after
+    positions < h for piece ``plan_pieces[:, h]``. Positions from the first one not
+    ``valid`` on (the padding after an episode's end), or after the window's game ended
+    (DESIGN §1: a row-0 top-out, or no feasible action for the next piece), are all True
+    (they never enter the loss). A valid teacher action that is infeasible means the data
+    does not match the engine: ``ValueError``. Windows are processed ``chunk`` at a time to
+    bound the engine's temporaries.
     """
     rows_all = np.asarray(board_rows, dtype=np.int32)
     pieces_all = np.asarray(plan_pieces, dtype=np.int64)
@@ -432,23 +433,15 @@ def window_feasibility(board_rows: np.ndarray, plan_pieces: np.ndarray, actions:
     out = np.ones((n, h, T.N_ACTIONS), dtype=bool)
     for s in range(0, n, chunk):
         e = min(n, s + chunk)
-        rows = rows_all[s:e].copy()
-        alive = np.ones(e - s, dtype=bool)
-        for j in range(h):
-            idx = np.flatnonzero(alive & valid_all[s:e, j])
-            if idx.size == 0:
-                continue
-            p, a = pieces_all[s + idx, j], actions_all[s + idx, j]
-            feas = T.valid_mask_rows(rows[idx], p)
-            out[s + idx, j] = feas
-            bad = ~feas[np.arange(idx.size), a]
-            if bad.any():
-                w = s + int(idx[np.argmax(bad)])
-                raise ValueError(f"window {w}: the teacher's action {int(actions_all[w, j])} "
-                                 f"at position {j} is infeasible for piece "
-                                 f"{int(pieces_all[w, j])}; the data does not match the engine")
-            rows[idx], _, over = T.place_rows(rows[idx], p, a)
-            alive[idx[over]] = False
+        plans = np.where(valid_all[s:e], actions_all[s:e], -1)  # -1: the plan ends there
+        rep = T.replay_plans(rows_all[s:e], plans, pieces_all[s:e], masks=out[s:e])
+        bad = ~rep.usable
+        if bad.any():  # the first infeasible position, then the first window there
+            j = int(rep.placements[bad].min())
+            w = s + int(np.flatnonzero(bad & (rep.placements == j))[0])
+            raise ValueError(f"window {w}: the teacher's action {int(actions_all[w, j])} "
+                             f"at position {j} is infeasible for piece "
+                             f"{int(pieces_all[w, j])}; the data does not match the engine")
     return out
 
 

@@ -35,27 +35,23 @@ import numpy as np
 from ...errors import OptionError
 from ...game import engine as T
 from ...game.expert import eltetris_board_terms
-from ..base import Decision, PlanState, decision_regret
+from ..base import CRITIC_RERANKS, Decision, PlanState, decision_regret, zscore
 from ..critic import NO_MOVE_VALUE
-from ..maskgit.planner import zscore
 from ..scoring import mpc_values, replay
 from ..timing import NO_TIMER, NullTimer, StageTimer
+from .arch import (
+    DEFAULT_FUTURES,
+    DEFAULT_GAMMA,
+    DEFAULT_TAIL,
+    RERANKS,
+    TAILS,
+)
 from .model import PlanModelV2
 from .sampler import sample_plans_v2
 
-V2_RERANKS = ("heuristic", "dqn", "hybrid", "eltetris", "mpc")
-CRITIC_RERANKS = ("dqn", "hybrid", "mpc")
 SEED_SALT = 2
 """The planner's generator is ``default_rng([seed, episode, SEED_SALT])`` (v1 uses 1)."""
-DEFAULT_FUTURES = 1
-"""One imagined future: the speed target holds at K=64, H=8 (11.0 vs 17.3 ms with two)."""
-TAILS = ("survival", "leaf")
-"""How the imagined tail enters a candidate's value. ``survival`` (the default): the value
-is the known prefix's leaf score minus the death penalty times the share of futures in
-which the greedy tail dies; ``leaf``: the score of the board at the end of the tail."""
-DEFAULT_TAIL = "survival"
-DEFAULT_GAMMA = 0.9
-"""MPC discount: the shipped critic's training gamma."""
+V2_RERANKS = RERANKS
 
 
 class PlannerV2:
@@ -65,7 +61,7 @@ class PlannerV2:
                  constraint: str = "mask", rerank: str = "heuristic", alpha: float = 0.05,
                  death_penalty: float = T.DEFAULT_DEATH_PENALTY, oracle_pieces: bool = False,
                  critic=None, futures: int = DEFAULT_FUTURES, gamma: float = DEFAULT_GAMMA,
-                 critic_reward: str = "shaped", tail: str = DEFAULT_TAIL, **_ignored):
+                 critic_reward: str = "shaped", tail: str = DEFAULT_TAIL):
         if H > model.cfg.horizon:
             raise OptionError("H", f"{H} exceeds the denoiser's trained horizon "
                                    f"{model.cfg.horizon}; use at most {model.cfg.horizon}")
@@ -90,7 +86,7 @@ class PlannerV2:
     def start_episode(self, seed: int, episode: int) -> None:
         self.rng = np.random.default_rng([int(seed), int(episode), SEED_SALT])
 
-    def prepare(self) -> None:  # nothing to compile (the bench calls it on every planner)
+    def prepare(self) -> None:  # nothing to compile: the cached steps run eagerly
         return None
 
     def _futures(self, state: PlanState) -> np.ndarray:

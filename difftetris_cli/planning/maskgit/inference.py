@@ -30,11 +30,10 @@ from ...game import engine as T
 from ..base import PlanningError
 from ..device import module_device
 from ..timing import NO_TIMER, NullTimer, StageTimer
+from .arch import PRECISIONS
 from .model import ROT_MASK, X_MASK, PlanDenoiser
 
 # ---------------------------------------------------------------------------- inference copies
-PRECISIONS = ("fp32", "bf16")
-"""Arithmetic of the planner's forward passes: fp32 (the reference) or bf16."""
 FP32_IN_BF16 = ("ln_f.", "rot_head.", "x_head.")
 """Parameters a bf16 inference copy keeps in fp32 (the logits keep fp32 resolution)."""
 

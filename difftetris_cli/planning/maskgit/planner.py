@@ -35,15 +35,11 @@ import numpy as np
 
 from ...errors import OptionError
 from ...game import engine as T
-from ..base import Decision, PlanState, decision_regret
+from ..base import Decision, PlanState, decision_regret, zscore
 from ..timing import NO_TIMER, NullTimer, StageTimer
 from .inference import DenoiserRunner
 from .model import PlanDenoiser
 
-CONSTRAINTS = ("mask", "none")
-"""``mask``: feasibility-masked autoregressive sampling; ``none``: MaskGIT decoding."""
-RERANKS = ("heuristic", "dqn", "hybrid")
-"""How candidates are ranked (DESIGN §6)."""
 NEG = -1.0e9
 """Logit of an infeasible action (large negative rather than -inf)."""
 
@@ -89,22 +85,18 @@ def _imagined_pieces(state: PlanState, rng: np.random.Generator, horizon: int,
 def sample_masked(runner: DenoiserRunner, state: PlanState, K: int, H: int, tau: float,
                   rng: np.random.Generator, pieces: np.ndarray,
                   timer: NullTimer | StageTimer = NO_TIMER) -> Candidates:
-    """Feasibility-masked autoregressive sampling of K plans, batched over K."""
+    """Feasibility-masked autoregressive sampling of K plans, batched over K: each step
+    masks the logits with the engine replay's masks, samples, and plays the samples."""
     cond = runner.condition(state.rows, state.piece, state.next_piece)
-    rows = np.repeat(state.rows, K, axis=0)
+    plans = T.PlanReplay(state.rows, pieces, K, timer=timer)
     actions = np.zeros((K, H), dtype=np.int64)
-    lines = np.zeros(K, dtype=np.int64)
-    dead = np.zeros(K, dtype=bool)
-    with timer.stage("masks"):
-        feas = np.repeat(T.valid_mask_rows(state.rows, pieces[:1]), K, axis=0)  # (K, 40)
-    dead |= ~feas.any(axis=1)
     masked_sum, masked_n = 0, 0
     known = np.zeros((K, H), dtype=bool)
     for h in range(H):
-        live = np.flatnonzero(~dead)
+        live = plans.live()
         if live.size == 0:
             break
-        f = feas[live]
+        f = plans.mask[live]
         l_rot, l_x, inverse = runner.unique_logits(cond, actions[live], known[live], position=h)
         joint = (l_rot[:, :, None] + l_x[:, None, :]).reshape(-1, T.N_ACTIONS) / tau
         joint = np.where(f, joint[inverse], NEG)
@@ -112,17 +104,10 @@ def sample_masked(runner: DenoiserRunner, state: PlanState, K: int, H: int, tau:
         masked_n += f.size
         with timer.detail("sampling"):
             a = sample_categorical(joint, rng.random(live.size))
-        with timer.stage("simulation"):
-            new_rows, n_lines, over = T.place_rows(rows[live], np.full(live.size, pieces[h]), a)
-        rows[live] = new_rows
-        lines[live] += n_lines
+        plans.play(live, a)
         actions[live, h] = a
         known[live, h] = True
-        with timer.stage("masks"):
-            nxt = T.valid_mask_rows(new_rows, np.full(live.size, pieces[h + 1]))
-        feas[live] = nxt
-        dead[live] = over | ~nxt.any(axis=1)
-    return Candidates(actions, rows, lines, dead, np.ones(K, dtype=bool), pieces,
+    return Candidates(actions, plans.rows, plans.lines, plans.dead, plans.usable, pieces,
                       masked_sum / masked_n if masked_n else 0.0)
 
 
@@ -166,50 +151,16 @@ def sample_maskgit(runner: DenoiserRunner, state: PlanState, K: int, H: int, S: 
 
 def simulate(state: PlanState, actions: np.ndarray, pieces: np.ndarray,
              timer: NullTimer | StageTimer = NO_TIMER) -> Candidates:
-    """Play K given plans on copies of the board; an infeasible action makes a plan unusable."""
-    K, H = actions.shape
-    rows = np.repeat(state.rows, K, axis=0)
-    lines = np.zeros(K, dtype=np.int64)
-    dead = np.zeros(K, dtype=bool)
-    usable = np.ones(K, dtype=bool)
-    with timer.stage("masks"):
-        feas = np.repeat(T.valid_mask_rows(state.rows, pieces[:1]), K, axis=0)
-    dead |= ~feas.any(axis=1)
-    for h in range(H):
-        live = np.flatnonzero(~dead & usable)
-        if live.size == 0:
-            break
-        a = actions[live, h]
-        ok = feas[live, a]
-        usable[live[~ok]] = False
-        live, a = live[ok], a[ok]
-        with timer.stage("simulation"):
-            new_rows, n_lines, over = T.place_rows(rows[live], np.full(live.size, pieces[h]), a)
-        rows[live] = new_rows
-        lines[live] += n_lines
-        with timer.stage("masks"):
-            nxt = T.valid_mask_rows(new_rows, np.full(live.size, pieces[h + 1]))
-        feas[live] = nxt
-        dead[live] = over | ~nxt.any(axis=1)
-    return Candidates(actions, rows, lines, dead, usable, pieces, 0.0)
+    """Play K given plans on copies of the board (``engine.replay_plans``); an infeasible
+    action makes a plan unusable."""
+    plans = T.replay_plans(state.rows, actions, pieces, timer=timer)
+    return Candidates(actions, plans.rows, plans.lines, plans.dead, plans.usable, pieces, 0.0)
 
 
 def rollout_scores(c: Candidates, death_penalty: float) -> np.ndarray:
     """Section-2 score of each candidate, ``-inf`` for unusable ones, ``(K,)`` float64."""
     v = T.heuristic_score_rows(c.rows, c.lines, c.dead, death_penalty)
     return np.where(c.usable, v, -np.inf)
-
-
-def zscore(values: np.ndarray, pool: np.ndarray) -> np.ndarray:
-    """z-score of ``values`` over ``pool``; 0 outside it and when the std is 0."""
-    z = np.zeros(values.shape, dtype=np.float64)
-    if pool.sum() == 0:
-        return z
-    v = values[pool].astype(np.float64)
-    std = v.std()
-    if std > 0:
-        z[pool] = (v - v.mean()) / std
-    return z
 
 
 def rerank(rollout: np.ndarray, dqn: np.ndarray | None, c: Candidates, mode: str,

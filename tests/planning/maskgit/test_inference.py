@@ -242,8 +242,10 @@ def test_planner_options_and_from_config_defaults(model, tmp_path):
     # eval and bench share the planner's fields and defaults, except bench's H=8
     shared = EvalConfig().planner_options()
     assert {**shared, "H": 8} == BenchConfig().planner_options()
-    assert set(shared) == {"K", "H", "S", "tau", "constraint", "rerank", "alpha",
-                           "death_penalty", "precision", "compile"}
+    assert set(shared) == {"K", "H", "tau", "constraint", "rerank", "alpha", "death_penalty"}
+    # each architecture's own options have one default, in eval and bench alike
+    for name in ("S", "precision", "compile", "futures", "gamma", "tail"):
+        assert getattr(EvalConfig(), name) == getattr(BenchConfig(), name)
 
 
 # ---------------------------------------------------------------------------- fast modes

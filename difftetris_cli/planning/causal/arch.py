@@ -1,0 +1,96 @@
+"""The ``causal`` architecture's record: the piece-aware causal plan model (shipped as ``v2``).
+
+A causal Transformer over the plan's placements that sees the piece of every position and
+decodes with a key/value cache: K distinct prefixes over the known pieces by stochastic
+beam search, each continued greedily under M imagined futures, scored in expectation.
+Its own options: the number of imagined futures, the MPC discount and how the imagined
+tail enters a candidate's value. Nothing here imports torch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from ...errors import check_choice, check_float, check_int
+from ..base import Architecture
+
+CHECKPOINT_FORMAT = "difftetris-denoiser-v2"
+"""The ``format`` entry of a causal checkpoint (the maskgit loader refuses it)."""
+RERANKS = ("heuristic", "dqn", "hybrid", "eltetris", "mpc")
+"""Its reranks: DESIGN §6's three, El-Tetris' evaluation at the leaf, and the MPC value."""
+TAILS = ("survival", "leaf")
+"""How the imagined tail enters a candidate's value. ``survival`` (the default): the value
+is the known prefix's leaf score minus the death penalty times the share of futures in
+which the greedy tail dies; ``leaf``: the score of the board at the end of the tail."""
+DEFAULT_FUTURES = 1
+"""One imagined future: the speed target at K=64, H=8 holds with it (docs/reproduction.md)."""
+DEFAULT_TAIL = "survival"
+DEFAULT_GAMMA = 0.9
+"""MPC discount: the shipped critic's training gamma."""
+MAX_FUTURES = 64
+
+
+@dataclass
+class CausalOptions:
+    """The planner options only ``causal`` uses."""
+
+    futures: int = DEFAULT_FUTURES
+    """Imagined futures each candidate is scored under (its expectation)."""
+    gamma: float = DEFAULT_GAMMA
+    """``--rerank mpc``: the discount of the plan's rewards and the leaf value."""
+    tail: str = DEFAULT_TAIL
+    """How the imagined tail enters a candidate's value (``TAILS``)."""
+
+    def validate(self) -> None:
+        check_int("futures", self.futures, 1, MAX_FUTURES)
+        check_float("gamma", self.gamma, 0.0, 1.0)
+        check_choice("tail", self.tail, TAILS)
+
+
+def _load(path: str) -> Any:
+    from .model import load_plan_model_v2
+
+    return load_plan_model_v2(path)
+
+
+def _save(model: Any, path: str, train: dict[str, Any], dataset_sha256: str | None) -> None:
+    from .model import save_plan_model_v2
+
+    save_plan_model_v2(model, path, train, dataset_sha256)
+
+
+def _build(model: Any, shared: dict[str, Any], options: CausalOptions, critic: Any = None,
+           oracle_pieces: bool = False) -> Any:
+    from .planner import PlannerV2
+
+    return PlannerV2(model, oracle_pieces=oracle_pieces, critic=critic,
+                     futures=options.futures, gamma=options.gamma, tail=options.tail,
+                     **shared)
+
+
+def _train(*args: Any, **kwargs: Any) -> Any:
+    from .training import train
+
+    return train(*args, **kwargs)
+
+
+def _check_data(arrays: dict, meta: dict, path: str) -> None:
+    from .training import check_data
+
+    check_data(arrays, meta, path)
+
+
+def _model_config() -> type:
+    from .model import PlanModelV2Config
+
+    return PlanModelV2Config
+
+
+CAUSAL = Architecture(
+    name="causal", summary="a piece-aware causal plan model with a key/value cache "
+                           "(beam-searched prefixes, greedy tails over imagined futures)",
+    shipped="v2", checkpoint_format=CHECKPOINT_FORMAT, model_config=_model_config,
+    options=CausalOptions, reranks=RERANKS, capabilities=frozenset(),
+    load=_load, save=_save, build_planner=_build, train=_train,
+    check_data=_check_data)
