@@ -48,11 +48,6 @@ def _check_out_path(out: str) -> Path:
     return p
 
 
-def _positive(name: str, value: int) -> None:
-    if value <= 0:
-        raise UserError(f"{name} must be a positive integer (got {value})")
-
-
 def _choice(name: str, value: str, choices: tuple[str, ...]) -> None:
     if value not in choices:
         raise UserError(f"{name} must be one of {', '.join(choices)} (got {value!r})")

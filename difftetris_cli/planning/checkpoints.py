@@ -144,15 +144,6 @@ def load_weights(module: nn.Module, path: str | os.PathLike, kind: str, arch: st
     return module.eval()
 
 
-def train_metadata(meta: dict[str, str]) -> dict[str, Any]:
-    """The ``train`` entry of a checkpoint's metadata as a dict ({} when unreadable)."""
-    try:
-        out = json.loads(meta.get("train") or "{}")
-    except ValueError:
-        return {}
-    return out if isinstance(out, dict) else {}
-
-
 def _first_line(exc: BaseException) -> str:
     text = str(exc).strip().splitlines()
     return f"{type(exc).__name__}: {text[0][:120]}" if text else type(exc).__name__

@@ -196,10 +196,6 @@ class DQNCritic:
         """Where the network's parameters are (read per call: the net may be moved)."""
         return module_device(self.net)
 
-    @classmethod
-    def from_path(cls, path: str | os.PathLike) -> DQNCritic:
-        return cls(load_dqn(path))
-
     def q_values(self, rows: np.ndarray, pieces: np.ndarray,
                  next_pieces: np.ndarray) -> np.ndarray:
         """``rows (B,20)`` int, ``pieces (B,)``, ``next_pieces (B,)`` -> ``(B, 40)`` float32
