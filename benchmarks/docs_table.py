@@ -6,7 +6,7 @@
 of the checkout, the command, every run it reports (with its own commit and the
 ``difftetris eval`` command that reproduces it), the table with ``--compare-paper``,
 and the decision-regret analysis. Every figure comes from the registry's episodes
-and decisions rows (see ``difftetris_cli/report.py`` for the definitions).
+and decisions rows (see ``difftetris_cli/analysis/table.py`` for the definitions).
 """
 
 from __future__ import annotations
@@ -24,6 +24,8 @@ from difftetris_cli.analysis import formats as FM
 from difftetris_cli.analysis import statistics as ST
 from difftetris_cli.analysis import table as TB
 from difftetris_cli.errors import UserError
+from difftetris_cli.evaluation.config import EvalConfig
+from difftetris_cli.evaluation.config import eval_command as config_command
 from difftetris_cli.runs.registry import Registry, git_commit
 
 
@@ -39,23 +41,9 @@ def cpu_model() -> str:
 
 
 def eval_command(run: dict) -> str:
-    """The ``difftetris eval`` command line a run's stored config describes."""
-    cfg = json.loads(run["config"] or "{}")
-    parts = ["difftetris", "eval", "--planner", str(cfg.get("planner", "diffusion"))]
-    options = (("constraint", "--constraint"), ("rerank", "--rerank"), ("H", "--H"),
-               ("K", "--K"), ("S", "--S"), ("tau", "--tau"), ("alpha", "--alpha"),
-               ("episodes", "--episodes"), ("seed", "--seed"), ("max_steps", "--max-steps"))
-    if cfg.get("planner", "diffusion") != "diffusion":
-        options = (("episodes", "--episodes"), ("seed", "--seed"),
-                   ("max_steps", "--max-steps"))
-    for key, flag in options:
-        if cfg.get(key) is not None:
-            parts += [flag, str(cfg[key])]
-    if cfg.get("oracle_pieces"):
-        parts.append("--oracle-pieces")
-    if run["label"]:
-        parts += ["--label", run["label"]]
-    return shlex.join(parts)
+    """The ``difftetris eval`` command line a run's stored config describes (its denoiser
+    named, the options of its architecture only)."""
+    return config_command(EvalConfig.from_dict(json.loads(run["config"] or "{}")))
 
 
 def runs_table(runs: list[dict]) -> str:

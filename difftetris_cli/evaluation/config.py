@@ -303,5 +303,55 @@ def build_planner(cfg: EvalConfig):
                               critic=critic, oracle_pieces=cfg.oracle_pieces)
 
 
-__all__ = ["DEFAULT_DEATH_PENALTY", "EvalConfig", "architecture", "build_planner", "needs",
-           "resolve_checkpoints", "resume_config", "stored_arch", "validate"]
+COMMAND_ALWAYS = ("planner", "episodes", "seed", "max_steps")
+"""Options ``eval_command`` always writes (the rest only where they differ from the default)."""
+COMMAND_DIFFUSION = ("denoiser", "constraint", "rerank", "H", "K", "tau")
+"""Options it always writes for the diffusion planner."""
+
+
+def eval_command(cfg: EvalConfig) -> str:
+    """The ``difftetris eval`` command line that replays ``cfg``'s decisions: every decision
+    option (the denoiser by its recorded name or path, the options of its architecture
+    only), without the execution options (workers, threads, backend, device)."""
+    import shlex
+
+    default = EvalConfig()
+    diffusion = cfg.planner == "diffusion"
+    own: set[str] = set()
+    if diffusion and cfg.arch in ARCHITECTURES:
+        own = {f.name for f in fields(ARCHITECTURES[cfg.arch].options)}
+    skip = set(EXECUTION_ONLY) | set(DERIVED) | set(RESUME_KEEPS) | {"label"}
+    if not diffusion:
+        skip |= set(PlannerOptions.__dataclass_fields__) | set(ArchitectureOptions.
+                                                              __dataclass_fields__)
+        skip |= {"denoiser", "oracle_pieces"}
+        skip.discard("death_penalty")
+    else:
+        skip |= set(ArchitectureOptions.__dataclass_fields__) - own
+    if cfg.planner != "expert":
+        skip.add("expert_eval")
+    if cfg.planner != "dqn" and not (diffusion and cfg.rerank in CRITIC_RERANKS):
+        skip.add("dqn")
+    keep = set(COMMAND_ALWAYS) | (set(COMMAND_DIFFUSION) | own if diffusion else set())
+    if cfg.planner == "expert":
+        keep.add("expert_eval")
+    parts = ["difftetris", "eval"]
+    for f in fields(EvalConfig):
+        value = getattr(cfg, f.name)
+        if f.name in skip or value is None or (f.name not in keep and
+                                               value == getattr(default, f.name)):
+            continue
+        flag = f"--{f.name.replace('_', '-')}"
+        if isinstance(value, bool):
+            if value:
+                parts.append(flag)
+        else:
+            parts += [flag, str(value)]
+    if cfg.label:
+        parts += ["--label", cfg.label]
+    return shlex.join(parts)
+
+
+__all__ = ["DEFAULT_DEATH_PENALTY", "EvalConfig", "architecture", "build_planner",
+           "eval_command", "needs", "resolve_checkpoints", "resume_config", "stored_arch",
+           "validate"]
