@@ -122,7 +122,7 @@ def test_maskable_ppo_takes_only_masked_actions():
     assert is_masking_supported(venv)  # the env's own method: no ActionMasker
     model = MaskablePPO("MultiInputPolicy", venv, n_steps=64, batch_size=64, n_epochs=2,
                         seed=0, device="cpu")
-    model.learn(total_timesteps=384)  # 3 rollouts of 2 x 64 steps, 2 updates between them
+    model.learn(total_timesteps=384)  # 3 rollouts of 2 x 64 steps, each followed by an update
 
     steps = 0
     for rec in recorders:
