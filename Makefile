@@ -41,28 +41,43 @@ eval: install
 	$(DT) eval --K 64 --H 4 --rerank heuristic --episodes 3 --max-steps 300 --db $(DB) --label main-job
 
 # ---------------------------------------------------------------- pipeline (shipped weights)
-data: install
-	mkdir -p data
-	$(DT) gen-data --episodes 200 --variant loose --horizon 8 --expert-eval heuristic --seed 0 \
-		--workers 2 --out $(DATA) --db $(PIPEDB)
+# Each product is a file target with its real inputs: on a fresh clone (no data/), `make
+# denoiser` makes its dataset first and then trains over the shipped checkpoint; with the
+# dataset newer than the checkpoint it retrains, else it is up to date. The critic has no
+# input file: `make -B dqn` retrains it. The venv is an order-only prerequisite, so a
+# reinstall never retrains anything.
+WEIGHTS     := difftetris_cli/weights
+DENOISER_V1 := $(WEIGHTS)/denoiser.safetensors
+DENOISER_V2 := $(WEIGHTS)/denoiser_v2.safetensors
+DQN_CKPT    := $(WEIGHTS)/dqn.safetensors
 
-denoiser: install
-	$(DT) train-denoiser --data $(DATA) --out difftetris_cli/weights/denoiser.safetensors \
+data: $(DATA)
+$(DATA): | $(VENV)/.installed
+	mkdir -p $(dir $@)
+	$(DT) gen-data --episodes 200 --variant loose --horizon 8 --expert-eval heuristic --seed 0 \
+		--workers 2 --out $@ --db $(PIPEDB)
+
+denoiser: $(DENOISER_V1)
+$(DENOISER_V1): $(DATA) | $(VENV)/.installed
+	$(DT) train-denoiser --arch maskgit --data $(DATA) --out $@ \
 		--epochs 10 --batch-size 256 --lr 1e-3 --threads 1 --seed 0 --db $(PIPEDB)
 
-dqn: install
-	$(DT) train-dqn --out difftetris_cli/weights/dqn.safetensors --db $(PIPEDB)
+dqn: $(DQN_CKPT)
+$(DQN_CKPT): | $(VENV)/.installed
+	$(DT) train-dqn --out $@ --db $(PIPEDB)
 
-# v2 (issue 12): El-Tetris teacher, every episode kept (all 150 reach the 2000 cap), windows
-# with the piece of every position; the piece-aware causal plan model trained on them.
+# The causal model (shipped as v2): an El-Tetris teacher, every episode kept (all 150 reach
+# the 2000 cap), windows with the piece of every position.
 DATA_V2 ?= data/teacher_v2.npz
-data-v2: install
-	mkdir -p data
+data-v2: $(DATA_V2)
+$(DATA_V2): | $(VENV)/.installed
+	mkdir -p $(dir $@)
 	$(DT) gen-data --episodes 150 --variant loose --top-pct 100 --horizon 8 --expert-eval eltetris \
-		--seed 0 --workers 2 --out $(DATA_V2) --db $(PIPEDB)
+		--seed 0 --workers 2 --out $@ --db $(PIPEDB)
 
-denoiser-v2: install
-	$(DT) train-denoiser --arch v2 --data $(DATA_V2) --out difftetris_cli/weights/denoiser_v2.safetensors \
+denoiser-v2: $(DENOISER_V2)
+$(DENOISER_V2): $(DATA_V2) | $(VENV)/.installed
+	$(DT) train-denoiser --arch causal --data $(DATA_V2) --out $@ \
 		--epochs 8 --batch-size 512 --lr 1e-3 --threads 2 --seed 0 --db $(PIPEDB)
 
 # ---------------------------------------------------------------- the eight rows (DESIGN §8)
@@ -97,7 +112,7 @@ ROWS := row-nomask-heur row-mask-heur row-mask-heur-k16 row-mask-heur-k32 row-ma
 table: $(ROWS)
 	$(DT) report --db $(DB) --format markdown
 
-# ---------------------------------------------------------------- the same eight on v2 (issue 12)
+# ---------------------------------------------------------------- the same eight on v2
 # v2 decodes the known pieces by beam search without replacement and scores each candidate in
 # expectation over FUTURES imagined futures; `none` turns the feasibility mask off (an
 # infeasible sampled action makes a plan unusable). The labels say v2.
