@@ -44,7 +44,6 @@ Definitions (the project's choices):
 
 from __future__ import annotations
 
-import inspect
 import json
 import math
 import warnings
@@ -55,15 +54,14 @@ import numpy as np
 
 from ..errors import UserError
 from ..runs.registry import Registry
+from .statistics import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, CI_LEVEL, bootstrap_ci
 from .table import episodes_frame, eval_runs, get_eval_run
 
 METRICS = ("score", "steps")
 """Episode columns that can be compared (``--metric``)."""
 FORMATS = ("markdown", "json")
-BOOTSTRAP_RESAMPLES = 10_000
-BOOTSTRAP_SEED = 0
-CI_LEVEL = 0.95
 CI_METHOD = "percentile"
+"""The bootstrap method of :func:`~.statistics.bootstrap_ci` (reported as ``ci_method``)."""
 KNOWN_LABELS_SHOWN = 8
 """At most this many known labels are listed in an unknown-label error."""
 
@@ -80,15 +78,6 @@ STAT_KEYS = ("n_pairs", "mean_a", "mean_b", "mean_diff", "ci_low", "ci_high", "p
 
 
 # ---------------------------------------------------------------------------- statistics
-def _seed_kwarg(seed: int) -> dict[str, Any]:
-    """The generator argument of ``scipy.stats.bootstrap``: ``rng`` (scipy >= 1.15) or
-    ``random_state`` (older), both given ``default_rng(seed)`` so the stream is the same."""
-    from scipy import stats
-
-    name = "rng" if "rng" in inspect.signature(stats.bootstrap).parameters else "random_state"
-    return {name: np.random.default_rng(seed)}
-
-
 def bootstrap_mean_ci(
     diffs: np.ndarray,
     resamples: int = BOOTSTRAP_RESAMPLES,
@@ -97,18 +86,13 @@ def bootstrap_mean_ci(
 ) -> tuple[float, float] | None:
     """Percentile-bootstrap CI ``(low, high)`` of the mean of ``diffs`` ``(n,)``.
 
-    ``scipy.stats.bootstrap`` with ``default_rng(seed)``; None when ``n < 2``.
+    The report's bootstrap (:func:`~.statistics.bootstrap_ci`, ``default_rng(seed)``);
+    None when ``n < 2`` or a bound is not finite.
     """
     d = np.asarray(diffs, dtype=np.float64).reshape(-1)
     if d.size < 2:
         return None
-    batch = max(1, min(resamples, 2_000_000 // d.size))  # bounded memory for long runs
-    from scipy import stats
-
-    res = stats.bootstrap((d,), np.mean, n_resamples=resamples, batch=batch,
-                          vectorized=True, confidence_level=level, method=CI_METHOD,
-                          **_seed_kwarg(seed))
-    low, high = float(res.confidence_interval.low), float(res.confidence_interval.high)
+    low, high = bootstrap_ci(d, resamples=resamples, seed=seed, level=level)
     if not (math.isfinite(low) and math.isfinite(high)):
         return None
     return low, high

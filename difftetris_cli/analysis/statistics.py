@@ -25,11 +25,13 @@ def bootstrap_ci(
 ) -> tuple[float, float]:
     """Percentile-bootstrap CI of the mean of ``values`` ``(n,)``: ``(low, high)``.
 
-    ``scipy.stats.bootstrap`` (percentile method) with ``default_rng(seed)``: resample i
-    is ``values[idx_i]``, ``idx_i`` the i-th row of ``integers(0, n, (resamples, n))``
-    drawn in batches (the same stream), the bounds numpy's linear quantiles of the
-    resampled means (the figures of the earlier hand-written version, bit for bit; a
-    test compares the two). NaN for no values; ``(x, x)`` for a single value.
+    The project's one bootstrap (the report's CIs and ``compare``'s paired CI).
+    ``scipy.stats.bootstrap`` (percentile method) with ``rng=default_rng(seed)`` (the
+    ``rng`` keyword needs scipy >= 1.15): resample i is ``values[idx_i]``, ``idx_i`` the
+    i-th row of ``integers(0, n, (resamples, n))`` drawn in batches of at most 2 000 000
+    indices (bounded memory; the same stream), the bounds numpy's linear quantiles of
+    the resampled means (a test recomputes them by hand, bit for bit). NaN for no
+    values; ``(x, x)`` for a single value or a constant sample.
     """
     import warnings
 
