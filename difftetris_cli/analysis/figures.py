@@ -1,68 +1,111 @@
-"""The paper's three figures, drawn from the registry with matplotlib (Agg, no display).
+"""The report's figures, drawn from the registry with matplotlib (Agg, no display).
 
-* ``masking_effect.png``: mean score and % of episodes > 0 for No Mask + Heur,
-  Mask + Heur and Mask + DQN (H=8) (paper Fig. "masking").
-* ``compute_frontier.png``: mean score and % > 0 against ms per decision (log x)
-  for every reported run, Pareto frontier (faster and better) dashed.
-* ``k_scaling.png``: mean score and ms per decision against K for the
-  Mask + Heur rows with K = 16, 32, 64.
+Each figure answers one question, and its title asks it:
 
-Error bars are the report's 95% percentile-bootstrap CIs (of the mean score, and of
-the share of episodes > 0, over episodes). Labels missing from the registry are
-left out; a figure with none of its labels says so in the picture.
+* ``masking_effect.png``: does the feasibility mask help, and does reranking by the DQN
+  critic hurt? Mean score of No mask + heuristic, Mask + heuristic and Mask + DQN at H=8,
+  one panel per plan-model architecture (each on its own scale).
+* ``compute_frontier.png``: which settings buy the most score per millisecond? Mean score
+  (log scale, so v1's tens and v2's thousands share one axis) and the share of episodes
+  that reach the placement cap against ms per decision (log), every reported run, the
+  Pareto frontier (faster and better) drawn as a step line. Points carry numbers; a key
+  beside the panels names each run.
+* ``k_scaling.png``: do more candidates (K) buy more score, and what do they cost? Mean
+  score and ms per decision against K for Mask + heuristic at H=8, one line per
+  architecture.
+* ``training_curves.png`` (``write_training_curves``): did training converge? The
+  per-epoch (plan models) and per-interval (critic) metrics of training runs, from the
+  registry's ``metrics`` table or the shipped checkpoints' JSON sidecars.
+
+Runs are picked for the paper's figures by their configuration (constraint, rerank, H,
+K), never by their label, and their architecture comes from their stored config
+(``stored_arch``). Error bars are the report's 95% percentile-bootstrap CIs over
+episodes (of the mean score, and of the share of episodes at the cap). A figure with
+no matching run says so in the picture.
 """
 
 from __future__ import annotations
 
+import json
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from .. import weights as W
+from ..errors import UserError
+from ..evaluation.config import stored_arch
 from ..game import engine as EN
 from ..runs.registry import Registry
 from . import formats as FM
 from . import statistics as ST
 from . import table as TB
 
-MASKING_LABELS = ("No Mask + Heur", "Mask + Heur", "Mask + DQN (H=8)")
-K_SCALING_LABELS = ("Mask + Heur (K=16)", "Mask + Heur (K=32)", "Mask + Heur")
 FIGURE_NAMES = ("masking_effect.png", "compute_frontier.png", "k_scaling.png")
+TRAINING_FIGURE = "training_curves.png"
+"""What ``report --figures`` also writes when the registry holds training runs with metrics."""
 DPI = 120
 GIF_FPS = 4.0
 """Frames per second of ``show --gif``."""
 GIF_MAX_FRAMES = 300
 """Decisions ``show --gif`` animates at most (a 2000-step episode would be a huge file)."""
 
+ARCH_NAMES = {"maskgit": "v1 (maskgit)", "causal": "v2 (causal)"}
+"""How a figure names each plan-model architecture (its shipped checkpoint, its name)."""
+OTHER_ARCH = "no plan model"
+"""The group of runs without one (``--planner expert`` or ``dqn``)."""
+ARCH_ORDER = ("maskgit", "causal", None)
+
+MASKING_ROLES = (("none", "heuristic", "No mask\n+ heuristic"),
+                 ("mask", "heuristic", "Mask\n+ heuristic"),
+                 ("mask", "dqn", "Mask\n+ DQN critic"))
+"""(constraint, rerank, tick text) of the masking figure's bars, all at ``PAPER_H``."""
+PAPER_H = 8
+"""The horizon of the paper's masking and K-scaling figures."""
+
 _RERANK_COLORS = {"heuristic": "#1f77b4", "dqn": "#d62728", "hybrid": "#9467bd",
                   "eltetris": "#ff7f0e", "mpc": "#8c564b"}
+_FRONTIER_COLOR = "#2ca02c"
 
 
-def figure_rows(registry: Registry, runs: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
-    """Table rows plus ``pct_ci_low`` / ``pct_ci_high`` (bootstrap CI of % > 0)."""
-    rows = []
-    for run in runs:
-        row = TB.run_row(registry, run)
-        scores = TB.episodes_frame(registry, run["run_id"])["score"].to_numpy(dtype=np.float64)
-        row["pct_ci_low"], row["pct_ci_high"] = ST.bootstrap_ci(100.0 * (scores > 0))
-        row["arch"] = run_arch(run)
-        rows.append(row)
-    return rows
+def arch_name(arch: str | None) -> str:
+    """The display name of an architecture (``v1 (maskgit)``, ``v2 (causal)``)."""
+    return ARCH_NAMES.get(arch, arch) if arch is not None else OTHER_ARCH
 
 
-def run_arch(run: dict[str, Any]) -> str:
-    """``v2`` for a run of the v2 denoiser (by its config's name or its label), else ``v1``."""
-    import json
-
+def run_config(run: dict[str, Any]) -> dict[str, Any]:
+    """A ``runs`` row's stored config (an empty dict when it has none or it is not JSON)."""
     try:
         cfg = json.loads(run.get("config") or "{}")
     except ValueError:
-        cfg = {}
-    if cfg.get("denoiser") == "v2" or (run.get("label") or "").startswith("v2"):
-        return "v2"
-    return "v1"
+        return {}
+    return cfg if isinstance(cfg, dict) else {}
+
+
+def run_arch(run: dict[str, Any]) -> str | None:
+    """The plan-model architecture of an eval run, from its stored config (None when the
+    run used no plan model). The label plays no part."""
+    return stored_arch(run_config(run))
+
+
+def figure_rows(registry: Registry, runs: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Table rows plus ``arch``, ``cap`` (the stored max_steps), ``pct_cap`` (% of episodes
+    ended by the cap, termination ``max_steps``) and its CI ``pct_cap_low`` /
+    ``pct_cap_high``."""
+    rows = []
+    for run in runs:
+        row = TB.run_row(registry, run)
+        eps = TB.episodes_frame(registry, run["run_id"])
+        at_cap = 100.0 * (eps["termination"].to_numpy() == "max_steps")
+        row["pct_cap"] = float(at_cap.mean()) if len(at_cap) else math.nan
+        row["pct_cap_low"], row["pct_cap_high"] = ST.bootstrap_ci(at_cap)
+        row["arch"] = run_arch(run)
+        row["cap"] = run_config(run).get("max_steps")
+        rows.append(row)
+    return rows
 
 
 LABEL_OFFSETS = [(dx * r, dy * r) for r in (1, 2, 3, 4.5, 6, 8, 10, 13)
@@ -122,79 +165,136 @@ def place_labels(ax, points: Sequence[tuple[float, float]], texts: Sequence[str]
 
 
 def _new_figure(ncols: int, width: float = 10.0, height: float = 4.2) -> tuple[Any, list]:
+    fig = _blank_figure(width, height)
+    axes = [fig.add_subplot(1, ncols, i + 1) for i in range(ncols)]
+    return fig, axes
+
+
+def _blank_figure(width: float, height: float):
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
     fig = Figure(figsize=(width, height), dpi=DPI)
     FigureCanvasAgg(fig)
-    axes = [fig.add_subplot(1, ncols, i + 1) for i in range(ncols)]
-    return fig, axes
+    return fig
+
+
+def _save(fig, path: str | Path) -> Path:
+    fig.savefig(path)
+    return Path(path)
+
+
+def _finite(v: Any) -> bool:
+    return v is not None and isinstance(v, int | float) and math.isfinite(v)
 
 
 def _err(row: dict[str, Any], value: str, low: str, high: str) -> tuple[float, float]:
     v, lo, hi = row[value], row[low], row[high]
-    if any(x is None or not math.isfinite(x) for x in (v, lo, hi)):
+    if not all(_finite(x) for x in (v, lo, hi)):
         return 0.0, 0.0
     return max(0.0, v - lo), max(0.0, hi - v)
 
 
-def _no_data(ax, labels: Sequence[str]) -> None:
-    ax.text(0.5, 0.5, "no run in the registry labelled\n" + "\n".join(labels),
-            ha="center", va="center", transform=ax.transAxes, fontsize=9, color="0.4")
+def _no_data(ax, what: str) -> None:
+    ax.text(0.5, 0.5, f"no run in the registry with\n{what}", ha="center", va="center",
+            transform=ax.transAxes, fontsize=9, color="0.4")
     ax.set_xticks([])
     ax.set_yticks([])
 
 
 def _minor_tick(value: float, _pos: int) -> str:
     """Label the 2x and 5x minor ticks of a log axis (the others stay unlabelled)."""
+    if value <= 0:
+        return ""
     lead = value / 10 ** math.floor(math.log10(value) + 1e-9)
     return f"{value:g}" if round(lead) in (2, 5) else ""
 
 
-def _by_label(rows: Sequence[dict[str, Any]], labels: Sequence[str]) -> list[dict[str, Any]]:
-    """The first row of each label, in the order of ``labels`` (missing ones skipped)."""
-    out = []
-    for label in labels:
-        match = [r for r in rows if r["label"] == label]
-        if match:
-            out.append(match[0])
-    return out
+def _log_axis(axis) -> None:
+    """Plain numbers (1, 10, 100, and the 2x / 5x between) on a log-scaled axis."""
+    from matplotlib.ticker import FuncFormatter
+
+    axis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+    axis.set_minor_formatter(FuncFormatter(_minor_tick))
+
+
+def _score_axis(ax) -> None:
+    """Mean score on a log scale that keeps 0 (linear below 1), so runs that score tens
+    and runs that score thousands are both readable on one axis."""
+    ax.set_yscale("symlog", linthresh=1.0, linscale=0.4)
+    _log_axis(ax.yaxis)
+    ax.tick_params(axis="y", which="minor", labelsize=6)
+    ax.set_ylim(bottom=0)
 
 
 def _color(row: dict[str, Any]) -> str:
     return _RERANK_COLORS.get(row.get("rerank") or "", "#7f7f7f")
 
 
-def masking_effect(rows: Sequence[dict[str, Any]], path: Path) -> Path:
-    """Bars of mean score and % > 0 for the masking labels, with bootstrap CIs."""
-    picked = _by_label(rows, MASKING_LABELS)
-    fig, (ax_mean, ax_pct) = _new_figure(2)
-    panels = ((ax_mean, "mean", "ci_low", "ci_high", "Mean episode score"),
-              (ax_pct, "pct_pos", "pct_ci_low", "pct_ci_high", "Episodes with score > 0 (%)"))
-    for ax, key, lo, hi, title in panels:
-        if not picked:
-            _no_data(ax, MASKING_LABELS)
-            ax.set_title(title)
-            continue
+def _archs(rows: Iterable[dict[str, Any]]) -> list[str | None]:
+    present = {r.get("arch") for r in rows}
+    return [a for a in ARCH_ORDER if a in present] + sorted(
+        a for a in present if a not in ARCH_ORDER)
+
+
+def _pick(rows: Sequence[dict[str, Any]], arch: str | None, constraint: str, rerank: str,
+          H: int, K: int | None = None) -> dict[str, Any] | None:
+    """The run of ``arch`` with this configuration (the largest K when ``K`` is None;
+    the first such row when several)."""
+    match = [r for r in rows if r.get("arch") == arch and r.get("constraint") == constraint
+             and r.get("rerank") == rerank and r.get("H") == H and _finite(r.get("mean"))
+             and (K is None or r.get("K") == K)]
+    if not match:
+        return None
+    top = max(r["K"] or 0 for r in match)
+    return next(r for r in match if (r["K"] or 0) == top)
+
+
+# ---------------------------------------------------------------------------- masking
+def masking_figure(rows: Sequence[dict[str, Any]]):
+    """Bars of mean score (bootstrap CI) per masking configuration, one panel per
+    architecture; each bar's tick also gives its share of episodes at the cap."""
+    archs = [a for a in _archs(rows) if a is not None
+             and any(_pick(rows, a, c, rr, PAPER_H) for c, rr, _ in MASKING_ROLES)]
+    fig, axes = _new_figure(max(1, len(archs)), width=5.2 * max(1, len(archs)) + 0.6,
+                            height=4.4)
+    if not archs:
+        _no_data(axes[0], "a diffusion planner at H=8 (constraint none or mask,\n"
+                          "rerank heuristic or dqn)")
+    for ax, arch in zip(axes, archs, strict=False):
+        picked = [(text, _pick(rows, arch, c, rr, PAPER_H)) for c, rr, text in MASKING_ROLES]
         x = np.arange(len(picked))
-        values = [r[key] if r[key] is not None and math.isfinite(r[key]) else 0.0
-                  for r in picked]
-        errs = np.array([_err(r, key, lo, hi) for r in picked]).T
-        ax.bar(x, values, yerr=errs, capsize=5, color=[_color(r) for r in picked],
-               alpha=0.85, edgecolor="black", linewidth=0.6)
-        ticks = [f"{r['label']}\n" + (f"{v:.2f}" if key == "mean" else f"{v:.0f}%")
-                 for r, v in zip(picked, values, strict=True)]
-        ax.set_xticks(x, ticks, fontsize=8)
-        ax.set_title(title)
+        values = [r["mean"] if r else 0.0 for _, r in picked]
+        errs = np.array([_err(r, "mean", "ci_low", "ci_high") if r else (0.0, 0.0)
+                         for _, r in picked]).T
+        ax.bar(x, values, yerr=errs, capsize=5, alpha=0.85, edgecolor="black", linewidth=0.6,
+               color=[_color(r) if r else "white" for _, r in picked],
+               hatch=[("//" if r and r["constraint"] == "none" else "") for _, r in picked])
+        ticks = [f"{text}\n(not run)" if r is None else
+                 f"{text}\nmean {v:.3g}\n{r['pct_cap']:.0f}% at cap, n={r['episodes']}"
+                 for (text, r), v in zip(picked, values, strict=True)]
+        ax.set_xticks(x, ticks, fontsize=7)
+        found = [r for _, r in picked if r is not None]
+        same = [f"{k}={found[0][key]}" for k, key in (("K", "K"), ("cap", "cap"))
+                if len({r[key] for r in found}) == 1]
+        ax.set_title(arch_name(arch) + (f"  ({', '.join(same)})" if same else ""),
+                     fontsize=10)
+        ax.set_ylabel("mean episode score")
         ax.set_ylim(bottom=0)
         ax.grid(axis="y", alpha=0.3)
-    fig.suptitle("Effect of feasibility masking and reranking (error bars: 95% bootstrap CI)",
-                 fontsize=10)
+    fig.suptitle("Does the feasibility mask help, and does reranking by the DQN critic hurt?"
+                 f"\nmean episode score at H={PAPER_H} (95% bootstrap CI), each "
+                 "architecture on its own scale", fontsize=10)
     fig.tight_layout()
-    fig.savefig(path)
-    return path
+    return fig
 
 
+def masking_effect(rows: Sequence[dict[str, Any]], path: str | Path) -> Path:
+    """Draw ``masking_figure`` into ``path`` (a PNG); return the path."""
+    return _save(masking_figure(rows), path)
+
+
+# ---------------------------------------------------------------------------- frontier
 def pareto_front(xs: Sequence[float], ys: Sequence[float]) -> list[int]:
     """Indices of points no other point beats (x no larger and y no smaller, one strictly),
     sorted by x: lower x (latency) and higher y (quality) are better."""
@@ -208,112 +308,437 @@ def pareto_front(xs: Sequence[float], ys: Sequence[float]) -> list[int]:
     return sorted(front, key=lambda i: (pts[i][0], -pts[i][1]))
 
 
-def compute_frontier(rows: Sequence[dict[str, Any]], path: Path) -> Path:
-    """Mean score and % > 0 against ms/decision (log x), Pareto frontier dashed."""
-    usable = [r for r in rows
-              if r["ms_per_decision"] is not None and math.isfinite(r["ms_per_decision"])
-              and r["ms_per_decision"] > 0 and r["mean"] is not None
-              and math.isfinite(r["mean"])]
-    fig, (ax_mean, ax_pct) = _new_figure(2, width=11.0, height=4.6)
-    panels = ((ax_mean, "mean", "ci_low", "ci_high", "Mean episode score"),
-              (ax_pct, "pct_pos", "pct_ci_low", "pct_ci_high", "Episodes with score > 0 (%)"))
-    for ax, key, lo, hi, title in panels:
-        ax.set_title(title + " vs. latency")
-        if not usable:
-            _no_data(ax, ["(any eval run with decisions)"])
-            continue
-        ms = [r["ms_per_decision"] for r in usable]
-        ys = [r[key] for r in usable]
-        front = pareto_front(ms, ys)
-        # the frontier as a step line under the points: each frontier run is best until
-        # a faster one is no better
-        fx = [ms[i] for i in front]
-        fy = [ys[i] for i in front]
-        ax.step(fx, fy, where="post", color="#2ca02c", lw=2.2, alpha=0.8, zorder=2)
-        ax.plot(fx, fy, "o", ms=13, mfc="none", mec="#2ca02c", mew=1.5, zorder=2)
-        for r, x, y in zip(usable, ms, ys, strict=True):
-            marker = "x" if r.get("constraint") == "none" else "o"
-            hollow = r.get("arch", "v1") == "v1" and marker == "o"
-            ax.errorbar([x], [y], yerr=np.array([_err(r, key, lo, hi)]).T, fmt=marker,
-                        color=_color(r), capsize=4, markersize=7, zorder=3,
-                        mfc="white" if hollow else _color(r))
-        ax.set_xscale("log")
-        from matplotlib.ticker import FuncFormatter
-
-        ax.xaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
-        ax.xaxis.set_minor_formatter(FuncFormatter(_minor_tick))
-        ax.tick_params(axis="x", which="minor", labelsize=7)
-        ax.set_xlabel("ms per decision (log scale)")
-        ax.grid(alpha=0.3, which="both")
-        if len(usable) > 1:
-            span = max(ms) / min(ms)
-            ax.set_xlim(min(ms) / span ** 0.15, max(ms) * span ** 0.15)
-        lo_y, hi_y = ax.get_ylim()
-        ax.set_ylim(lo_y, hi_y + 0.12 * (hi_y - lo_y))  # headroom for labels at the top
-        place_labels(ax, list(zip(ms, ys, strict=True)), [FM.display_name(r) for r in usable])
-        reranks = sorted({r.get("rerank") or "" for r in usable})
-        from matplotlib.lines import Line2D
-
-        handles = [Line2D([], [], ls="-", lw=2.2, color="#2ca02c", label="Pareto frontier")]
-        handles += [Line2D([], [], ls="", marker="o", color=_RERANK_COLORS.get(rr, "#7f7f7f"),
-                           label=rr or "other") for rr in reranks]
-        archs = sorted({r.get("arch", "v1") for r in usable})
-        if len(archs) > 1:
-            handles += [Line2D([], [], ls="", marker="o", color="0.4", mfc="white",
-                               label="v1 (hollow)"),
-                        Line2D([], [], ls="", marker="o", color="0.4", label="v2 (filled)")]
-        ax.legend(handles=handles, loc="best", fontsize=7)
-    fig.suptitle("Compute-quality frontier (marker x: --constraint none, o: mask; "
-                 "error bars: 95% bootstrap CI)", fontsize=10)
-    fig.tight_layout()
-    fig.savefig(path)
-    return path
+def _frontier_usable(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Runs with a mean score and a positive ms/decision, by architecture then speed."""
+    usable = [r for r in rows if _finite(r["ms_per_decision"]) and r["ms_per_decision"] > 0
+              and _finite(r["mean"])]
+    order = {a: i for i, a in enumerate(_archs(usable))}
+    return sorted(usable, key=lambda r: (order[r.get("arch")], r["ms_per_decision"]))
 
 
-def k_scaling(rows: Sequence[dict[str, Any]], path: Path) -> Path:
-    """Mean score (bootstrap CI) and ms/decision against K for the Mask + Heur rows."""
-    picked = sorted((r for r in _by_label(rows, K_SCALING_LABELS) if r["K"] is not None),
-                    key=lambda r: r["K"])
-    fig, (ax_mean, ax_ms) = _new_figure(2)
-    ax_mean.set_title("Mean episode score vs. K")
-    ax_ms.set_title("ms per decision vs. K")
-    if not picked:
-        _no_data(ax_mean, K_SCALING_LABELS)
-        _no_data(ax_ms, K_SCALING_LABELS)
+def _marker(row: dict[str, Any]) -> tuple[str, str]:
+    """(marker, face colour): X unmasked, o masked, s no plan model; hollow for v1."""
+    color = _color(row)
+    if row.get("arch") is None:
+        return "s", color
+    marker = "X" if row.get("constraint") == "none" else "o"
+    return marker, ("white" if row.get("arch") == "maskgit" else color)
+
+
+def _frontier_panel(ax, usable: Sequence[dict[str, Any]], key: str, lo: str, hi: str) -> None:
+    ms = [r["ms_per_decision"] for r in usable]
+    ys = [r[key] if _finite(r[key]) else 0.0 for r in usable]
+    front = pareto_front(ms, ys)
+    fx, fy = [ms[i] for i in front], [ys[i] for i in front]
+    # the frontier as a step line under the points: each frontier run is best until a
+    # faster one is no better
+    ax.step(fx, fy, where="post", color=_FRONTIER_COLOR, lw=2.2, alpha=0.8, zorder=2)
+    ax.plot(fx, fy, "o", ms=14, mfc="none", mec=_FRONTIER_COLOR, mew=1.5, zorder=2)
+    for r, x, y in zip(usable, ms, ys, strict=True):
+        marker, face = _marker(r)
+        ax.errorbar([x], [y], yerr=np.array([_err(r, key, lo, hi)]).T, fmt=marker,
+                    color=_color(r), mfc=face, capsize=3, markersize=7, zorder=3, lw=1)
+    ax.set_xscale("log")
+    _log_axis(ax.xaxis)
+    ax.tick_params(axis="x", which="minor", labelsize=7)
+    ax.set_xlabel("ms per decision (log scale)")
+    ax.grid(alpha=0.3, which="both")
+    if len(usable) > 1:
+        span = max(ms) / min(ms)
+        ax.set_xlim(min(ms) / span ** 0.12, max(ms) * span ** 0.12)
     else:
+        ax.set_xlim(ms[0] / 2, ms[0] * 2)
+
+
+def _frontier_key(ax, usable: Sequence[dict[str, Any]], on_front: set[int]) -> None:
+    """The numbered runs as a small table (grouped by architecture), then the legend."""
+    from matplotlib.lines import Line2D
+
+    ax.axis("off")
+    lines: list[tuple[str, str]] = []  # (text, colour)
+    head = f"{'#':>2}  {'run':<26}{'mean':>7}{'cap %':>6}{'ms':>6}"
+    arch = object()
+    for i, r in enumerate(usable):
+        if r.get("arch") != arch:
+            arch = r.get("arch")
+            lines.append((arch_name(arch), "black"))
+        name = FM.display_name(r)
+        name = name if len(name) <= 25 else name[:24] + "…"
+        star = "*" if i in on_front else " "
+        lines.append((f"{i + 1:>2}{star} {name:<26}{r['mean']:>7.1f}"
+                      f"{r['pct_cap']:>6.0f}{r['ms_per_decision']:>6.3g}", _color(r)))
+    ax.text(0.0, 1.0, head, transform=ax.transAxes, family="monospace", fontsize=6.5,
+            va="top", fontweight="bold")
+    step = min(0.045, 0.62 / max(1, len(lines)))
+    for j, (text, color) in enumerate(lines):
+        ax.text(0.0, 1.0 - (j + 1.3) * step, text, transform=ax.transAxes, va="top",
+                family="monospace", fontsize=6.5, color=color,
+                fontweight="bold" if color == "black" else "normal")
+    reranks = sorted({r.get("rerank") or "" for r in usable})
+    handles = [Line2D([], [], ls="-", lw=2.2, color=_FRONTIER_COLOR,
+                      label="Pareto frontier (* in the key)")]
+    handles += [Line2D([], [], ls="", marker="o", color=_RERANK_COLORS.get(rr, "#7f7f7f"),
+                       label=f"rerank {rr}" if rr in _RERANK_COLORS else (rr or "other"))
+                for rr in reranks]
+    archs = _archs(usable)
+    if "maskgit" in archs:
+        handles.append(Line2D([], [], ls="", marker="o", color="0.3", mfc="white",
+                              label=f"hollow: {arch_name('maskgit')}"))
+    if "causal" in archs:
+        handles.append(Line2D([], [], ls="", marker="o", color="0.3",
+                              label=f"filled: {arch_name('causal')}"))
+    if any(r.get("constraint") == "none" for r in usable):
+        handles.append(Line2D([], [], ls="", marker="X", color="0.3", mfc="white",
+                              label="X: --constraint none"))
+    ax.legend(handles=handles, loc="lower left", fontsize=6.5, frameon=False,
+              bbox_to_anchor=(0.0, 0.0), ncol=2)
+
+
+def frontier_figure(rows: Sequence[dict[str, Any]]):
+    """Mean score (log) and % of episodes at the cap against ms per decision (log), the
+    Pareto frontier of each; numbered points, a key naming them."""
+    usable = _frontier_usable(rows)
+    fig = _blank_figure(15.0, 5.6)
+    grid = fig.add_gridspec(1, 3, width_ratios=(1.0, 1.0, 0.92))
+    ax_mean, ax_cap, ax_key = (fig.add_subplot(grid[0, i]) for i in range(3))
+    ax_mean.set_title("Mean episode score (log scale)", fontsize=10)
+    caps = sorted({r["cap"] for r in usable if r.get("cap") is not None})
+    cap_text = "/".join(str(c) for c in caps) or "the"
+    ax_cap.set_title(f"Episodes that reach the {cap_text}-placement cap (%)", fontsize=10)
+    if not usable:
+        for ax in (ax_mean, ax_cap):
+            _no_data(ax, "decisions (any eval run)")
+        ax_key.axis("off")
+    else:
+        _frontier_panel(ax_mean, usable, "mean", "ci_low", "ci_high")
+        _score_axis(ax_mean)
+        top = max(max(r["ci_high"] if _finite(r["ci_high"]) else r["mean"] for r in usable),
+                  1.0)
+        ax_mean.set_ylim(0, top * 2.5)
+        _frontier_panel(ax_cap, usable, "pct_cap", "pct_cap_low", "pct_cap_high")
+        ax_cap.set_ylim(-4, 108)
+        numbers = [str(i + 1) for i in range(len(usable))]
+        for ax, key in ((ax_mean, "mean"), (ax_cap, "pct_cap")):
+            ys = [r[key] if _finite(r[key]) else 0.0 for r in usable]
+            place_labels(ax, list(zip([r["ms_per_decision"] for r in usable], ys,
+                                      strict=True)), numbers, fontsize=7)
+        ms = [r["ms_per_decision"] for r in usable]
+        on_front = set(pareto_front(ms, [r["mean"] for r in usable]))
+        _frontier_key(ax_key, usable, on_front)
+    fig.suptitle("Which settings buy the most score per millisecond of planning? "
+                 "(error bars: 95% bootstrap CI over episodes)", fontsize=11)
+    fig.tight_layout()
+    return fig
+
+
+def compute_frontier(rows: Sequence[dict[str, Any]], path: str | Path) -> Path:
+    """Draw ``frontier_figure`` into ``path`` (a PNG); return the path."""
+    return _save(frontier_figure(rows), path)
+
+
+# ---------------------------------------------------------------------------- K scaling
+def k_scaling_figure(rows: Sequence[dict[str, Any]]):
+    """Mean score (bootstrap CI) and ms/decision against K for Mask + heuristic at H=8,
+    one line per architecture."""
+    fig, (ax_mean, ax_ms) = _new_figure(2, width=10.5, height=4.4)
+    ax_mean.set_title("Mean episode score (log scale)", fontsize=10)
+    ax_ms.set_title("ms per decision (log scale)", fontsize=10)
+    series = []
+    for arch in _archs(rows):
+        if arch is None:
+            continue
+        ks = sorted({r["K"] for r in rows if r.get("arch") == arch and r.get("K")})
+        picked = [p for p in (_pick(rows, arch, "mask", "heuristic", PAPER_H, k) for k in ks)
+                  if p is not None]
+        if len(picked) >= 2:
+            series.append((arch, picked))
+    if not series:
+        _no_data(ax_mean, f"constraint mask, rerank heuristic, H={PAPER_H}\nat two K or more")
+        _no_data(ax_ms, f"constraint mask, rerank heuristic, H={PAPER_H}\nat two K or more")
+    every_k: set[int] = set()
+    for arch, picked in series:
         ks = [r["K"] for r in picked]
-        means = [r["mean"] for r in picked]
+        every_k |= set(ks)
+        style = dict(mfc="white") if arch == "maskgit" else {}
+        name = arch_name(arch)
         errs = np.array([_err(r, "mean", "ci_low", "ci_high") for r in picked]).T
-        ax_mean.errorbar(ks, means, yerr=errs, fmt="o-", capsize=5, color="#1f77b4")
-        for k, m, r in zip(ks, means, picked, strict=True):
-            ax_mean.annotate(f"{m:.2f}\n(lat-norm {FM.fmt_number(r['lat_norm'], 3)})", (k, m),
-                             xytext=(6, -4), textcoords="offset points", fontsize=7)
-        ax_ms.plot(ks, [r["ms_per_decision"] for r in picked], "s-", color="#ff7f0e")
+        line = "--" if arch == "maskgit" else "-"
+        ax_mean.errorbar(ks, [r["mean"] for r in picked], yerr=errs, fmt="o", ls=line,
+                         capsize=4, color="#1f77b4", label=name, ms=7, **style)
+        ax_ms.plot(ks, [r["ms_per_decision"] for r in picked], marker="s", ls=line,
+                   color="#ff7f0e", label=name, ms=7, **style)
+        for r in picked:
+            ax_mean.annotate(f"{r['mean']:.3g}", (r["K"], r["mean"]), xytext=(6, 4),
+                             textcoords="offset points", fontsize=7)
+            ax_ms.annotate(f"{r['ms_per_decision']:.3g}", (r["K"], r["ms_per_decision"]),
+                           xytext=(6, 4), textcoords="offset points", fontsize=7)
+    if series:
         for ax in (ax_mean, ax_ms):
             ax.set_xscale("log", base=2)
-            ax.set_xticks(ks, [str(k) for k in ks])
+            ax.set_xticks(sorted(every_k), [str(k) for k in sorted(every_k)])
             ax.minorticks_off()
             ax.set_xlabel("K (candidates per decision)")
             ax.grid(alpha=0.3)
-        ax_ms.set_ylim(bottom=0)
-    fig.suptitle("Compute scaling, Mask + Heur at H=8 (error bars: 95% bootstrap CI)",
+            ax.legend(fontsize=8, loc="best")
+        _score_axis(ax_mean)
+        ax_mean.set_ylim(0, max(r["ci_high"] if _finite(r["ci_high"]) else r["mean"]
+                                for _, p in series for r in p) * 2.0)
+        ax_ms.set_yscale("log")
+        _log_axis(ax_ms.yaxis)
+        ax_ms.tick_params(axis="y", which="minor", labelsize=6)
+        ax_ms.margins(y=0.15)
+    fig.suptitle("Do more candidates (K) buy more score, and what do they cost? "
+                 f"\nMask + heuristic at H={PAPER_H} (error bars: 95% bootstrap CI)",
                  fontsize=10)
     fig.tight_layout()
-    fig.savefig(path)
-    return path
+    return fig
+
+
+def k_scaling(rows: Sequence[dict[str, Any]], path: str | Path) -> Path:
+    """Draw ``k_scaling_figure`` into ``path`` (a PNG); return the path."""
+    return _save(k_scaling_figure(rows), path)
 
 
 def write_figures(registry: Registry, runs: Sequence[dict[str, Any]],
                   out_dir: str | Path) -> list[Path]:
-    """Write the three PNGs into ``out_dir`` (created if missing); return their paths."""
+    """Write the three PNGs into ``out_dir`` (created if missing), and the training curves
+    when the registry holds training runs with metrics; return their paths."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rows = figure_rows(registry, runs)
-    return [
+    paths = [
         masking_effect(rows, out / FIGURE_NAMES[0]),
         compute_frontier(rows, out / FIGURE_NAMES[1]),
         k_scaling(rows, out / FIGURE_NAMES[2]),
     ]
+    curves = registry_curves(registry)
+    if curves:
+        paths.append(training_curves(curves, out / TRAINING_FIGURE))
+    return paths
+
+
+# ---------------------------------------------------------------------------- training curves
+TRAINING_COMMANDS = {"train-denoiser": "denoiser", "train-dqn": "dqn"}
+"""Training commands whose runs have curves, and the kind of checkpoint each makes."""
+X_LABELS = {"denoiser": "epoch", "dqn": "transitions (placements, all training games)"}
+ROW_TITLES = {
+    "denoiser": "Plan models: does held-out loss fall and first-action accuracy rise?",
+    "dqn": "DQN critic: does the TD loss settle, and do its training games last longer?",
+}
+CURVE_KEYS: dict[str, dict[str, tuple[str, str, str]]] = {
+    "denoiser": {
+        "train_loss": ("loss", "-", "train loss"),
+        "val_loss": ("loss", "--", "held-out loss"),
+        "val_first_nll": ("loss", ":", "held-out first-action NLL"),
+        "val_first_accuracy": ("accuracy", "-", "top-1, masked"),
+        "val_first_acc_masked": ("accuracy", "-", "top-1, masked"),
+        "val_first_accuracy_unmasked": ("accuracy", ":", "top-1, unmasked"),
+        "val_first_acc": ("accuracy", ":", "top-1, unmasked"),
+        "val_first_top5": ("accuracy", "--", "top-5, masked"),
+        "val_first_top10": ("accuracy", "-.", "top-10, masked"),
+    },
+    "dqn": {
+        "loss": ("td", "-", "TD loss (Huber)"),
+        "q_mean": ("q", "-", "mean Q(s, a) of the trained batches"),
+        "episode_score": ("score", "-", "mean score"),
+        "episode_length": ("length", "-", "mean placements"),
+    },
+}
+"""key -> (panel, line style, legend text) of each kind's known metrics."""
+PANEL_TITLES = {
+    "loss": "Loss (lower is better)",
+    "accuracy": "Held-out first-action accuracy",
+    "td": "TD loss of the updates",
+    "q": "Critic's value: mean Q(s, a)",
+    "score": "Return: training games' mean score",
+    "length": "Training games' mean length (placements)",
+}
+BOOKKEEPING = {"seconds", "epoch", "lr", "epsilon", "episodes", "updates", "transitions",
+               "recent_score", "recent_length", "val_first_top1"}
+"""Metrics not drawn: clocks, schedules, counters, and top-1 (the masked accuracy again)."""
+
+
+@dataclass
+class Curves:
+    """One training run's metrics: ``series[key]`` is a list of (step, value)."""
+
+    name: str
+    kind: str
+    series: dict[str, list[tuple[float, float]]] = field(default_factory=dict)
+    sha256: str | None = None
+
+
+def _shipped_names() -> dict[str, str]:
+    """sha256 -> display name of every shipped checkpoint (from its sidecar)."""
+    out = {}
+    for table in (W.DENOISERS, W.CRITICS):
+        for name, path in table.items():
+            sidecar = _read_sidecar(path)
+            if sidecar.get("sha256"):
+                out[sidecar["sha256"]] = f"shipped {name} ({path.name})"
+    return out
+
+
+def _read_sidecar(path: Path) -> dict[str, Any]:
+    try:
+        data = json.loads(Path(path).with_suffix(".json").read_text())
+    except (OSError, ValueError):
+        return {}
+    return data if isinstance(data, dict) else {}
+
+
+def registry_curves(registry: Registry, run_ids: Sequence[str] = ()) -> list[Curves]:
+    """The curves of training runs: ``run_ids`` (each must be a train-denoiser or
+    train-dqn run), else every training run with metrics, oldest first. A run whose
+    checkpoint has a shipped file's sha256 is named after it."""
+    if run_ids:
+        runs = []
+        for rid in run_ids:
+            run = registry.get_run(rid)
+            if run is None:
+                raise UserError(f"no training run with id {rid!r} in {registry.path}")
+            if run["command"] not in TRAINING_COMMANDS:
+                raise UserError(f"run {rid} is a {run['command']} run, not a training run "
+                                f"({', '.join(TRAINING_COMMANDS)})")
+            runs.append(run)
+    else:
+        runs = [r for r in registry.runs() if r["command"] in TRAINING_COMMANDS]
+    shipped = _shipped_names()
+    out = []
+    for run in runs:
+        curves = Curves(run["run_id"], TRAINING_COMMANDS[run["command"]])
+        for m in registry.db.query("SELECT step, key, value FROM metrics WHERE run_id = ? "
+                                   "ORDER BY step, rowid", [run["run_id"]]):
+            curves.series.setdefault(m["key"], []).append((float(m["step"]), m["value"]))
+        if not curves.series:
+            if run_ids:
+                raise UserError(f"training run {run['run_id']} has no metrics in "
+                                f"{registry.path}")
+            continue
+        digests = [a["sha256"] for a in registry.db.query(
+            "SELECT sha256 FROM artifacts WHERE run_id = ? AND kind = ?",
+            [run["run_id"], curves.kind])]
+        curves.sha256 = digests[-1] if digests else None
+        if curves.sha256 in shipped:
+            curves.name = f"{shipped[curves.sha256]}: run {run['run_id']}"
+        out.append(curves)
+    return out
+
+
+def shipped_curves(skip_sha256: Iterable[str | None] = ()) -> list[Curves]:
+    """The shipped checkpoints' curves from their JSON sidecars: a denoiser's ``history``
+    (one row per epoch), a critic's ``history`` where it has one, else its final
+    ``metrics`` (one point). Checkpoints whose sha256 is in ``skip_sha256`` are left out
+    (their run's full curves come from a registry)."""
+    skip = set(skip_sha256)
+    out = []
+    for kind, table in (("denoiser", W.DENOISERS), ("dqn", W.CRITICS)):
+        for name, path in table.items():
+            sidecar = _read_sidecar(path)
+            if not sidecar or sidecar.get("sha256") in skip:
+                continue
+            curves = Curves(f"shipped {name} ({path.name})", kind, sha256=sidecar.get("sha256"))
+            history = sidecar.get("history")
+            if not isinstance(history, list):
+                final = sidecar.get("metrics")
+                history = [final] if isinstance(final, dict) else []
+                if history:
+                    curves.name += ": final interval only"
+            x_key = "epoch" if kind == "denoiser" else "transitions"
+            for i, row in enumerate(history):
+                x = float(row.get(x_key, i + 1))
+                for key, value in row.items():
+                    if key != x_key and isinstance(value, int | float):
+                        curves.series.setdefault(key, []).append((x, float(value)))
+            if curves.series:
+                out.append(curves)
+    return out
+
+
+def _panels(kind: str, curves: Sequence[Curves]) -> list[str]:
+    """The panels of one kind's row: the known ones that have data, then one per unknown
+    metric (anything a newer trainer records is drawn, not dropped)."""
+    known = CURVE_KEYS[kind]
+    keys = {k for c in curves for k in c.series if k not in BOOKKEEPING}
+    panels = list(dict.fromkeys(known[k][0] for k in known if k in keys))
+    return panels + sorted(k for k in keys if k not in known)
+
+
+def training_figure(curves: Sequence[Curves]):
+    """One row of panels per kind of checkpoint (plan models, critic): one colour per run
+    (the row's legend), one line style per metric (each panel's legend)."""
+    import matplotlib
+    from matplotlib.lines import Line2D
+    from matplotlib.ticker import FuncFormatter, PercentFormatter
+
+    kinds = [k for k in ("denoiser", "dqn") if any(c.kind == k for c in curves)]
+    if not kinds:
+        raise UserError("no training run with metrics to draw")
+    rows = [(k, _panels(k, [c for c in curves if c.kind == k])) for k in kinds]
+    fig = _blank_figure(15.0, 4.3 * len(rows) + 0.5)
+    fig.set_layout_engine("constrained")
+    subfigs = fig.subfigures(len(rows), 1) if len(rows) > 1 else [fig.subfigures(1, 1)]
+    palette = matplotlib.colormaps["tab10"].colors
+    colors = {id(c): palette[i % len(palette)] for i, c in enumerate(curves)}
+    for sub, (kind, panels) in zip(subfigs, rows, strict=True):
+        mine = [c for c in curves if c.kind == kind]
+        known = CURVE_KEYS[kind]
+        sub.suptitle(ROW_TITLES[kind], fontsize=10, fontweight="bold")
+        axes = sub.subplots(1, len(panels), squeeze=False)[0]
+        for ax, panel in zip(axes, panels, strict=True):
+            styles: dict[str, str] = {}
+            for c in mine:
+                order = [k for k in known if k in c.series] + sorted(
+                    k for k in c.series if k not in known)
+                for key, pts in ((k, c.series[k]) for k in order):
+                    where, style, text = known.get(key, (key, "-", key))
+                    if where != panel or key in BOOKKEEPING:
+                        continue
+                    styles.setdefault(text, style)
+                    xs, ys = zip(*pts, strict=True)
+                    ax.plot(xs, ys, ls=style, color=colors[id(c)], lw=1.4,
+                            marker="o" if len(pts) <= 30 else None, ms=3.5)
+            ax.set_title(PANEL_TITLES.get(panel, panel), fontsize=9)
+            ax.set_xlabel(X_LABELS[kind], fontsize=8)
+            ax.tick_params(labelsize=7)
+            ax.grid(alpha=0.3)
+            if all(len(c.series.get(k, ())) <= 1 for c in mine for k in c.series):
+                ax.set_xlim(left=0)  # a final value alone: where it lies in training
+            if kind == "dqn":
+                ax.xaxis.set_major_formatter(FuncFormatter(
+                    lambda v, _: f"{v / 1000:g}k" if v else "0"))
+            if panel == "accuracy":
+                ax.yaxis.set_major_formatter(PercentFormatter(1.0, decimals=0))
+            if len(styles) > 1:
+                ax.legend(handles=[Line2D([], [], ls=st, color="0.35", label=text)
+                                   for text, st in styles.items()], fontsize=7, loc="best")
+        sub.legend(handles=[Line2D([], [], color=colors[id(c)], marker="o", ms=4,
+                                   label=c.name) for c in mine],
+                   loc="outside lower center", ncol=min(3, len(mine)), fontsize=7.5,
+                   frameon=False)
+    fig.suptitle("Did training converge? Learning curves of the plan models and the critic",
+                 fontsize=11)
+    return fig
+
+
+def training_curves(curves: Sequence[Curves], path: str | Path) -> Path:
+    """Draw ``training_figure`` into ``path`` (a PNG); return the path."""
+    return _save(training_figure(curves), path)
+
+
+def write_training_curves(path: str | Path, registry: Registry | None = None,
+                          run_ids: Sequence[str] = (), shipped: bool = False) -> Path:
+    """``report --training-curves``: the registry's training runs (``run_ids``, else all
+    with metrics) and, with ``shipped``, the shipped checkpoints' sidecars (a registry run
+    of a shipped checkpoint replaces its sidecar)."""
+    curves = registry_curves(registry, run_ids) if registry is not None else []
+    if shipped:
+        curves = curves + shipped_curves(c.sha256 for c in curves)
+    if not curves:
+        where = f" in {registry.path}" if registry is not None else ""
+        raise UserError(f"no training run with metrics{where}; train with `difftetris "
+                        "train-denoiser` or `train-dqn`, or add --shipped")
+    return training_curves(curves, path)
 
 
 # ---------------------------------------------------------------------------- episode GIF

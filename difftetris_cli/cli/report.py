@@ -49,14 +49,26 @@ def report_cmd(
     label: list[str] = typer.Option(None, "--label", help="Report the latest complete run "
                                     "of this label (repeatable)."),
     run: list[str] = typer.Option(None, "--run", help="Report this eval run, whatever its "
-                                  "status (repeatable)."),
+                                  "status (repeatable); with --training-curves, draw this "
+                                  "training run."),
     all_runs: bool = typer.Option(False, "--all", help="Every complete eval run, not only "
                                   "the latest of each label."),
     compare_paper: bool = typer.Option(False, "--compare-paper", help="Add the paper's "
                                        "published Table 1 figures beside ours."),
     out: str = typer.Option(None, help="Write the table to this file instead of stdout."),
-    figures: str = typer.Option(None, help="Also write the three figures (PNG) into this "
-                                "folder (created if missing)."),
+    figures: str = typer.Option(None, help="Also write the figures (PNG) into this folder "
+                                "(created if missing): masking effect, compute frontier, K "
+                                "scaling, and the training curves when --db holds training "
+                                "runs with metrics."),
+    training_curves: str = typer.Option(None, "--training-curves", help="Instead of the "
+                                        "table, draw the learning curves of training runs "
+                                        "(train-denoiser, train-dqn) into this image (.png, "
+                                        ".svg or .pdf): the runs named by --run, else every "
+                                        "one in --db with metrics."),
+    shipped: bool = typer.Option(False, "--shipped", help="With --training-curves: add the "
+                                 "shipped checkpoints' curves from their JSON sidecars (then "
+                                 "--db may be missing; a run in --db that trained a shipped "
+                                 "checkpoint stands in for its sidecar)."),
 ) -> None:
     """The paper's Table 1 from the registry: one row per eval run (DESIGN §8).
 
@@ -66,6 +78,18 @@ def report_cmd(
     from ..analysis import formats as FM
     from ..analysis import table as TB
 
+    if training_curves is not None:
+        given = [flag for flag, on in (("--label", label), ("--all", all_runs),
+                                       ("--compare-paper", compare_paper), ("--out", out),
+                                       ("--figures", figures),
+                                       ("--format", format != FORMATS[0])) if on]
+        if given:
+            raise UserError(f"--training-curves draws training runs and prints no table; it "
+                            f"takes --db, --run and --shipped only (got {', '.join(given)})")
+        _draw_training_curves(training_curves, db, run or (), shipped)
+        return
+    if shipped:
+        raise UserError("--shipped goes with --training-curves")
     _choice("--format", format, FM.FORMATS)
     if out is not None:
         _check_out_path(out)
@@ -85,6 +109,25 @@ def report_cmd(
     finally:
         registry.close()
     _emit(FM.format_table(rows, format, compare_paper=compare_paper), out)
+
+
+def _draw_training_curves(out: str, db: str, run_ids: list[str], shipped: bool) -> None:
+    """``report --training-curves OUT``: check the path, open --db unless only the shipped
+    sidecars are asked for and it is missing, draw."""
+    from ..analysis.figures import write_training_curves
+
+    path = Path(out)
+    if path.suffix.lower() not in (".png", ".svg", ".pdf"):
+        raise UserError(f"--training-curves {path} must end in .png, .svg or .pdf")
+    if path.is_dir() or not path.parent.exists():
+        raise UserError(f"--training-curves {path}: give a file in a folder that exists")
+    registry = None if shipped and not run_ids and not Path(db).exists() else _open(db)
+    try:
+        write_training_curves(path, registry, run_ids, shipped)
+    finally:
+        if registry is not None:
+            registry.close()
+    typer.echo(f"wrote {path}", err=True)
 
 
 # ============================================================================ regret
