@@ -11,8 +11,8 @@ import typer
 from ..benchmarking.bench import BenchConfig
 from ..planning.architectures import ALL_RERANKS
 from ..planning.base import CONSTRAINTS
-from ..planning.causal.arch import TAILS
-from ..planning.maskgit.arch import PRECISIONS, RERANKS
+from ..planning.causal.spec import TAILS
+from ..planning.maskgit.spec import PRECISIONS, RERANKS
 from .app import DEVICE_HELP, app
 
 _B = BenchConfig()

@@ -19,8 +19,8 @@ from ..evaluation.config import BACKENDS, PLANNERS, EvalConfig
 from ..game.expert import EXPERT_EVALS
 from ..planning.architectures import ALL_RERANKS
 from ..planning.base import CONSTRAINTS
-from ..planning.causal.arch import TAILS
-from ..planning.maskgit.arch import PRECISIONS, RERANKS
+from ..planning.causal.spec import TAILS
+from ..planning.maskgit.spec import PRECISIONS, RERANKS
 from .app import DB_HELP, DEFAULT_DB, DEVICE_HELP, _choice, app
 
 _E = EvalConfig()
@@ -129,11 +129,8 @@ def _stored_config(db: str, run_id: str) -> dict[str, Any]:
     """The run's config as the registry holds it (a resumed run's, not the flags')."""
     from ..runs.registry import Registry
 
-    registry = Registry(db, create=False)
-    try:
+    with Registry(db, create=False) as registry:
         run = registry.get_run(run_id) or {}
-    finally:
-        registry.close()
     return json.loads(run.get("config") or "{}")
 
 

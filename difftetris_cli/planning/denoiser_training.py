@@ -18,12 +18,13 @@ from typing import Any
 import numpy as np
 
 from ..errors import OptionError, check_choice, check_float, check_int
-from .architectures import ARCH_NAMES, architecture
 from .device import DEFAULT_DEVICE, DEVICES
 
 
 def _default_model() -> Any:
-    return architecture("maskgit").model_config()()
+    from .maskgit.model import DenoiserConfig
+
+    return DenoiserConfig()
 
 
 @dataclass
@@ -34,7 +35,8 @@ class DenoiserTrainConfig:
     data: str = "data/teacher.npz"
     out: str = "data/denoiser.safetensors"
     arch: str = "maskgit"
-    """The architecture (``planning.architectures``; the shipped names v1 and v2 name theirs)."""
+    """The architecture (``planning.architectures``; the shipped names v1 and v2 name theirs;
+    checked by ``architectures.architecture``, which ``train-denoiser`` asks first)."""
     epochs: int = 10
     batch_size: int = 256
     lr: float = 3e-4
@@ -56,7 +58,6 @@ class DenoiserTrainConfig:
 
     def validate(self) -> None:
         """One ``OptionError`` per bad option (before any file or run row is written)."""
-        check_choice("arch", self.arch, ARCH_NAMES)
         for name in ("epochs", "batch_size"):
             check_int(name, getattr(self, name), 1, 2**31 - 1)
         check_int("warmup_steps", self.warmup_steps, 0, 2**31 - 1)

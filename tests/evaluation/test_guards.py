@@ -8,7 +8,6 @@ import sqlite3
 
 import numpy as np
 import pytest
-import torch
 
 from difftetris_cli.evaluation.config import EvalConfig
 from difftetris_cli.evaluation.episode import play_episode
@@ -16,7 +15,6 @@ from difftetris_cli.game import engine as T
 from difftetris_cli.planning.base import PlanState
 from difftetris_cli.planning.critic import NO_MOVE_VALUE
 from difftetris_cli.planning.maskgit.inference import DenoiserRunner
-from difftetris_cli.planning.maskgit.model import DenoiserConfig, PlanDenoiser
 from difftetris_cli.planning.maskgit.planner import (
     Candidates,
     DiffusionPlanner,
@@ -29,10 +27,8 @@ from difftetris_cli.runs.registry import Registry
 
 
 @pytest.fixture(scope="module")
-def model() -> PlanDenoiser:
-    torch.manual_seed(3)
-    return PlanDenoiser(DenoiserConfig(horizon=4, d_model=32, n_layers=1, n_heads=2,
-                                       d_ff=64)).eval()
+def model(tiny_maskgit):
+    return tiny_maskgit
 
 
 # ---------------------------------------------------------------------------- hybrid pool

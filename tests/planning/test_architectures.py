@@ -133,12 +133,17 @@ def test_a_stored_config_without_arch_loads_with_it(tmp_path):
 
 
 def test_train_denoiser_takes_architecture_and_shipped_names(tmp_path):
-    from difftetris_cli.planning.denoiser_training import DenoiserTrainConfig
-
     for name in ("maskgit", "causal", "v1", "v2"):
-        DenoiserTrainConfig(arch=name).validate()
+        assert A.architecture(name).name in ("maskgit", "causal")
     with pytest.raises(OptionError, match="arch"):
-        DenoiserTrainConfig(arch="v3").validate()
+        A.architecture("v3")
+
+
+def test_train_denoiser_refuses_an_unknown_arch_before_any_write(tmp_path, capsys, dataset):
+    db = tmp_path / "runs.db"
+    code, _, err = run_cli(["train-denoiser", "--arch", "v3", "--data", str(dataset),
+                            "--out", str(tmp_path / "o.safetensors"), "--db", str(db)], capsys)
+    assert code == 2 and "--arch" in err and not db.exists()
 
 
 def test_init_of_another_architecture_is_refused_before_any_write(tmp_path, capsys, dataset):

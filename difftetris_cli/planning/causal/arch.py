@@ -14,21 +14,15 @@ from typing import Any
 
 from ...errors import check_choice, check_float, check_int
 from ..base import Architecture
-
-CHECKPOINT_FORMAT = "difftetris-denoiser-v2"
-"""The ``format`` entry of a causal checkpoint (the maskgit loader refuses it)."""
-RERANKS = ("heuristic", "dqn", "hybrid", "eltetris", "mpc")
-"""Its reranks: DESIGN §6's three, El-Tetris' evaluation at the leaf, and the MPC value."""
-TAILS = ("survival", "leaf")
-"""How the imagined tail enters a candidate's value. ``survival`` (the default): the value
-is the known prefix's leaf score minus the death penalty times the share of futures in
-which the greedy tail dies; ``leaf``: the score of the board at the end of the tail."""
-DEFAULT_FUTURES = 1
-"""One imagined future: the speed target at K=64, H=8 holds with it (docs/reproduction.md)."""
-DEFAULT_TAIL = "survival"
-DEFAULT_GAMMA = 0.9
-"""MPC discount: the shipped critic's training gamma."""
-MAX_FUTURES = 64
+from .spec import (
+    CHECKPOINT_FORMAT,
+    DEFAULT_FUTURES,
+    DEFAULT_GAMMA,
+    DEFAULT_TAIL,
+    MAX_FUTURES,
+    RERANKS,
+    TAILS,
+)
 
 
 @dataclass

@@ -36,7 +36,7 @@ from torch import nn
 
 from ...game import engine as T
 from ..checkpoints import check_format, load_weights, parse_config, read_metadata, save_checkpoint
-from .arch import CHECKPOINT_FORMAT
+from .spec import CHECKPOINT_FORMAT
 
 BOS = T.N_ACTIONS
 """``prev_emb`` index of the token before the first placement (there is no a_0)."""

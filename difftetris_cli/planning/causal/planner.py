@@ -39,15 +39,15 @@ from ..base import CRITIC_RERANKS, Decision, PlanState, decision_regret, zscore
 from ..critic import NO_MOVE_VALUE
 from ..scoring import mpc_values, replay
 from ..timing import NO_TIMER, NullTimer, StageTimer
-from .arch import (
+from .model import PlanModelV2
+from .sampler import sample_plans_v2
+from .spec import (
     DEFAULT_FUTURES,
     DEFAULT_GAMMA,
     DEFAULT_TAIL,
     RERANKS,
     TAILS,
 )
-from .model import PlanModelV2
-from .sampler import sample_plans_v2
 
 SEED_SALT = 2
 """The planner's generator is ``default_rng([seed, episode, SEED_SALT])`` (v1 uses 1)."""

@@ -14,13 +14,7 @@ from typing import Any
 
 from ...errors import check_choice, check_int
 from ..base import Architecture
-
-CHECKPOINT_FORMAT = "difftetris-denoiser-v1"
-"""The ``format`` entry of a maskgit checkpoint."""
-PRECISIONS = ("fp32", "bf16")
-"""``--precision``: fp32 (the reference) or bf16 weights and activations."""
-RERANKS = ("heuristic", "dqn", "hybrid")
-"""The reranks of DESIGN §6."""
+from .spec import CHECKPOINT_FORMAT, PRECISIONS, RERANKS
 
 
 @dataclass

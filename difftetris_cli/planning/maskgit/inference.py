@@ -30,8 +30,8 @@ from ...game import engine as T
 from ..base import PlanningError
 from ..device import module_device
 from ..timing import NO_TIMER, NullTimer, StageTimer
-from .arch import PRECISIONS
 from .model import ROT_MASK, X_MASK, PlanDenoiser
+from .spec import PRECISIONS
 
 # ---------------------------------------------------------------------------- inference copies
 FP32_IN_BF16 = ("ln_f.", "rot_head.", "x_head.")

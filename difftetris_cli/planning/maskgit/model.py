@@ -25,7 +25,7 @@ from torch import nn
 
 from ..base import PlanningError
 from ..checkpoints import check_format, load_weights, parse_config, read_metadata, save_checkpoint
-from .arch import CHECKPOINT_FORMAT
+from .spec import CHECKPOINT_FORMAT
 
 ROT_MASK = 4
 X_MASK = 10

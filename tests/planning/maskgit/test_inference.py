@@ -35,14 +35,9 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")
-def model() -> PlanDenoiser:
-    torch.manual_seed(0)
-    m = PlanDenoiser(SMALL).eval()
-    # a slightly peaked model, so that candidates share prefixes (as a trained one does)
-    with torch.no_grad():
-        m.rot_head.weight.mul_(8.0)
-        m.x_head.weight.mul_(8.0)
-    return m
+def model(peaked_maskgit):
+    return peaked_maskgit
+
 
 
 def a_state(seed: int = 3, placements: int = 12) -> PlanState:

@@ -31,9 +31,8 @@ from difftetris_cli.planning.maskgit.planner import (
 
 
 @pytest.fixture(scope="module")
-def model() -> PlanDenoiser:
-    torch.manual_seed(0)
-    return PlanDenoiser(DenoiserConfig(horizon=8)).eval()
+def model(maskgit_model):
+    return maskgit_model
 
 
 def random_states(n: int, seed: int) -> list[PlanState]:
