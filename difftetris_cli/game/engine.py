@@ -8,10 +8,20 @@ row (bit ``c`` is column ``c``); the planner's hot loop stays in that form, and
 
 Action id ``a = r * 10 + x``: rotation ``r`` (see ``ROTATIONS``), left column
 ``x`` of the piece's bounding box.
+
+The rules live here once: ``play_step`` is one placement on B boards (feasibility, drop,
+clear, points, game over including "the next piece has no feasible action", step count
+and the ``max_steps`` cap), played by ``TetrisGame``, the Gymnasium envs and the critic's
+training games; ``env_reward`` and ``shaped_reward`` are DESIGN §1's and §6's rewards.
+``PlanReplay`` plays H placements on N boards one position at a time (the samplers choose
+each position's actions from its masks) and ``replay_plans`` plays given plans; every
+sampler, reranker and training-window check that simulates a plan uses them.
 """
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -41,8 +51,6 @@ ROTATIONS: list[list[np.ndarray]] = [
     for name in PIECE_NAMES
 ]
 """``ROTATIONS[piece][r]`` is the bounding-box mask, top row first."""
-
-N_ROTATIONS = np.array([len(r) for r in ROTATIONS], dtype=np.int64)
 
 
 def _build_tables() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -185,6 +193,305 @@ def heuristic_score_rows(
     return v
 
 
+# --------------------------------------------------------------------------- rewards
+ENV_STEP_REWARD = 0.2
+"""DESIGN §1's environment reward: a placement earns its points plus this ..."""
+GAME_OVER_REWARD = -10.0
+"""... and this when it ends the game (§1); §6's shaped reward ends a game the same way."""
+SHAPED_LINE_REWARD = np.array([0.0, 2.0, 6.0, 15.0, 40.0])
+"""The shaped reward's bonus for 0..4 cleared lines (DESIGN §6, the original code's)."""
+REWARDS = ("env", "shaped")
+"""The rewards of a placement: ``env_reward`` (DESIGN §1) and ``shaped_reward`` (§6)."""
+
+
+def env_reward(points: np.ndarray, game_over: np.ndarray) -> np.ndarray:
+    """DESIGN §1: ``points + 0.2``, and -10 more where the placement ended the game;
+    ``(B,)`` float64."""
+    return (np.asarray(points, dtype=np.float64) + ENV_STEP_REWARD
+            + GAME_OVER_REWARD * np.asarray(game_over, dtype=np.float64))
+
+
+def shaped_reward(before: np.ndarray, after: np.ndarray, lines: np.ndarray,
+                  game_over: np.ndarray) -> np.ndarray:
+    """DESIGN §6 (the original code's): ``{1:2, 2:6, 3:15, 4:40}[lines] - 2 d(holes)
+    - 0.05 d(height) - 0.02 d(bump)`` from the board ``before`` the placement to the one
+    ``after`` it, and -10 more where it ended the game; ``(B,)`` float64."""
+    h0, he0, b0, _ = features_rows(before)
+    h1, he1, b1, _ = features_rows(after)
+    r = (SHAPED_LINE_REWARD[lines] - 2.0 * (h1 - h0) - 0.05 * (he1 - he0)
+         - 0.02 * (b1 - b0))
+    return r + GAME_OVER_REWARD * np.asarray(game_over, dtype=np.float64)
+
+
+def placement_reward(kind: str, before: np.ndarray, after: np.ndarray, lines: np.ndarray,
+                     game_over: np.ndarray) -> np.ndarray:
+    """The reward ``kind`` (one of ``REWARDS``) of placements from ``before`` to ``after``."""
+    if kind == "env":
+        return env_reward(POINTS[lines], game_over)
+    if kind == "shaped":
+        return shaped_reward(before, after, lines, game_over)
+    raise ValueError(f"unknown reward {kind!r}; choose one of {', '.join(REWARDS)}")
+
+
+# --------------------------------------------------------------------------- one step of the rules
+TERMINATIONS = ("game_over", "max_steps", "infeasible_action")
+"""Why an episode ended (DESIGN §1, §6)."""
+
+
+class _NoTimer:
+    """``timer`` when none is given: every stage is one shared do-nothing context."""
+
+    _null = contextlib.nullcontext()
+
+    def stage(self, name: str) -> contextlib.nullcontext:
+        return self._null
+
+
+_NO_TIMER = _NoTimer()
+
+PlaceFn = Callable[[np.ndarray, np.ndarray, np.ndarray],
+                   tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]
+"""A placement that also measures something: ``place_rows``' arguments and results plus a
+``(B,)`` float term per placement (``game.expert.placement_terms``: El-Tetris' terms)."""
+
+
+@dataclass
+class Step:
+    """One placement on each of B boards under the rules of DESIGN §1 (``play_step``).
+
+    A board whose action was infeasible is left as it was: no placement, 0 lines and
+    points, not game over, not counted, and ``next_mask`` is its current piece's mask
+    (that piece is still to be placed).
+    """
+
+    feasible: np.ndarray  # (B,) bool: the action was feasible, and was played
+    rows: np.ndarray  # (B, 20) int32: the boards after the drop, the lock and the clear
+    lines: np.ndarray  # (B,) int64: lines cleared
+    points: np.ndarray  # (B,) int64: POINTS[lines]
+    game_over: np.ndarray  # (B,) bool: row 0 filled, or no feasible action for the next piece
+    next_mask: np.ndarray | None  # (B, 40) the next piece's feasible actions (None: not given)
+    steps: np.ndarray | None  # (B,) placements made, this one included (None: not counted)
+    truncated: np.ndarray | None  # (B,) reached max_steps and the game goes on
+    terms: np.ndarray | None  # (B,) float64: the ``place`` function's terms (None: no place)
+
+    @property
+    def termination(self) -> np.ndarray:
+        """``(B,)`` object: None where the game goes on, else its ``TERMINATIONS`` reason."""
+        out = np.full(self.feasible.shape[0], None, dtype=object)
+        out[~self.feasible] = "infeasible_action"
+        out[self.game_over] = "game_over"
+        if self.truncated is not None:
+            out[self.truncated] = "max_steps"
+        return out
+
+
+def play_step(rows: np.ndarray, pieces: np.ndarray, actions: np.ndarray,
+              next_pieces: np.ndarray | None = None, *, mask: np.ndarray | None = None,
+              steps: np.ndarray | None = None, max_steps: int | None = None,
+              place: PlaceFn | None = None, timer: Any = None) -> Step:
+    """The rules of DESIGN §1 for one placement on each of B boards: ``actions (B,)`` of
+    ``pieces (B,)`` on ``rows (B, 20)``; an infeasible action is not played.
+
+    ``mask (B, 40)``: the pieces' feasible actions on ``rows`` when already known (else
+    computed). ``next_pieces (B,)``: the piece each board places next; given, its mask
+    is computed (``Step.next_mask``) and a board where it has no feasible action is game
+    over; without it only the row-0 rule applies. ``steps (B,)``: placements made before
+    this one, counted on in ``Step.steps``; with ``max_steps``, ``Step.truncated`` marks
+    the boards that reach the cap and whose game goes on (a last placement that ends
+    the game is ``game_over``). ``place``: used instead of ``place_rows``, its per-placement
+    terms in ``Step.terms``. ``timer``: an object whose ``stage(name)`` is a context
+    manager (``planning.timing``); the placement is timed as ``simulation``, the masks as
+    ``masks``.
+    """
+    timer = _NO_TIMER if timer is None else timer
+    pieces = np.asarray(pieces, dtype=np.int64)
+    actions = np.asarray(actions, dtype=np.int64)
+    b = rows.shape[0]
+    if mask is None:
+        with timer.stage("masks"):
+            mask = valid_mask_rows(rows, pieces)
+    feasible = mask[np.arange(b), actions]
+    every = bool(feasible.all())
+    ok = slice(None) if every else np.flatnonzero(feasible)
+    with timer.stage("simulation"):
+        if place is None:
+            new, lines, over = place_rows(rows[ok], pieces[ok], actions[ok])
+            terms = None
+        else:
+            new, lines, over, terms = place(rows[ok], pieces[ok], actions[ok])
+    next_mask = None
+    if next_pieces is not None:
+        with timer.stage("masks"):
+            next_mask = valid_mask_rows(new, np.asarray(next_pieces, dtype=np.int64)[ok])
+        over = over | ~next_mask.any(axis=1)
+    if not every:  # back to all B boards; the infeasible ones as they were
+        new = _scatter(rows.astype(np.int32), ok, new)
+        lines = _scatter(np.zeros(b, np.int64), ok, lines)
+        over = _scatter(np.zeros(b, bool), ok, over)
+        if next_mask is not None:
+            next_mask = _scatter(mask.copy(), ok, next_mask)
+        if terms is not None:
+            terms = _scatter(np.zeros(b, np.float64), ok, terms)
+    truncated = None
+    if steps is not None:
+        steps = np.asarray(steps, dtype=np.int64) + feasible
+        if max_steps is not None:
+            truncated = feasible & ~over & (steps >= max_steps)
+    return Step(feasible, new, lines, POINTS[lines], over, next_mask, steps, truncated, terms)
+
+
+def _scatter(full: np.ndarray, idx: np.ndarray, part: np.ndarray) -> np.ndarray:
+    full[idx] = part
+    return full
+
+
+# --------------------------------------------------------------------------- replaying plans
+class PlanReplay:
+    """N plans played side by side on the real rules, one position at a time.
+
+    Row i starts on board ``rows[i]`` and at position h places ``pieces[i, h]``; where
+    ``pieces[i, h + 1]`` is given it is the next piece, so a row on which it has no
+    feasible action is dead (DESIGN §1, and §5's imagined game over). A row stops for
+    good when its game ends (``dead``; also before its first placement if its first
+    piece has no feasible action), when it plays an infeasible action (``usable`` False,
+    nothing placed), or when ``stop`` ends its plan. ``mask`` holds the feasible actions
+    of the piece each row still playing places next, so a sampler masks its logits with
+    ``mask[live()]``, chooses, and calls ``play``; ``replay_plans`` plays given plans.
+
+    Args:
+        rows: ``(N, 20)`` start boards, or one ``(1, 20)`` board for all ``n`` rows.
+        pieces: ``(N, P)`` pieces per row and position, or ``(P,)`` shared by all rows.
+        n: the number of rows (default: that of ``rows``).
+        lines, terms: starting values of the sums (default 0).
+        place: a ``PlaceFn`` whose terms are summed in ``terms`` (else ``place_rows``).
+        reward, gamma: with ``reward`` (one of ``REWARDS``), ``discounted_return`` sums
+            ``gamma ** h`` times the reward of the placement at position h.
+        timer: as ``play_step``'s (the start mask is timed as ``masks``).
+
+    Attributes (``(N,)`` unless said): ``rows (N, 20)`` the board each row is on (the last
+    one before it stopped), ``lines``, ``points``, ``placements`` made, ``dead``,
+    ``usable``, ``terms`` (float64; None without ``place``), ``discounted_return``
+    (float64; None without ``reward``), ``mask (N, 40)``, ``position`` (positions played).
+    """
+
+    def __init__(self, rows: np.ndarray, pieces: np.ndarray, n: int | None = None, *,
+                 lines: np.ndarray | None = None, terms: np.ndarray | None = None,
+                 place: PlaceFn | None = None, reward: str | None = None, gamma: float = 1.0,
+                 timer: Any = None):
+        rows = np.asarray(rows, dtype=np.int32).reshape(-1, ROWS)
+        n = rows.shape[0] if n is None else int(n)
+        pieces = np.asarray(pieces, dtype=np.int64)
+        shared = pieces.ndim == 1
+        if shared:
+            pieces = np.broadcast_to(pieces, (n, pieces.shape[0]))
+        if pieces.ndim != 2 or pieces.shape[0] != n or rows.shape[0] not in (1, n):
+            raise ValueError(f"PlanReplay: {n} rows need (1 or {n}, 20) boards and ({n}, P) "
+                             f"or (P,) pieces (got {rows.shape} and {pieces.shape})")
+        if reward is not None and reward not in REWARDS:
+            raise ValueError(f"unknown reward {reward!r}; choose one of {', '.join(REWARDS)}")
+        self.pieces = pieces
+        self.place, self.reward, self.gamma = place, reward, float(gamma)
+        self.timer = _NO_TIMER if timer is None else timer
+        one_board = rows.shape[0] == 1 and n != 1
+        self.rows = np.repeat(rows, n, axis=0) if one_board else rows.copy()
+        with self.timer.stage("masks"):
+            if pieces.shape[1] == 0:  # no position to play
+                self.mask = np.zeros((n, N_ACTIONS), dtype=bool)
+            elif one_board and shared:  # one board, one piece: one mask
+                self.mask = np.repeat(valid_mask_rows(rows, pieces[:1, 0]), n, axis=0)
+            else:
+                self.mask = valid_mask_rows(self.rows, pieces[:, 0])
+        self.dead = ~self.mask.any(axis=1) if pieces.shape[1] else np.zeros(n, dtype=bool)
+        self.usable = np.ones(n, dtype=bool)
+        self.active = ~self.dead
+        """``(N,)`` the row still plays: not dead, usable, its plan not stopped."""
+        self.lines = np.zeros(n, np.int64) if lines is None else np.array(lines, np.int64)
+        self.points = np.zeros(n, dtype=np.int64)
+        self.placements = np.zeros(n, dtype=np.int64)
+        self.terms = None
+        if place is not None:
+            self.terms = np.zeros(n, np.float64) if terms is None else np.array(terms, np.float64)
+        self.discounted_return = None if reward is None else np.zeros(n, dtype=np.float64)
+        self.position = 0
+
+    @property
+    def death_step(self) -> np.ndarray:
+        """``(N,)`` placements made when the row's game ended (0: it had no first move),
+        -1 where it did not end."""
+        return np.where(self.dead, self.placements, -1)
+
+    def live(self) -> np.ndarray:
+        """Indices of the rows still playing, in increasing order."""
+        return np.flatnonzero(self.active)
+
+    def stop(self, idx: np.ndarray) -> None:
+        """End the plans of rows ``idx`` here (nothing else about them changes)."""
+        self.active[idx] = False
+
+    def play(self, idx: np.ndarray, actions: np.ndarray) -> Step:
+        """The rows still playing, ``idx = live()``, place ``actions`` at the next position;
+        returns their ``Step``. A row whose action is infeasible becomes unusable."""
+        h = self.position
+        if h >= self.pieces.shape[1]:
+            raise ValueError(f"PlanReplay: no piece for position {h}")
+        nxt = self.pieces[idx, h + 1] if h + 1 < self.pieces.shape[1] else None
+        before = self.rows[idx]
+        s = play_step(before, self.pieces[idx, h], actions, nxt, mask=self.mask[idx],
+                      place=self.place, timer=self.timer)
+        # rows with an infeasible action come back unchanged, with 0 lines and points
+        self.rows[idx] = s.rows
+        self.lines[idx] += s.lines
+        self.points[idx] += s.points
+        self.placements[idx] += s.feasible
+        if s.next_mask is not None:
+            self.mask[idx] = s.next_mask
+        self.dead[idx] = s.game_over
+        self.active[idx[s.game_over | ~s.feasible]] = False
+        fe = s.feasible
+        every = bool(fe.all())
+        if not every:
+            self.usable[idx[~fe]] = False
+        if self.terms is not None:  # an infeasible row's term is 0 (and it is unusable)
+            self.terms[idx] += s.terms
+        if self.discounted_return is not None:
+            if every:
+                r = placement_reward(self.reward, before, s.rows, s.lines, s.game_over)
+                self.discounted_return[idx] += self.gamma ** h * r
+            else:
+                r = placement_reward(self.reward, before[fe], s.rows[fe], s.lines[fe],
+                                     s.game_over[fe])
+                self.discounted_return[idx[fe]] += self.gamma ** h * r
+        self.position = h + 1
+        return s
+
+
+def replay_plans(rows: np.ndarray, actions: np.ndarray, pieces: np.ndarray, *,
+                 place: PlaceFn | None = None, reward: str | None = None, gamma: float = 1.0,
+                 masks: np.ndarray | None = None, timer: Any = None) -> PlanReplay:
+    """Play the plans ``actions (N, H)`` from ``rows`` (``(N, 20)``, or one ``(1, 20)``
+    board for all) with ``pieces`` (``(N, P)`` or shared ``(P,)``, P >= H; a column H is
+    the piece after the plan, for the death rule): a ``PlanReplay`` played to the end.
+    Action -1 ends a plan there. ``masks (N, H, 40)``: where given, each played
+    position's feasibility mask is written into it (the rest is left as it is).
+    """
+    actions = np.asarray(actions, dtype=np.int64)
+    n, horizon = actions.shape
+    rep = PlanReplay(rows, pieces, n, place=place, reward=reward, gamma=gamma, timer=timer)
+    for h in range(horizon):
+        live = rep.live()
+        a = actions[live, h]
+        ends = a < 0
+        if ends.any():
+            rep.stop(live[ends])
+            live, a = live[~ends], a[~ends]
+        if live.size == 0:
+            break
+        if masks is not None:
+            masks[live, h] = rep.mask[live]
+        rep.play(live, a)
+    return rep
+
+
 # --------------------------------------------------------------------------- bool-board API
 def valid_mask(boards: np.ndarray, pieces: np.ndarray) -> np.ndarray:
     """``(B, 20, 10)`` bool boards, ``(B,)`` pieces -> ``(B, 40)`` feasible-action mask."""
@@ -218,9 +525,6 @@ def heuristic_score(
 def episode_rng(seed: int, episode: int) -> np.random.Generator:
     """Piece generator of episode ``episode`` of a run seeded ``seed`` (common random numbers)."""
     return np.random.default_rng([int(seed), int(episode), 0x7E7])
-
-
-TERMINATIONS = ("game_over", "max_steps", "infeasible_action")
 
 
 @dataclass
@@ -272,23 +576,21 @@ class TetrisGame:
         (``infeasible_action``) without a placement."""
         if self.done:
             raise RuntimeError("episode is over")
-        if not self.valid_actions()[action]:
-            self.done, self.termination = True, "infeasible_action"
+        s = play_step(self.rows, np.array([self.piece]), np.array([action]),
+                      np.array([self.next_piece]), steps=np.array([self.steps]),
+                      max_steps=self.max_steps)
+        self.termination = s.termination[0]
+        self.done = self.termination is not None
+        if not s.feasible[0]:
             return StepResult(0, 0, 0.0, True, self.termination)
-        self.rows, lines, over = place_rows(self.rows, np.array([self.piece]), np.array([action]))
-        n_lines = int(lines[0])
-        points = int(POINTS[n_lines])
+        self.rows = s.rows
+        n_lines, points = int(s.lines[0]), int(s.points[0])
         self.score += points
         self.lines += n_lines
-        self.steps += 1
+        self.steps = int(s.steps[0])
         self.piece = self.next_piece
         self.next_piece = int(self.rng.integers(N_PIECES))
-        game_over = bool(over[0]) or not valid_mask_rows(self.rows, np.array([self.piece]))[0].any()
-        reward = points + 0.2 - (10.0 if game_over else 0.0)
-        if game_over:
-            self.done, self.termination = True, "game_over"
-        elif self.steps >= self.max_steps:
-            self.done, self.termination = True, "max_steps"
+        reward = float(env_reward(s.points, s.game_over)[0])
         return StepResult(n_lines, points, reward, self.done, self.termination)
 
 
