@@ -60,17 +60,6 @@ class PlansV2:
     prefix_terms: np.ndarray | None = None  # (K,) the same over the prefix only
 
 
-def _place(rows: np.ndarray, pieces: np.ndarray, actions: np.ndarray):
-    """``engine.place_rows`` with a zero El-Tetris term (the plain simulation)."""
-    new, lines, over = T.place_rows(rows, pieces, actions)
-    return new, lines, over, 0.0
-
-
-def _place_with_terms(rows: np.ndarray, pieces: np.ndarray, actions: np.ndarray):
-    """The placement and its El-Tetris terms (``game.expert.placement_terms``)."""
-    return placement_terms(rows, pieces, actions)
-
-
 COMPACT = 0.75
 """The tail's batch drops its stopped rows (a ``KVCache.select``, which copies every cached
 position of the rows it keeps) once fewer than this share of them are live; until then
@@ -176,7 +165,7 @@ def sample_plans_v2(model: PlanModelV2, rows: np.ndarray, piece: int, next_piece
     placement's El-Tetris terms (landing height, eroded cells), so an El-Tetris rerank
     needs no second simulation.
     """
-    place = _place_with_terms if eltetris else _place
+    place = placement_terms if eltetris else None  # the engine's place_rows, or with terms
     rows = np.asarray(rows, dtype=np.int32).reshape(-1, T.ROWS)
     futures = np.asarray(futures, dtype=np.int64)
     if futures.ndim == 1:
@@ -218,16 +207,12 @@ def sample_plans_v2(model: PlanModelV2, rows: np.ndarray, piece: int, next_piece
     a1 = top_k_stable(g1, K)  # (B1,) action ids, best first
     b1 = a1.size
     phi1, gb1 = logp1[a1], g1[a1]
-    ok1 = feas1[0, a1]
-    rows1 = np.repeat(rows, b1, axis=0)
-    lines1 = np.zeros(b1, dtype=np.int64)
-    over1 = np.zeros(b1, dtype=bool)
-    ok_i = np.flatnonzero(ok1)
-    terms1 = np.zeros(b1, dtype=np.float64)
-    rows1[ok_i], lines1[ok_i], over1[ok_i], terms1[ok_i] = place(
-        rows1[ok_i], np.full(ok_i.size, piece), a1[ok_i])
-    feas_n = T.valid_mask_rows(rows1, np.full(b1, next_piece))  # (B1, 40)
-    dead1 = ok1 & (over1 | ~feas_n.any(axis=1))
+    # the first placement (n is known: no feasible action for it ends the game)
+    s1 = T.play_step(np.repeat(rows, b1, axis=0), np.full(b1, piece), a1, np.full(b1, next_piece),
+                     mask=np.repeat(feas1, b1, axis=0), place=place)
+    ok1, rows1, lines1, dead1 = s1.feasible, s1.rows, s1.lines, s1.game_over
+    feas_n = s1.next_mask  # (B1, 40) n's mask after the beam's placement
+    terms1 = np.zeros(b1, dtype=np.float64) if s1.terms is None else s1.terms
 
     if L == 1:
         n_k = b1
@@ -275,34 +260,37 @@ def sample_plans_v2(model: PlanModelV2, rows: np.ndarray, piece: int, next_piece
         p_terms[:n_k] = terms1[parent]
         p_dead[:n_k] = dead1[parent]
         usable[:n_k] = ok1[parent]
-        # place the second piece for the children (feasible ones, when unmasked)
-        ok2 = child & feas_n[parent, act]
-        usable[:n_k] &= ~(child & ~ok2)
-        c_i = np.flatnonzero(ok2)
-        new, nl, over2, tm = place(rows1[parent[c_i]], np.full(c_i.size, next_piece), act[c_i])
-        p_rows[c_i] = new
-        p_lines[c_i] += nl
-        p_terms[c_i] += tm
+        # place the second piece for the children (the pieces after n are imagined, so only
+        # the row-0 rule ends a game here; the tail checks each future's next piece)
+        ch = np.flatnonzero(child)
+        s2 = T.play_step(rows1[parent[ch]], np.full(ch.size, next_piece), act[ch],
+                         mask=feas_n[parent[ch]], place=place)
+        usable[ch[~s2.feasible]] = False
+        c_i = ch[s2.feasible]
+        p_rows[c_i] = s2.rows[s2.feasible]
+        p_lines[c_i] += s2.lines[s2.feasible]
+        if s2.terms is not None:
+            p_terms[c_i] += s2.terms[s2.feasible]
+        over2 = s2.game_over[s2.feasible]
         p_dead[c_i] = over2
         row_of_beam = np.full(b1, -1, dtype=np.int64)  # beam -> its row in cache2 / l2
         row_of_beam[expand] = np.arange(e)
         if keep_logits:
             logits_out[:n_k, :, 0] = l1[0]
-            ch = np.flatnonzero(child)
             if ch.size:
                 logits_out[ch, :, 1] = l2[row_of_beam[parent[ch]]][:, None]
         tail_k = c_i[~over2]  # complete, live, usable length-2 prefixes
         tail_cache, tail_cache_rows = cache2, row_of_beam[parent[tail_k]]
 
-    # ---- tail: greedy continuation of every live prefix under every future
+    # ---- tail: greedy continuation of every live prefix under every future, played by the
+    # engine's plan replay: its masks restrict the argmax, and a row stops where its game
+    # ends (no feasible action for its piece, or a row-0 top-out) or, unmasked, at an
+    # infeasible action; the piece after the plan, where given, must have a place
     r = tail_k.size * M
     k_of = np.repeat(tail_k, M)
     m_of = np.tile(np.arange(M), tail_k.size)
-    t_rows = p_rows[k_of].copy()
-    t_lines = p_lines[k_of].copy()
-    t_terms = p_terms[k_of].copy()
-    t_dead = np.zeros(r, dtype=bool)
-    t_usable = np.ones(r, dtype=bool)
+    tail = T.PlanReplay(p_rows[k_of], seq[m_of, L:], lines=p_lines[k_of],
+                        terms=p_terms[k_of], place=place)
     t_acts = np.full((r, H - L), -1, dtype=np.int64)
     prev = actions[k_of, L - 1].copy()
     cached = np.arange(r)  # rows of the tail that ``cache`` holds, in order (live ones and
@@ -311,16 +299,10 @@ def sample_plans_v2(model: PlanModelV2, rows: np.ndarray, piece: int, next_piece
         cache = tail_cache.select(torch.from_numpy(np.repeat(tail_cache_rows, M)))
     for j in range(H - L):
         pcs = seq[m_of, L + j]
-        live = np.flatnonzero(~t_dead & t_usable)
+        live = tail.live()
         if live.size == 0:
             break
-        feas = T.valid_mask_rows(t_rows[live], pcs[live])
-        none = ~feas.any(axis=1)
-        if none.any():  # the piece has no place: this future's game is over here
-            t_dead[live[none]] = True
-            live, feas = live[~none], feas[~none]
-            if live.size == 0:
-                break
+        feas = tail.mask[live]
         if live.size < COMPACT * cached.size:  # drop the stopped rows from the batch
             cache = cache.select(torch.from_numpy(np.searchsorted(cached, live)))
             cached = live
@@ -336,20 +318,10 @@ def sample_plans_v2(model: PlanModelV2, rows: np.ndarray, piece: int, next_piece
         else:
             a = lg.argmax(axis=1)
         t_acts[live, j] = a
-        if not masked:
-            ok = feas[np.arange(live.size), a]
-            t_usable[live[~ok]] = False
-            live, a = live[ok], a[ok]
-        new, nl, over, tm = place(t_rows[live], pcs[live], a)
-        t_rows[live] = new
-        t_lines[live] += nl
-        t_terms[live] += tm
-        t_dead[live[over]] = True
-        prev[live] = a
-    if seq.shape[1] > H:  # the piece after the plan is given: it must have a place
-        live = np.flatnonzero(~t_dead & t_usable)
-        nxt = T.valid_mask_rows(t_rows[live], seq[m_of[live], H])
-        t_dead[live[~nxt.any(axis=1)]] = True
+        ok = tail.play(live, a).feasible  # all True when masked
+        prev[live[ok]] = a[ok]
+    t_rows, t_lines, t_dead, t_usable = tail.rows, tail.lines, tail.dead, tail.usable
+    t_terms = p_terms[k_of] if tail.terms is None else tail.terms
 
     # ---- leaves: the prefix's values, overwritten by the tails that ran
     leaf_rows = np.repeat(p_rows[:, None], M, axis=1)

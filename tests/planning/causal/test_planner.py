@@ -176,7 +176,7 @@ def test_sampler_eltetris_terms_match_a_replay_of_every_plan(v2_path):
     pieces = np.repeat(seq[None, :, :5], K, axis=0).reshape(K * M, -1)
     r = replay(game.rows, plans.future_actions.reshape(K * M, 4), pieces)
     ok = plans.leaf_usable.reshape(-1) & np.repeat(plans.exists, M)
-    np.testing.assert_allclose(plans.leaf_terms.reshape(-1)[ok], r.eltetris_terms[ok])
+    np.testing.assert_allclose(plans.leaf_terms.reshape(-1)[ok], r.terms[ok])
     np.testing.assert_array_equal(plans.leaf_rows.reshape(K * M, -1)[ok], r.rows[ok])
     np.testing.assert_array_equal(plans.leaf_lines.reshape(-1)[ok], r.lines[ok])
     assert ok.sum() > 10
