@@ -206,8 +206,8 @@ class DiffTetrisEnv(gym.Env[dict[str, Any], int]):
 
 
 class DiffTetrisVectorEnv(VectorEnv):
-    """``num_envs`` games stepped together: one ``place_rows`` and one ``valid_mask_rows``
-    call per ``step`` over the ``(N, 20)`` row masks of all boards.
+    """``num_envs`` games stepped together: one ``engine.play_step`` per ``step`` over the
+    ``(N, 20)`` row masks of all boards (the rules ``TetrisGame.step`` plays too).
 
     Spaces are the single env's batched by ``gymnasium.vector.utils.batch_space``:
     observation ``board`` (N, 20, 10) int8, ``piece`` and ``next_piece`` (N,) int64; action
@@ -338,36 +338,27 @@ class DiffTetrisVectorEnv(VectorEnv):
         truncated = np.zeros(n, dtype=bool)
 
         resetting = np.flatnonzero(self._autoreset)
-        live = ~self._autoreset
-        feasible = self._mask[np.arange(n), actions]
-        infeasible = np.flatnonzero(live & ~feasible)
-        self.termination[infeasible] = "infeasible_action"
-        terminated[infeasible] = True
-
-        idx = np.flatnonzero(live & feasible)
-        if idx.size:
-            rows, lines, top_out = T.place_rows(self.rows[idx], self.piece[idx], actions[idx])
-            points = T.POINTS[lines]
-            self.rows[idx] = rows
-            self.score[idx] += points
-            self.lines[idx] += lines
-            self.steps[idx] += 1
-            self.piece[idx] = self.next_piece[idx]
-            for j in idx.tolist():  # one draw per placement, from each game's own generator
+        live = np.flatnonzero(~self._autoreset)
+        if live.size:  # the rules: engine.play_step, as TetrisGame.step
+            s = T.play_step(self.rows[live], self.piece[live], actions[live],
+                            self.next_piece[live], mask=self._mask[live],
+                            steps=self.steps[live], max_steps=self.max_steps)
+            self.rows[live] = s.rows
+            self.score[live] += s.points
+            self.lines[live] += s.lines
+            self.steps[live] = s.steps
+            self._mask[live] = s.next_mask
+            placed = live[s.feasible]
+            self.piece[placed] = self.next_piece[placed]
+            for j in placed.tolist():  # one draw per placement, from each game's own generator
                 self.next_piece[j] = self._rngs[j].integers(T.N_PIECES)
+            points, over = s.points[s.feasible], s.game_over[s.feasible]
+            rewards[placed] = T.env_reward(points, over) if self.reward_mode == "rl" else points
+            terminated[live] = s.game_over | ~s.feasible
+            truncated[live] = s.truncated
+            self.termination[live] = s.termination
         if resetting.size:
             self._start(resetting)
-        self._mask = T.valid_mask_rows(self.rows, self.piece)
-        if idx.size:
-            game_over = top_out | ~self._mask[idx].any(axis=1)
-            at_cap = ~game_over & (self.steps[idx] >= self.max_steps)
-            if self.reward_mode == "rl":  # same float operations as TetrisGame.step
-                rewards[idx] = (points + 0.2) - np.where(game_over, 10.0, 0.0)
-            else:
-                rewards[idx] = points
-            terminated[idx] = game_over
-            truncated[idx] = at_cap
-            self.termination[idx[game_over]] = "game_over"
-            self.termination[idx[at_cap]] = "max_steps"
+            self._mask[resetting] = T.valid_mask_rows(self.rows[resetting], self.piece[resetting])
         self._autoreset = terminated | truncated
         return self._obs(), rewards, terminated, truncated, self._info()

@@ -23,7 +23,7 @@ from torch import nn
 
 from ..errors import OptionError, check_choice, check_float, check_int
 from ..game import engine as T
-from ..game.training import REWARDS, TrainGames
+from ..game.training import TrainGames
 from .critic import HEADS, DQNConfig, QNetwork, masked_argmax, rows_to_boards, save_dqn
 from .device import DEFAULT_DEVICE, DEVICES, resolve_device
 
@@ -89,7 +89,7 @@ class DQNTrainConfig:
         for name in ("eps_start", "eps_end"):
             check_float(name, getattr(self, name), 0.0, 1.0)
         check_float("eps_fraction", self.eps_fraction, 0.0, 1.0, lo_open=True)
-        check_choice("reward", self.reward, REWARDS)
+        check_choice("reward", self.reward, T.REWARDS)
         check_choice("device", self.device, DEVICES)
         check_choice("head", self.model.head, HEADS)
         if not self.model.conv_channels or min(self.model.conv_channels) <= 0:

@@ -9,6 +9,7 @@ import reference as ref
 
 from difftetris_cli.game import engine as T
 from difftetris_cli.game.expert import placement_terms
+from difftetris_cli.game.training import TrainGames
 
 SHAPED_LINES = {0: 0.0, 1: 2.0, 2: 6.0, 3: 15.0, 4: 40.0}  # DESIGN §6, typed in
 
@@ -371,3 +372,36 @@ def test_play_past_the_pieces_is_an_error():
     rep.play(np.array([0]), np.array([0]))
     with pytest.raises(ValueError, match="no piece for position 1"):
         rep.play(np.array([0]), np.array([0]))
+
+
+# --------------------------------------------------------------------------- the games on it
+def test_train_games_refuse_an_infeasible_action():
+    games = TrainGames(2, seed=0, max_steps=10)
+    bad = np.array([int(np.flatnonzero(~m)[0]) if (~m).any() else 0 for m in games.mask])
+    with pytest.raises(ValueError, match="infeasible action"):
+        games.step(bad)
+
+
+def test_train_games_follow_tetris_game_over_several_episodes():
+    """One training game and TetrisGame on the same pieces: rewards, game over, truncation
+    at the cap, restarts (episode i of the training seed is the i-th game started)."""
+    games = TrainGames(1, seed=5, max_steps=12, reward="env")
+    rng = np.random.default_rng(0)
+    ends = []
+    for episode in range(6):
+        game = T.TetrisGame(5 + 1_000_000, episode, max_steps=12)
+        while not game.done:
+            mask = games.valid_mask()
+            assert (mask[0] == game.valid_actions()).all()
+            a = int(rng.choice(np.flatnonzero(mask[0])))
+            out = games.step(np.array([a]))
+            res = game.step(a)
+            assert out["reward"][0] == np.float32(res.reward)
+            assert bool(out["terminal"][0]) == (res.termination == "game_over")
+            if res.done:
+                assert out["finished"] == [(game.score, game.steps)]
+                assert not out["next_mask"][0].any() or res.termination == "max_steps"
+            else:
+                assert out["finished"] == [] and (out["next_rows"][0] == game.rows[0]).all()
+        ends.append(game.termination)
+    assert "max_steps" in ends

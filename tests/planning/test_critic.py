@@ -120,11 +120,11 @@ def test_shaped_reward_by_hand():
     rows = np.zeros((1, T.ROWS), dtype=np.int32)
     after, lines, _ = T.place_rows(rows, np.array([0]), np.array([0]))  # flat I at x = 0
     # heights 1 1 1 1 0 ...: d(height) = 4, d(bump) = 1, no hole
-    r = G.shaped_reward(rows, after, lines, np.array([False]))
+    r = T.shaped_reward(rows, after, lines, np.array([False]))
     assert r[0] == pytest.approx(-0.05 * 4 - 0.02 * 1)
     rows[0, T.ROWS - 1] = T.FULL_ROW & ~0b1111  # I at x = 0 completes the bottom row
     after, lines, _ = T.place_rows(rows, np.array([0]), np.array([0]))
-    r = G.shaped_reward(rows, after, lines, np.array([True]))
+    r = T.shaped_reward(rows, after, lines, np.array([True]))
     assert lines[0] == 1
     assert r[0] == pytest.approx(2.0 - 0.05 * (0 - 6) - 0.02 * (0 - 1) - 10.0)
 
