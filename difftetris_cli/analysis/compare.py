@@ -55,10 +55,11 @@ import numpy as np
 from ..errors import UserError
 from ..runs.registry import Registry
 from .statistics import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, CI_LEVEL, bootstrap_ci
-from .table import episodes_frame, eval_runs, get_eval_run
+from .table import episode_metrics_frame, eval_runs, get_eval_run
 
-METRICS = ("score", "steps")
-"""Episode columns that can be compared (``--metric``)."""
+METRICS = ("score", "steps", "points_per_line", "tetris_share")
+"""Per-episode figures that can be compared (``--metric``): the episode's columns and
+DESIGN §11's per-episode score metrics (0 where an episode cleared no line)."""
 FORMATS = ("markdown", "json")
 CI_METHOD = "percentile"
 """The bootstrap method of :func:`~.statistics.bootstrap_ci` (reported as ``ci_method``)."""
@@ -231,8 +232,8 @@ def compare_runs(registry: Registry, run_a: dict[str, Any], run_b: dict[str, Any
         raise UserError(f"the runs have different seeds ({_name(run_a)}: {seed_a}, "
                         f"{_name(run_b)}: {seed_b}), so their episodes saw different "
                         "pieces; compare runs of one seed")
-    eps_a = episodes_frame(registry, run_a["run_id"])
-    eps_b = episodes_frame(registry, run_b["run_id"])
+    eps_a = episode_metrics_frame(registry, run_a["run_id"])
+    eps_b = episode_metrics_frame(registry, run_b["run_id"])
     paired = eps_a[["episode", metric]].merge(eps_b[["episode", metric]], on="episode",
                                               suffixes=("_a", "_b")).sort_values("episode")
     if paired.empty:

@@ -44,7 +44,7 @@ def _text(v: Any) -> str:
 TABLE_HEADERS = (
     "Configuration", "Constraint", "Rerank", "H", "K", "Mean", "Med.", "Steps", "%>0",
     "ms/dec", "Mask%", "Regret (mean / p90)",
-    "Regret>10 %", "Lat-norm", "95% CI", "IQM", "Episodes",
+    "Regret>10 %", "Lat-norm", "95% CI", "IQM", "Pts/line", "Tetris%", "At cap", "Episodes",
 )
 """Markdown / LaTeX headers: the paper's twelve, then ours."""
 
@@ -59,7 +59,9 @@ def _table_cells(r: dict[str, Any], name: str) -> list[str]:
         _f(r["mean"], 2), _f(r["median"], 1), _f(r["steps"], 1), _f(r["pct_pos"], 0, "%"),
         _ms(r["ms_per_decision"]), _f(r["mask_pct"], 1, "%"), regret,
         _f(r["regret_gt10_pct"], 1, "%"), _f(r["lat_norm"], 3), ci, _f(r["iqm"], 2),
-        _text(r["episodes"]),
+        _f(r["points_per_line"], 2),
+        _f(None if _missing(r["tetris_share"]) else 100.0 * r["tetris_share"], 0, "%"),
+        _f(r["pct_at_cap"], 0, "%"), _text(r["episodes"]),
     ]
 
 

@@ -65,8 +65,10 @@ ROW_KEYS = (
     "label", "run_id", "constraint", "rerank", "H", "K", "episodes", "mean", "median",
     "steps", "pct_pos", "ms_per_decision", "mask_pct", "regret_mean", "regret_p90",
     "regret_gt10_pct", "lat_norm", "ci_low", "ci_high", "iqm",
+    "points_per_line", "tetris_share", "pct_at_cap",
 )
-"""Keys of a table row (``--format json`` / ``csv``), in this order."""
+"""Keys of a table row (``--format json`` / ``csv``), in this order (the last three are
+DESIGN §11's score metrics)."""
 
 REGRET_KEYS = (
     "label", "run_id", "rerank", "decisions", "mean", "p50", "p90", "p99", "max",
@@ -111,6 +113,7 @@ for _r in _PAPER_ROWS:
         "regret_mean": _r[11], "regret_p90": _r[12],
         "regret_gt10_pct": _PAPER_REGRET_GT10.get(_r[0]),
         "lat_norm": 1000.0 * _r[5] / _r[9], "ci_low": None, "ci_high": None, "iqm": None,
+        "points_per_line": None, "tetris_share": None, "pct_at_cap": None,
     }
 del _r
 
@@ -219,6 +222,38 @@ def episodes_frame(registry: Registry, run_id: str) -> pd.DataFrame:
         "WHERE run_id = ? ORDER BY episode", registry.db.conn, params=[run_id])
 
 
+def episode_metrics_frame(registry: Registry, run_id: str) -> pd.DataFrame:
+    """``episodes_frame`` plus each episode's tetrises (its decisions that cleared 4 lines)
+    and DESIGN §11's per-episode score metrics: ``points_per_line`` (score / lines) and
+    ``tetris_share`` (4 x tetrises / lines), both 0 where the episode cleared no line."""
+    eps = episodes_frame(registry, run_id)
+    tetrises = pd.read_sql_query(
+        "SELECT episode, COUNT(*) AS tetrises FROM decisions WHERE run_id = ? AND lines = 4 "
+        "GROUP BY episode", registry.db.conn, params=[run_id])
+    eps = eps.merge(tetrises, on="episode", how="left")
+    eps["tetrises"] = eps["tetrises"].fillna(0).astype(np.int64)
+    lines = eps["lines"].to_numpy(dtype=np.float64)
+    safe = np.where(lines > 0, lines, 1.0)
+    eps["points_per_line"] = np.where(lines > 0, eps["score"].to_numpy(np.float64) / safe, 0.0)
+    eps["tetris_share"] = np.where(lines > 0, 4.0 * eps["tetrises"].to_numpy(np.float64) / safe,
+                                   0.0)
+    return eps
+
+
+def score_metrics(eps: pd.DataFrame) -> dict[str, float]:
+    """DESIGN §11 over a run's finished episodes (``episode_metrics_frame``): points per
+    line (sum of scores / sum of lines), tetris share (4 x tetrises / sum of lines), both
+    0 when no line was cleared, and the share of episodes at the cap (termination
+    ``max_steps``) in percent (NaN without episodes)."""
+    lines = float(eps["lines"].sum())
+    return {
+        "points_per_line": float(eps["score"].sum()) / lines if lines > 0 else 0.0,
+        "tetris_share": 4.0 * float(eps["tetrises"].sum()) / lines if lines > 0 else 0.0,
+        "pct_at_cap": (100.0 * float((eps["termination"] == "max_steps").mean())
+                       if len(eps) else math.nan),
+    }
+
+
 def decisions_frame(registry: Registry, run_id: str, scores: bool = False) -> pd.DataFrame:
     """The run's ``decisions`` rows in (episode, step) order; blobs only with ``scores``."""
     cols = "episode, step, regret, latency_ms, masked_fraction, n_usable, chosen"
@@ -261,7 +296,7 @@ def _describe(run: dict[str, Any], registry: Registry) -> dict[str, Any]:
 
 def run_row(registry: Registry, run: dict[str, Any]) -> dict[str, Any]:
     """One table row (``ROW_KEYS``) of an eval run, from its episodes and decisions."""
-    eps = episodes_frame(registry, run["run_id"])
+    eps = episode_metrics_frame(registry, run["run_id"])
     dec = decisions_frame(registry, run["run_id"])
     scores = eps["score"].to_numpy(dtype=np.float64)
     regret = dec["regret"].to_numpy(dtype=np.float64)
@@ -284,6 +319,7 @@ def run_row(registry: Registry, run: dict[str, Any]) -> dict[str, Any]:
         "lat_norm": 1000.0 * mean / ms if ms and math.isfinite(ms) and ms > 0 else math.nan,
         "ci_low": ci_low, "ci_high": ci_high,
         "iqm": iqm(scores),
+        **score_metrics(eps),
     }
     return {k: row[k] for k in ROW_KEYS}
 

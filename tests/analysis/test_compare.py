@@ -281,7 +281,7 @@ def _refused(capsys, argv, folder: Path, needle: str) -> str:
     (["--label", "alpha", "--label", "alpha"], "same run"),
     (["--label", "alpha", "--label", "nope"], "'nope'"),
     (["--label", "alpha", "--label", "trainer"], "'trainer'"),
-    (["--label", "alpha", "--label", "beta", "--metric", "lines"], "--metric"),
+    (["--label", "alpha", "--label", "beta", "--metric", "height"], "--metric"),
     (["--label", "alpha", "--label", "beta", "--format", "csv"], "--format"),
     (["--label", "alpha", "--label", "other_seed"], "different seeds"),
     (["--label", "alpha", "--label", "disjoint"], "no finished episode in common"),

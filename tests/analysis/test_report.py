@@ -320,7 +320,7 @@ def test_report_formats_parse(db, capsys, tmp_path):
 
     code, out, _ = run_cli(capsys, "report", "--db", path, "--format", "latex")
     spec = re.search(r"\\begin\{tabular\}\{([lc]+)\}", out).group(1)
-    assert len(spec) == len(FM.TABLE_HEADERS) == 17
+    assert len(spec) == len(FM.TABLE_HEADERS) == 20
     body = out.split("\\toprule")[1].split("\\bottomrule")[0]
     table_lines = [ln for ln in body.splitlines() if ln.endswith("\\\\")]
     assert len(table_lines) == 1 + 4
