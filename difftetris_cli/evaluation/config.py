@@ -34,7 +34,7 @@ from ..planning.architectures import (
     options_for,
     stored_arch,
 )
-from ..planning.base import CONSTRAINTS, CRITIC_RERANKS, PlannerOptions
+from ..planning.base import CONSTRAINTS, CRITIC_RERANKS, Planner, PlannerOptions, PlanningError
 from ..planning.checkpoints import HINTS, WHAT, read_metadata
 from ..planning.device import DEFAULT_DEVICE, DEVICES, resolve_device
 from ..runs.registry import Registry, sha256_file
@@ -299,8 +299,12 @@ def build_planner(cfg: EvalConfig):
                         f"was recorded with a {cfg.arch} model")
     check_options(arch, cfg, cfg.denoiser)
     model = arch.load(path).to(device)
-    return arch.build_planner(model, cfg.planner_options(), options_for(arch, cfg),
-                              critic=critic, oracle_pieces=cfg.oracle_pieces)
+    planner = arch.build_planner(model, cfg.planner_options(), options_for(arch, cfg),
+                                 critic=critic, oracle_pieces=cfg.oracle_pieces)
+    if not isinstance(planner, Planner):  # a new architecture's planner must fit the loop
+        raise PlanningError(f"the {arch.name} architecture built a {type(planner).__name__}, "
+                            "which lacks the Planner protocol (planning.base.Planner)")
+    return planner
 
 
 COMMAND_ALWAYS = ("planner", "episodes", "seed", "max_steps")

@@ -175,3 +175,29 @@ def test_train_denoiser_runs_each_architecture_through_its_record(tmp_path, caps
     assert {"train_loss", "seconds"} <= keys
     sidecar = json.loads(out.with_suffix(".json").read_text())
     assert sidecar["history"] and sidecar["arch"] == arch
+
+
+def test_every_planner_fits_the_protocol_the_loop_uses():
+    from difftetris_cli.evaluation.config import build_planner
+    from difftetris_cli.planning.base import Planner
+
+    for cfg in (EvalConfig(denoiser="v1", arch="maskgit", K=4, H=2),
+                EvalConfig(denoiser="v2", arch="causal", K=4, H=2),
+                EvalConfig(planner="expert"), EvalConfig(planner="dqn", dqn="dqn")):
+        planner = build_planner(cfg)
+        assert isinstance(planner, Planner)
+        planner.prepare()
+        assert planner.timer is not None
+
+
+def test_a_planner_without_the_protocol_is_refused(monkeypatch):
+    from dataclasses import replace
+
+    from difftetris_cli.evaluation import config as C
+    from difftetris_cli.planning.base import PlanningError
+
+    broken = replace(A.ARCHITECTURES["causal"], build_planner=lambda *a, **k: object())
+    monkeypatch.setitem(A.ARCHITECTURES, "causal", broken)
+    monkeypatch.setattr(C, "of_checkpoint", lambda meta, path: broken)
+    with pytest.raises(PlanningError, match="Planner protocol"):
+        C.build_planner(EvalConfig(denoiser="v2", K=4, H=2))
