@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import reference as ref
 import typer.main
-from helpers import run_cli
+from helpers import connect, run_cli, snapshot
 
 import difftetris_cli
 from difftetris_cli import __version__
@@ -36,12 +36,6 @@ SPEC_KEYS = {"runs": ["run_id"], "episodes": ["run_id", "episode"],
              "decisions": ["run_id", "episode", "step"]}
 NOT_CONFIG = {"db", "resume", "format"}  # where the run is stored / which run to continue /
 # how eval prints its closing summary
-
-
-def connect(db: Path) -> sqlite3.Connection:
-    conn = sqlite3.connect(str(db))
-    conn.row_factory = sqlite3.Row
-    return conn
 
 
 def parse_utc(text: str) -> dt.datetime:
@@ -322,12 +316,6 @@ def test_gen_data_metadata_and_artifacts(gen_runs, teacher_episodes):
 
 
 # ============================================================================ bad input
-def snapshot(folder: Path) -> dict[str, str]:
-    return {str(p.relative_to(folder)): (hashlib.sha256(p.read_bytes()).hexdigest()
-                                         if p.is_file() else "dir")
-            for p in sorted(folder.rglob("*"))}
-
-
 def make_db(tmp_path: Path, kind: str) -> Path:
     if kind == "text":
         p = tmp_path / "notes.db"
