@@ -269,9 +269,19 @@ def run_bench(cfg: BenchConfig, model: Any = None, critic: Any = None,
             base_cfg = BenchConfig(**{**asdict(cfg), "denoiser": cfg.baseline, "baseline": None,
                                       "sequential": False})
             result |= _baseline(base_cfg, result, states, critic, progress)
-        return result | {"device": str(device)}
+        return result | {"device": str(device)} | _checkpoint_digests(cfg, critic_source)
     finally:
         torch.set_num_threads(old_threads)
+
+
+def _checkpoint_digests(cfg: BenchConfig, critic_source: str | None) -> dict[str, str | None]:
+    """The sha256 of the checkpoints a record names (by shipped name or relative path)."""
+    from .. import weights
+
+    path = Path(checkpoint_path(cfg.denoiser or BENCH_DENOISER, "denoiser"))
+    critic = Path(checkpoint_path(cfg.dqn, "dqn")) if critic_source else None
+    return {"denoiser_sha256": weights.sha256(path) if path.is_file() else None,
+            "critic_sha256": weights.sha256(critic) if critic and critic.is_file() else None}
 
 
 def _measure_arch(cfg: BenchConfig, arch: Architecture, model: Any, critic: Any,

@@ -6,6 +6,7 @@ Speed itself is measured by the bench, never asserted here.
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -197,3 +198,29 @@ def test_gemm_floor_counts_the_models_matrix_products(capsys):
     rec = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert rec["matrix_gflop_per_decision"] == round(floor.matrix_flops(3 * 3 * 2, cfg) / 1e9, 3)
     assert rec["fp32_gflops"] > 0 and rec["bf16_floor_ms"] > 0
+
+
+def test_records_name_checkpoints_without_machine_paths(tiny_path, capsys, tmp_path,
+                                                        monkeypatch):
+    """A shipped checkpoint is named by its name, another by its path relative to the
+    working directory (where it lies below it); each with its sha256."""
+    from difftetris_cli import weights
+
+    code, out, err = run_cli(["bench", "--denoiser", "v2", "--K", "4", "--H", "2",
+                              "--decisions", "1", "--json"], capsys)
+    assert code == 0, err
+    rec = json.loads(out.strip().splitlines()[-1])
+    assert rec["denoiser"] == "v2" and rec["arch"] == "causal"
+    assert rec["denoiser_sha256"] == weights.sha256(weights.DENOISERS["v2"])
+    monkeypatch.chdir(Path(tiny_path).parent)
+    code, out, err = run_cli(["bench", "--denoiser", tiny_path, "--K", "4", "--H", "2",
+                              "--decisions", "1", "--no-sequential", "--json"], capsys)
+    assert code == 0, err
+    rec = json.loads(out.strip().splitlines()[-1])
+    assert rec["denoiser"] == Path(tiny_path).name and rec["arch"] == "maskgit"
+
+
+def test_committed_bench_records_hold_no_machine_paths():
+    for path in sorted((ROOT / "docs" / "bench").glob("*.json")):
+        text = path.read_text()
+        assert '"/' not in text, f"{path.name} names an absolute path"
