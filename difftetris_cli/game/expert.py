@@ -12,6 +12,9 @@ Two board evaluations are available:
   cumulative wells) with its published weights, summed over the two placements
   for the per-placement terms. It is far stronger than the section-2 score
   (see docs/reproduction.md), so the dataset it produces is cleaner.
+* ``tetris``: plays for points (a well kept open for tetrises while the stack is low,
+  El-Tetris when it is high), with tuned weights and an optional expectimax ply over the
+  unknown third piece; see the section at the end of this module and docs/teacher.md.
 
 A placement that ends the game (row 0 filled, or no feasible move for the next
 piece) costs ``death_penalty``.
@@ -33,7 +36,7 @@ ELTETRIS_WEIGHTS = {
     "holes": -7.899265427351652,
     "wells": -3.3855972247263626,
 }
-EXPERT_EVALS = ("eltetris", "heuristic")
+EXPERT_EVALS = ("eltetris", "heuristic", "tetris")
 DEFAULT_EXPERT_EVAL = "eltetris"
 """El-Tetris reaches the 2000 cap in 20/20 episodes, the section-2 score in 15/20 (docs)."""
 EXPERT_DEATH_PENALTY = 1.0e4
@@ -47,10 +50,10 @@ _ROW_TRANSITIONS = np.array(
 """Filled/empty changes along a row with both walls counted as filled."""
 
 
-def placement_terms(
+def placement_parts(
     rows: np.ndarray, pieces: np.ndarray, actions: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Place and return ``(rows_after, lines, game_over, landing_height + eroded term)``."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Place and return ``(rows_after, lines, game_over, landing_height, eroded_cells)``."""
     y = T.landing_rows(rows, pieces, actions)
     shapes = T.PIECE_ROWS[pieces, actions]
     h = T.PIECE_HEIGHTS[pieces, actions]
@@ -66,8 +69,16 @@ def placement_terms(
         piece_cells_in_full += np.where(valid & (merged == T.FULL_ROW),
                                         T._POPCOUNT[shapes[:, i]], 0)
     landing_height = T.ROWS - y - (h - 1) / 2.0
+    return after, lines, over, landing_height, lines * piece_cells_in_full
+
+
+def placement_terms(
+    rows: np.ndarray, pieces: np.ndarray, actions: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Place and return ``(rows_after, lines, game_over, landing_height + eroded term)``."""
+    after, lines, over, landing_height, eroded = placement_parts(rows, pieces, actions)
     w = ELTETRIS_WEIGHTS
-    term = w["landing_height"] * landing_height + w["eroded_cells"] * lines * piece_cells_in_full
+    term = w["landing_height"] * landing_height + w["eroded_cells"] * eroded
     return after, lines, over, term
 
 
@@ -102,6 +113,9 @@ def expert_scores(
     death_penalty: float = EXPERT_DEATH_PENALTY,
 ) -> ExpertChoice:
     """Score the 40 first actions of ``piece`` on one board (``rows`` is ``(1, 20)``)."""
+    if evaluation == "tetris":
+        scores = tetris_scores(rows, piece, next_piece, death_penalty)
+        return ExpertChoice(int(np.argmax(scores)), scores)
     scores = np.full(T.N_ACTIONS, -np.inf)
     first = np.flatnonzero(T.valid_mask_rows(rows, np.array([piece]))[0])
     if first.size == 0:
@@ -128,3 +142,248 @@ def expert_scores(
     v1[dead_first] = v1_dead[dead_first]
     scores[first] = v1
     return ExpertChoice(int(np.argmax(scores)), scores)
+
+
+# --------------------------------------------------------------------------- the tetris builder
+# ``tetris`` plays for points: while the stack is low it keeps one column empty as a well,
+# stacks the other nine cleanly, avoids 1-3-line clears and takes the points of a tetris
+# (60 for four lines against 2 for one); once the stack reaches ``high_stack`` rows it
+# plays El-Tetris alone (survival). Its weights come from benchmarks/tune_teacher.py and
+# live in tetris_weights.json beside this file.
+
+TETRIS_TERMS = ("landing_height", "eroded_cells", "row_transitions", "col_transitions",
+                "holes", "wells", "points", "well_cells", "small_clear", "max_height")
+"""The low-stack evaluation's terms, in the order of a weight vector.
+
+The first six are El-Tetris' (per-placement terms summed over the plan's placements) on the
+board with the well column counted as filled, so the open well costs nothing; ``points``
+is the game's points over the plan, ``well_cells`` the filled cells of the well column,
+``small_clear`` 1 when any placement of the plan clears 1-3 lines, ``max_height`` the
+tallest column outside the well."""
+TETRIS_WEIGHTS_FILE = "tetris_weights.json"
+
+
+@dataclass(frozen=True)
+class TetrisParams:
+    """One ``tetris`` evaluation: low-stack weights, mode switch, well and search depth."""
+
+    weights: tuple[float, ...]  # in TETRIS_TERMS order
+    high_stack: int = 16  # root stack height (outside the well) from which El-Tetris plays
+    well_column: int = T.COLS - 1
+    death: float = 1.0e4  # added to the caller's death penalty
+    expectimax_plans: int = 0  # >0: best N two-piece plans continued over the 7 third pieces
+
+    @classmethod
+    def from_dict(cls, d: dict) -> TetrisParams:
+        w = d["weights"]
+        return cls(tuple(float(w[k]) for k in TETRIS_TERMS), int(d["high_stack"]),
+                   int(d["well_column"]), float(d["death"]), int(d["expectimax_plans"]))
+
+    def to_dict(self) -> dict:
+        return {"weights": dict(zip(TETRIS_TERMS, self.weights, strict=True)),
+                "high_stack": self.high_stack, "well_column": self.well_column,
+                "death": self.death, "expectimax_plans": self.expectimax_plans}
+
+
+_TETRIS_PARAMS: TetrisParams | None = None
+
+
+def tetris_params() -> TetrisParams:
+    """The shipped ``tetris`` evaluation, read once from tetris_weights.json."""
+    global _TETRIS_PARAMS
+    if _TETRIS_PARAMS is None:
+        import json
+        from importlib import resources
+        text = resources.files(__package__).joinpath(TETRIS_WEIGHTS_FILE).read_text()
+        _TETRIS_PARAMS = TetrisParams.from_dict(json.loads(text)["evaluation"])
+    return _TETRIS_PARAMS
+
+
+_WALLS = 1 | (1 << (T.COLS + 1))
+_INNER = T.FULL_ROW << 1
+
+
+def _cumulative_wells_rows(rows: np.ndarray) -> np.ndarray:
+    """El-Tetris' cumulative wells of ``(B, 20)`` row masks, on the masks themselves.
+
+    A well cell is empty with both neighbours filled (walls count as filled); a vertical
+    run of L well cells costs 1 + 2 + ... + L, i.e. every well cell counts the run's
+    cells from the run's top down to itself. ``run`` holds, for k = 1, 2, ..., the cells
+    that are the k-th (or deeper) cell of a run, and each step counts them."""
+    walled = (rows.astype(np.int64) << 1) | _WALLS
+    well = ~walled & (walled << 1) & (walled >> 1) & _INNER
+    total = T._POPCOUNT[well >> 1].sum(axis=1)
+    run = well
+    for k in range(1, T.ROWS):
+        run = run[:, 1:] & well[:, : T.ROWS - k]
+        if not run.any():
+            break
+        total = total + T._POPCOUNT[run >> 1].sum(axis=1)
+    return total
+
+
+def _heights_above(rows: np.ndarray) -> np.ndarray:
+    """Per row, the columns filled in it or any row above, ``(B, 20)`` masks."""
+    return np.bitwise_or.accumulate(rows, axis=1)
+
+
+def tetris_board_features(rows: np.ndarray, well_column: int) -> np.ndarray:
+    """Board features of the low-stack evaluation, ``(B, 6)`` float64: row transitions,
+    column transitions, holes and wells with the well column counted as filled, then the
+    filled cells of the well column and the tallest column outside it."""
+    bit = 1 << well_column
+    masked = rows | bit
+    row_t = _ROW_TRANSITIONS[masked].sum(axis=1)
+    below = np.concatenate([masked[:, 1:], np.full((rows.shape[0], 1), T.FULL_ROW, rows.dtype)],
+                           1)
+    col_t = T._POPCOUNT[masked ^ below].sum(axis=1)
+    covered = _heights_above(rows)  # the well column's own cells do not matter here
+    holes = T._POPCOUNT[covered & ~bit].sum(axis=1) - T._POPCOUNT[rows & ~bit].sum(axis=1)
+    wells = _cumulative_wells_rows(masked)
+    well_cells = ((rows >> well_column) & 1).sum(axis=1)
+    max_h = ((covered & ~bit) != 0).sum(axis=1)
+    return np.stack([row_t, col_t, holes, wells, well_cells, max_h], axis=1).astype(np.float64)
+
+
+def stack_height(rows: np.ndarray, well_column: int) -> np.ndarray:
+    """Tallest column outside the well, ``(B,)``."""
+    return ((_heights_above(rows) & ~(1 << well_column)) != 0).sum(axis=1)
+
+
+class _Plans:
+    """Plans of one, two or three placements from each of G roots, flattened.
+
+    ``root`` is each plan's root index, ``rows`` its last board; the per-placement sums
+    (landing height, eroded cells, points, any small clear) are kept as it grows."""
+
+    def __init__(self, root, first, rows, landing, eroded, points, small, over):
+        self.root, self.first, self.rows = root, first, rows
+        self.landing, self.eroded, self.points, self.small = landing, eroded, points, small
+        self.over = over
+
+    @classmethod
+    def start(cls, rows: np.ndarray, pieces: np.ndarray) -> _Plans:
+        """Every feasible placement of ``pieces[g]`` on ``rows[g]``."""
+        g, a = np.nonzero(T.valid_mask_rows(rows, pieces))
+        empty = np.zeros(g.size)
+        plan = cls(g, a, rows[g], empty, empty, empty, np.zeros(g.size, bool),
+                   np.zeros(g.size, bool))
+        return plan.extend(np.arange(g.size), pieces[g], a)
+
+    def extend(self, parent: np.ndarray, pieces: np.ndarray, actions: np.ndarray) -> _Plans:
+        """Child plans: ``parent`` plans each continued by one placement."""
+        after, lines, over, lh, er = placement_parts(self.rows[parent], pieces, actions)
+        return _Plans(self.root[parent], self.first[parent], after,
+                      self.landing[parent] + lh, self.eroded[parent] + er,
+                      self.points[parent] + T.POINTS[lines],
+                      self.small[parent] | ((lines > 0) & (lines < 4)),
+                      self.over[parent] | over)
+
+    def children(self, pieces: np.ndarray) -> tuple[np.ndarray, _Plans]:
+        """Every feasible placement of ``pieces[i]`` after plan i (dead plans have none);
+        returns ``(parent index, child plans)``."""
+        mask = T.valid_mask_rows(self.rows, pieces) & ~self.over[:, None]
+        i, a = np.nonzero(mask)
+        return i, self.extend(i, pieces[i], a)
+
+    def values(self, weights: np.ndarray, low: np.ndarray, well_column: int,
+               death: np.ndarray) -> np.ndarray:
+        """The evaluation of each plan: the low-stack terms with its root's ``weights``
+        where ``low[root]``, El-Tetris elsewhere; minus ``death[root]`` for a dead plan."""
+        v = np.empty(self.root.size)
+        lo = low[self.root]
+        if lo.any():
+            b = tetris_board_features(self.rows[lo], well_column)
+            feats = np.column_stack([self.landing[lo], self.eroded[lo], b[:, :4],
+                                     self.points[lo], b[:, 4], self.small[lo], b[:, 5]])
+            v[lo] = (feats * weights[self.root[lo]]).sum(axis=1)
+        hi = ~lo
+        if hi.any():
+            w = ELTETRIS_WEIGHTS
+            v[hi] = (w["landing_height"] * self.landing[hi] + w["eroded_cells"] * self.eroded[hi]
+                     + eltetris_board_terms(self.rows[hi]))
+        return v - death[self.root] * self.over
+
+
+def _group_max(keys: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
+    """``out[k] = max(values[keys == k])``, -inf where no value."""
+    out = np.full(n, -np.inf)
+    np.maximum.at(out, keys, values)
+    return out
+
+
+def tetris_scores_batch(
+    rows: np.ndarray, pieces: np.ndarray, next_pieces: np.ndarray, weights: np.ndarray,
+    high_stack: np.ndarray, death: np.ndarray, *, well_column: int = T.COLS - 1,
+    expectimax_plans: int = 0,
+) -> np.ndarray:
+    """Scores of the 40 first actions on G boards at once, ``(G, 40)`` (-inf infeasible).
+
+    ``weights (G, len(TETRIS_TERMS))``, ``high_stack (G,)`` and ``death (G,)`` are per
+    board, so one call can play games of different weight vectors (the tuner does).
+    A first action's score is its best two-piece plan's value; with ``expectimax_plans``
+    N > 0, each board's best N plans are continued by every feasible placement of each of
+    the 7 possible third pieces, the best placement per piece is averaged over the 7
+    (a piece with no feasible placement counts as death) and a first action among those
+    plans scores its best plan's expectation; the other feasible first actions score
+    below all of them, in their two-piece order.
+    """
+    g_n = rows.shape[0]
+    low = stack_height(rows, well_column) < high_stack
+    p1 = _Plans.start(rows, pieces)
+    i1, p2 = p1.children(next_pieces[p1.root])
+    v2 = p2.values(weights, low, well_column, death)
+    # a first placement with no second (row 0 filled, or no feasible placement of the next
+    # piece: the game ends) is a plan of its own, dead
+    ends = np.ones(p1.root.size, bool)
+    ends[i1] = False
+    p1.over = ends
+    v1 = p1.values(weights, low, well_column, death)
+    root = np.concatenate([p2.root, p1.root[ends]])
+    first = np.concatenate([p2.first, p1.first[ends]])
+    value = np.concatenate([v2, v1[ends]])
+    flat = root * T.N_ACTIONS + first
+    two = _group_max(flat, value, g_n * T.N_ACTIONS).reshape(g_n, T.N_ACTIONS)
+    if expectimax_plans <= 0:
+        return two
+    # the best N plans of each root (ties: the order above)
+    order = np.lexsort((-value, root))
+    start = np.searchsorted(root[order], np.arange(g_n))
+    rank = np.arange(order.size) - start[root[order]]
+    top = order[rank < expectimax_plans]
+    n2 = p2.root.size
+    is_alive = top < n2
+    is_alive[is_alive] = ~p2.over[top[is_alive]]
+    alive = top[is_alive]
+    expect = value[top].copy()  # dead plans keep their (death-penalised) value
+    if alive.size:
+        sub = _Plans(p2.root[alive], p2.first[alive], p2.rows[alive], p2.landing[alive],
+                     p2.eroded[alive], p2.points[alive], p2.small[alive], p2.over[alive])
+        total = np.zeros(alive.size)
+        for piece in range(T.N_PIECES):
+            i3, p3 = sub.children(np.full(alive.size, piece))
+            v3 = p3.values(weights, low, well_column, death)
+            best = _group_max(i3, v3, alive.size)
+            blocked = ~np.isfinite(best)  # no placement of this piece: the game ends
+            best[blocked] = value[alive][blocked] - death[p2.root[alive][blocked]]
+            total += best
+        expect[is_alive] = total / T.N_PIECES
+    out = _group_max(root[top] * T.N_ACTIONS + first[top], expect, g_n * T.N_ACTIONS)
+    out = out.reshape(g_n, T.N_ACTIONS)
+    # first actions outside the best N: below every expectation, in two-piece order
+    rest = np.isfinite(two) & ~np.isfinite(out)
+    if rest.any():
+        floor = np.where(np.isfinite(out), out, np.inf).min(axis=1, keepdims=True)
+        top_two = np.where(rest, two, -np.inf).max(axis=1, keepdims=True)
+        out = np.where(rest, floor - 1.0 - (top_two - two), out)
+    return out
+
+
+def tetris_scores(rows: np.ndarray, piece: int, next_piece: int, death_penalty: float,
+                  params: TetrisParams | None = None) -> np.ndarray:
+    """The ``tetris`` evaluation's 40 first-action scores on one board (``rows (1, 20)``)."""
+    p = tetris_params() if params is None else params
+    return tetris_scores_batch(
+        rows, np.array([piece]), np.array([next_piece]), np.array([p.weights]),
+        np.array([p.high_stack]), np.array([p.death + death_penalty]),
+        well_column=p.well_column, expectimax_plans=p.expectimax_plans)[0]
