@@ -226,6 +226,8 @@ def test_points_term_pays_a_tetris():
     got = X.tetris_scores(T.pack_rows(TETRIS_READY[None]), 0, 3, 0.0, p)
     assert got[19] == 60.0  # r=1 (upright), x=9
     assert np.isfinite(got).sum() == 17 and sorted(set(got[np.isfinite(got)])) == [0.0, 60.0]
+    got = X.tetris_scores(T.pack_rows(ONE_LINE[None]), 0, 3, 0.0, p)
+    assert got[19] == 2.0  # the single; the O clears nothing after it
 
 
 def test_small_clear_penalty_is_gated_by_the_stack_height():
@@ -264,17 +266,32 @@ def test_two_piece_scores_match_reference(board, piece, next_piece):
     assert_scores(got, ref_scores(ref.to_lists(board), piece, next_piece, p, 50.0))
 
 
-def test_deaths_are_charged():
-    """On a stack with a narrow opening, first placements that end the game (either rule)
-    cost the death penalty, as in the reference."""
+def tall_board() -> np.ndarray:
+    """A high stack with a narrow opening: many first placements fill row 0."""
     board = np.zeros((20, 10), dtype=bool)
     board[2:20, :] = True
     board[2:20, 4:6] = False
     board[19, 4] = True
+    return board
+
+
+def blocked_next_board() -> np.ndarray:
+    """An upright I at x = 1 leaves row 0 empty but no room for an O (the second rule)."""
+    board = np.zeros((20, 10), dtype=bool)
+    board[1, [3, 5, 7, 9]] = True
+    board[5:20, 1] = True
+    return board
+
+
+@pytest.mark.parametrize("board,piece,next_piece", [(tall_board(), 0, 6),
+                                                    (blocked_next_board(), 0, 3)])
+def test_deaths_are_charged(board, piece, next_piece):
+    """First placements that end the game (row 0 filled, or no feasible placement of the
+    next piece) cost the death penalty, as in the reference."""
     p = params_with(high_stack=30)  # low mode even here
-    want = ref_scores(ref.to_lists(board), 0, 6, p, 1.0e4)
+    want = ref_scores(ref.to_lists(board), piece, next_piece, p, 1.0e4)
     assert any(v < -5000 for v in want if not math.isinf(v))
-    assert_scores(X.tetris_scores(T.pack_rows(board[None]), 0, 6, 1.0e4, p), want)
+    assert_scores(X.tetris_scores(T.pack_rows(board[None]), piece, next_piece, 1.0e4, p), want)
 
 
 # --------------------------------------------------------------------------- expectimax
@@ -298,12 +315,12 @@ def test_expectimax_matches_reference(board, piece, next_piece):
 
 
 def test_blocked_third_piece_counts_as_death():
-    """Cells in row 1 at every odd column block the O (and most pieces) at the top; plans
-    that leave them there average a death into their expectation. All plans are
-    continued here, so every first action is compared."""
+    """Cells in row 1 at every odd column block the O (and most pieces) at the top; two I
+    pieces cannot clear a line here, so every plan keeps them and averages a death into
+    its expectation. All plans are continued, so every first action is compared."""
     board = np.zeros((20, 10), dtype=bool)
     board[1, 1::2] = True
-    board[10:20, 1:] = True  # an open shaft in column 0
+    board[10:20, 3:] = True  # a gap three columns wide: no line for two I pieces
     lists = ref.to_lists(board)
     p = params_with(high_stack=30, expectimax_plans=10_000)
     plans = [m for _, m, _, dead in ref_plans(lists, 0, 0, p, 1.0e3) if not dead]
@@ -313,7 +330,7 @@ def test_blocked_third_piece_counts_as_death():
         for piece, action in moves:
             b2 = ref.place(b2, piece, action)[0]
         blocked += not any(ref.valid_actions(b2, 3))
-    assert plans and blocked
+    assert plans and blocked == len(plans)
     got = X.tetris_scores(T.pack_rows(board[None]), 0, 0, 1.0e3, p)
     assert_scores(got, ref_expectimax(lists, 0, 0, p, 1.0e3))
 
