@@ -90,7 +90,7 @@ def test_v1_refuses_the_v2_only_reranks(tmp_path, capsys):
     for rerank in ("eltetris", "mpc"):
         code, _, err = run_cli(["eval", "--denoiser", v1, "--rerank", rerank, "--db",
                                 tmp_path / "r.db"], capsys)
-        assert code == 2 and "needs a v2 denoiser" in err
+        assert code == 2 and "not supported" in err and f"--rerank {rerank}" in err
     assert not (tmp_path / "r.db").exists()
 
 
