@@ -130,6 +130,46 @@ def fitness(res: dict[str, np.ndarray], length: int, death_cost: float) -> np.nd
     return res["score"].sum(axis=1) / (length * res["score"].shape[1]) - death_cost * died.mean(1)
 
 
+def validate(path: str, episodes: int, seed: int, max_steps: int, expectimax: list[int],
+             workers: int) -> dict:
+    """Play the weights of ``path`` at the cap on episodes ``0 .. episodes-1`` of ``seed``
+    (the episodes of ``difftetris eval --seed SEED``: the same pieces, the same decisions)
+    for each expectimax setting, and store the figures under ``validation`` in the file."""
+    doc = json.loads(Path(path).read_text())
+    p = TetrisParams.from_dict(doc["evaluation"])
+    vec = np.array([[*p.weights, p.high_stack]])
+    seeds = [(seed, e) for e in range(episodes)]
+    out = {}
+    ctx = mp.get_context("fork")
+    for n in expectimax:
+        t0 = time.time()
+        parts = [seeds[i::workers] for i in range(workers) if seeds[i::workers]]
+        jobs = [(vec, part, max_steps, p.death, n) for part in parts]
+        with ctx.Pool(len(jobs)) as pool:
+            res = pool.map(_worker, jobs)
+        order = [e for part in parts for e in part]
+        cat = {k: np.concatenate([r[k][0] for r in res]) for k in res[0]}
+        idx = np.argsort([e for _, e in order])
+        cat = {k: v[idx] for k, v in cat.items()}
+        seconds = time.time() - t0
+        row = {
+            "expectimax_plans": n, "episodes": episodes, "seed": seed, "max_steps": max_steps,
+            "mean_score": float(cat["score"].mean()),
+            "share_at_cap": float((cat["steps"] == max_steps).mean()),
+            "points_per_line": float(cat["score"].sum() / max(1, cat["lines"].sum())),
+            "tetris_share": float(cat["tetris_lines"].sum() / max(1, cat["lines"].sum())),
+            "scores": cat["score"].tolist(), "steps": cat["steps"].tolist(),
+            "seconds": round(seconds, 1),
+            "cpu_ms_per_decision_batched": round(1e3 * seconds * workers / cat["steps"].sum(), 2),
+        }
+        out[str(n)] = row
+        print(json.dumps({k: v for k, v in row.items() if k not in ("scores", "steps")}),
+              flush=True)
+    doc.setdefault("validation", {}).update(out)
+    Path(path).write_text(json.dumps(doc, indent=1) + "\n")
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seed", type=int, default=0)
@@ -150,7 +190,18 @@ def main(argv: list[str] | None = None) -> int:
                     help="expectimax plans of the shipped search (the search itself uses 0)")
     ap.add_argument("--out", default=str(OUT))
     ap.add_argument("--no-write", action="store_true")
+    ap.add_argument("--validate", metavar="JSON",
+                    help="only validate the weights file JSON at the cap (see --val-*)")
+    ap.add_argument("--val-episodes", type=int, default=20)
+    ap.add_argument("--val-seed", type=int, default=0)
+    ap.add_argument("--val-max-steps", type=int, default=2000)
+    ap.add_argument("--val-expectimax", type=int, nargs="+", default=[0],
+                    help="expectimax_plans settings to validate")
     args = ap.parse_args(argv)
+    if args.validate:
+        validate(args.validate, args.val_episodes, args.val_seed, args.val_max_steps,
+                 args.val_expectimax, args.workers)
+        return 0
 
     t_start = time.time()
     rng = np.random.default_rng([args.seed, 0xCE7])

@@ -279,6 +279,11 @@ class _Plans:
                       self.small[parent] | ((lines > 0) & (lines < 4)),
                       self.over[parent] | over)
 
+    def take(self, idx: np.ndarray) -> _Plans:
+        """The plans ``idx`` (repeats allowed)."""
+        return _Plans(self.root[idx], self.first[idx], self.rows[idx], self.landing[idx],
+                      self.eroded[idx], self.points[idx], self.small[idx], self.over[idx])
+
     def children(self, pieces: np.ndarray) -> tuple[np.ndarray, _Plans]:
         """Every feasible placement of ``pieces[i]`` after plan i (dead plans have none);
         returns ``(parent index, child plans)``."""
@@ -357,17 +362,16 @@ def tetris_scores_batch(
     alive = top[is_alive]
     expect = value[top].copy()  # dead plans keep their (death-penalised) value
     if alive.size:
-        sub = _Plans(p2.root[alive], p2.first[alive], p2.rows[alive], p2.landing[alive],
-                     p2.eroded[alive], p2.points[alive], p2.small[alive], p2.over[alive])
-        total = np.zeros(alive.size)
-        for piece in range(T.N_PIECES):
-            i3, p3 = sub.children(np.full(alive.size, piece))
-            v3 = p3.values(weights, low, well_column, death)
-            best = _group_max(i3, v3, alive.size)
-            blocked = ~np.isfinite(best)  # no placement of this piece: the game ends
-            best[blocked] = value[alive][blocked] - death[p2.root[alive][blocked]]
-            total += best
-        expect[is_alive] = total / T.N_PIECES
+        # each alive plan once per possible third piece, plan-major
+        each = np.repeat(alive, T.N_PIECES)
+        third = np.tile(np.arange(T.N_PIECES), alive.size)
+        sub = p2.take(each)
+        i3, p3 = sub.children(third)
+        v3 = p3.values(weights, low, well_column, death)
+        best = _group_max(i3, v3, each.size)
+        blocked = ~np.isfinite(best)  # no placement of this piece: the game ends
+        best[blocked] = value[each[blocked]] - death[p2.root[each[blocked]]]
+        expect[is_alive] = best.reshape(alive.size, T.N_PIECES).mean(axis=1)
     out = _group_max(root[top] * T.N_ACTIONS + first[top], expect, g_n * T.N_ACTIONS)
     out = out.reshape(g_n, T.N_ACTIONS)
     # first actions outside the best N: below every expectation, in two-piece order
