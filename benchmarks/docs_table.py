@@ -74,13 +74,10 @@ def figures_section(out: Path) -> list[str]:
 
 
 def render(db: str, argv: list[str], out: Path | None = None) -> str:
-    registry = Registry(db, create=False)
-    try:
+    with Registry(db, create=False) as registry:
         runs = TB.select_runs(registry)
         rows = TB.table_rows(registry, runs)
         regret = [TB.regret_row(registry, r) for r in runs]
-    finally:
-        registry.close()
     now = dt.datetime.now(dt.UTC).isoformat(timespec="seconds").replace("+00:00", "Z")
     command = shlex.join(["python", "benchmarks/docs_table.py", *argv])
     return "\n".join([

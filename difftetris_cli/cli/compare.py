@@ -36,10 +36,7 @@ def compare_cmd(
 
     _choice("--metric", metric, C.METRICS)
     _choice("--format", format, C.FORMATS)
-    registry = Registry(db, create=False)
-    try:
+    with Registry(db, create=False) as registry:
         run_a, run_b = C.select_pair(registry, labels=label or (), run_ids=run or ())
         result = C.compare_runs(registry, run_a, run_b, metric=metric)
-    finally:
-        registry.close()
     typer.echo(C.format_comparison(result, format), nl=False)

@@ -114,57 +114,55 @@ def evaluate(cfg: EvalConfig, db: str, resume: str | None = None) -> dict[str, A
     check_db_path(db)
     validate(cfg)
     if resume is not None:
-        registry = Registry(db, create=False)
-        try:
+        with Registry(db, create=False) as registry:
             cfg = resume_config(registry, resume, cfg)
             planner = build_planner(cfg)  # every checkpoint loads before anything is written
             _reach_backend(cfg)
-        except BaseException:
-            registry.close()
-            raise
-        run_id = resume
-    else:
-        resolve_checkpoints(cfg)
-        planner = build_planner(cfg)  # loads and checks every checkpoint before any write
-        _reach_backend(cfg)  # an unreachable cluster is refused before the registry opens
-        registry = Registry(db)
-        run_id = None
+            return _play(cfg, registry, planner, db, resume)
+    resolve_checkpoints(cfg)
+    planner = build_planner(cfg)  # loads and checks every checkpoint before any write
+    _reach_backend(cfg)  # an unreachable cluster is refused before the registry opens
+    with Registry(db) as registry:
+        return _play(cfg, registry, planner, db, None)
+
+
+def _play(cfg: EvalConfig, registry: Registry, planner: Any, db: str,
+          resume: str | None) -> dict[str, Any]:
+    """Register a new run (``resume`` None) or claim run ``resume``, play it, summarize it."""
+    run_id = resume
+    if run_id is None:
+        run_id = registry.start_run("eval", cfg.to_dict(), cfg.label, cfg.hash_dict())
+    # a resume refuses here, before any write, if a live process still plays the run
+    elsewhere = registry.claim_run(run_id)
+    if elsewhere is not None:
+        warn(f"run {run_id} was last played by process {elsewhere.get('pid')} on host "
+             f"{elsewhere.get('host')}; make sure it has stopped")
+    _warn_oversubscribed(cfg)
+    print(f"eval run {run_id} ({'resumed' if resume else 'new'}) -> {db}", file=sys.stderr)
     try:
-        if run_id is None:
-            run_id = registry.start_run("eval", cfg.to_dict(), cfg.label, cfg.hash_dict())
-        # a resume refuses here, before any write, if a live process still plays the run
-        elsewhere = registry.claim_run(run_id)
-        if elsewhere is not None:
-            warn(f"run {run_id} was last played by process {elsewhere.get('pid')} on host "
-                 f"{elsewhere.get('host')}; make sure it has stopped")
-        _warn_oversubscribed(cfg)
-        print(f"eval run {run_id} ({'resumed' if resume else 'new'}) -> {db}", file=sys.stderr)
-        try:
-            with make_progress() as progress:
-                bar = EvalProgress(progress, cfg.episodes, cfg.max_steps,
-                                   description=cfg.label or cfg.planner)
-                # with several workers, each builds its own planner
-                one = cfg.backend == "local" and resolve_workers(cfg.workers) == 1
-                execute_run(cfg, registry, run_id, bar, planner if one else None)
-        except KeyboardInterrupt:  # Ctrl-C or SIGTERM: the run is marked interrupted
-            done = len(registry.finished_episodes(run_id))
-            print(f"Error: interrupted; run {run_id} has {done} of {cfg.episodes} episodes "
-                  f"recorded; continue with `{_resume_command(cfg, run_id, db)}`",
-                  file=sys.stderr)
-            # SystemExit, not KeyboardInterrupt: typer turns the latter into a return
-            # value that the entry point would drop, ending with exit status 0.
-            raise SystemExit(130) from None
-        except WorkerDied as exc:
-            done = len(registry.finished_episodes(run_id))
-            raise UserError(f"{exc}; run {run_id} is marked failed with {done} of "
-                            f"{cfg.episodes} episodes recorded; continue with "
-                            f"`{_resume_command(cfg, run_id, db)}`") from None
-        finally:
-            with contextlib.suppress(Exception):  # a stale claim of a dead pid is harmless
-                registry.release_run(run_id)
-        return summarize_run(registry, run_id)
+        with make_progress() as progress:
+            bar = EvalProgress(progress, cfg.episodes, cfg.max_steps,
+                               description=cfg.label or cfg.planner)
+            # with several workers, each builds its own planner
+            one = cfg.backend == "local" and resolve_workers(cfg.workers) == 1
+            execute_run(cfg, registry, run_id, bar, planner if one else None)
+    except KeyboardInterrupt:  # Ctrl-C or SIGTERM: the run is marked interrupted
+        done = len(registry.finished_episodes(run_id))
+        print(f"Error: interrupted; run {run_id} has {done} of {cfg.episodes} episodes "
+              f"recorded; continue with `{_resume_command(cfg, run_id, db)}`",
+              file=sys.stderr)
+        # SystemExit, not KeyboardInterrupt: typer turns the latter into a return
+        # value that the entry point would drop, ending with exit status 0.
+        raise SystemExit(130) from None
+    except WorkerDied as exc:
+        done = len(registry.finished_episodes(run_id))
+        raise UserError(f"{exc}; run {run_id} is marked failed with {done} of "
+                        f"{cfg.episodes} episodes recorded; continue with "
+                        f"`{_resume_command(cfg, run_id, db)}`") from None
     finally:
-        registry.close()
+        with contextlib.suppress(Exception):  # a stale claim of a dead pid is harmless
+            registry.release_run(run_id)
+    return summarize_run(registry, run_id)
 
 
 def _resume_command(cfg: EvalConfig, run_id: str, db: str) -> str:

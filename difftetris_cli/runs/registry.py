@@ -177,7 +177,13 @@ def check_db_path(path: str | os.PathLike) -> Path:
 
 
 class Registry:
-    """A handle on one ``runs.db``."""
+    """A handle on one ``runs.db``: one SQLite connection, opened by the constructor.
+
+    Use it as a context manager, ``with Registry(db) as registry: ...``: the connection
+    closes when the block ends, however it ends (a registry that cannot be opened raises
+    from the constructor, before the block). Each handle has its own connection, so
+    handles on the same file nest.
+    """
 
     def __init__(self, path: str | os.PathLike, create: bool = True):
         self.path = check_db_path(path)
@@ -256,7 +262,14 @@ class Registry:
         return self._retry(transaction)
 
     def close(self) -> None:
+        """Close the connection (uncommitted work is rolled back; closing twice is fine)."""
         self.db.conn.close()
+
+    def __enter__(self) -> Registry:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
 
     # ------------------------------------------------------------------ runs
     def start_run(self, command: str, config: dict[str, Any], label: str | None = None,
