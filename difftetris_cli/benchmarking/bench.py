@@ -57,7 +57,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..errors import OptionError, check_choice, check_float, check_int
+from ..errors import check_choice, check_float, check_int
 from ..game import engine as T
 from ..game.states import realistic_states as game_states
 from ..planning.architectures import (
@@ -69,7 +69,13 @@ from ..planning.architectures import (
     of_file,
     options_for,
 )
-from ..planning.base import CONSTRAINTS, CRITIC_RERANKS, PlannerOptions, PlanState
+from ..planning.base import (
+    CONSTRAINTS,
+    CRITIC_RERANKS,
+    PlannerOptions,
+    PlanState,
+    check_horizon,
+)
 from ..planning.critic import DQNCritic, load_dqn
 from ..planning.device import DEFAULT_DEVICE, DEVICES, resolve_device, synchronize
 from ..planning.maskgit import planner as D
@@ -248,9 +254,7 @@ def run_bench(cfg: BenchConfig, model: Any = None, critic: Any = None,
         model, source, arch = load_bench_denoiser(cfg.denoiser)
     check_options(arch, cfg, cfg.denoiser)
     model.to(device)
-    if cfg.H > model.cfg.horizon:
-        raise OptionError("H", f"{cfg.H} exceeds the denoiser's trained horizon "
-                               f"{model.cfg.horizon}; use at most {model.cfg.horizon}")
+    check_horizon(cfg.H, model.cfg.horizon)
     if cfg.rerank in CRITIC_RERANKS and critic is None:
         critic, critic_source = load_bench_critic(cfg.dqn)
     if cfg.rerank not in CRITIC_RERANKS:

@@ -18,7 +18,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from ..errors import UserError
+from ..errors import OptionError, UserError
 from ..game import engine as T
 from ..game.expert import DEFAULT_EXPERT_EVAL, expert_scores
 from .timing import NO_TIMER
@@ -33,6 +33,15 @@ CRITIC_RERANKS = ("dqn", "hybrid", "mpc")
 
 class PlanningError(UserError):
     """A planner or network that cannot be built or run as asked (one line for the user)."""
+
+
+def check_horizon(H: int, trained: int) -> None:
+    """Refuse a plan horizon ``H`` above the plan model's trained horizon ``trained``
+    (its ``cfg.horizon``: positions it has no embedding for) as an ``OptionError`` on
+    ``H``. Every planner and the bench call this before sampling."""
+    if H > trained:
+        raise OptionError("H", f"{H} exceeds the denoiser's trained horizon {trained}; "
+                               f"use at most {trained}")
 
 
 @runtime_checkable

@@ -35,7 +35,14 @@ import numpy as np
 from ...errors import OptionError
 from ...game import engine as T
 from ...game.expert import eltetris_board_terms
-from ..base import CRITIC_RERANKS, Decision, PlanState, decision_regret, zscore
+from ..base import (
+    CRITIC_RERANKS,
+    Decision,
+    PlanState,
+    check_horizon,
+    decision_regret,
+    zscore,
+)
 from ..critic import NO_MOVE_VALUE
 from ..scoring import mpc_values, replay
 from ..timing import NO_TIMER, NullTimer, StageTimer
@@ -62,9 +69,7 @@ class PlannerV2:
                  death_penalty: float = T.DEFAULT_DEATH_PENALTY, oracle_pieces: bool = False,
                  critic=None, futures: int = DEFAULT_FUTURES, gamma: float = DEFAULT_GAMMA,
                  critic_reward: str = "shaped", tail: str = DEFAULT_TAIL):
-        if H > model.cfg.horizon:
-            raise OptionError("H", f"{H} exceeds the denoiser's trained horizon "
-                                   f"{model.cfg.horizon}; use at most {model.cfg.horizon}")
+        check_horizon(H, model.cfg.horizon)
         if rerank not in V2_RERANKS:
             raise OptionError("rerank", f"must be one of {', '.join(V2_RERANKS)} "
                                         f"(got {rerank!r})")

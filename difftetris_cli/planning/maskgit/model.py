@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ..base import PlanningError
+from ..base import check_horizon
 from ..checkpoints import check_format, load_weights, parse_config, read_metadata, save_checkpoint
 from .spec import CHECKPOINT_FORMAT
 
@@ -185,9 +185,7 @@ class PlanDenoiser(nn.Module):
                 rot_tokens: torch.Tensor, x_tokens: torch.Tensor
                 ) -> tuple[torch.Tensor, torch.Tensor]:
         """Logits ``(B,H,4)`` and ``(B,H,10)``. ``H`` may be below the trained horizon."""
-        if rot_tokens.shape[1] > self.cfg.horizon:
-            raise PlanningError(f"horizon {rot_tokens.shape[1]} exceeds the denoiser's "
-                            f"trained horizon {self.cfg.horizon}")
+        check_horizon(rot_tokens.shape[1], self.cfg.horizon)
         z = self.encode(self.condition(boards, pieces, next_pieces), rot_tokens, x_tokens)
         return self.rot_head(z), self.x_head(z)
 

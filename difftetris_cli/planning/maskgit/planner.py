@@ -35,7 +35,7 @@ import numpy as np
 
 from ...errors import OptionError
 from ...game import engine as T
-from ..base import Decision, PlanState, decision_regret, zscore
+from ..base import Decision, PlanState, check_horizon, decision_regret, zscore
 from ..timing import NO_TIMER, NullTimer, StageTimer
 from .inference import DenoiserRunner
 from .model import PlanDenoiser
@@ -193,9 +193,7 @@ class DiffusionPlanner:
                  alpha: float = 0.05, death_penalty: float = T.DEFAULT_DEATH_PENALTY,
                  oracle_pieces: bool = False, critic=None, seed_salt: int = 1,
                  precision: str = "fp32", compile: bool = False):
-        if H > model.cfg.horizon:
-            raise OptionError("H", f"{H} exceeds the denoiser's trained horizon "
-                                   f"{model.cfg.horizon}; use at most {model.cfg.horizon}")
+        check_horizon(H, model.cfg.horizon)
         if rerank != "heuristic" and critic is None:
             raise OptionError("rerank", f"{rerank} needs a critic checkpoint")
         self.model = model.eval()
