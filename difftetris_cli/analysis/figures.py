@@ -139,7 +139,9 @@ def place_labels(ax, points: Sequence[tuple[float, float]], texts: Sequence[str]
             ann = ax.annotate(text, (x, y), xytext=(dx * 6, dy * 6), textcoords="offset points",
                               fontsize=fontsize, ha="left" if dx >= 0 else "right",
                               va="bottom" if dy >= 0 else "top")
-            box = ann.get_window_extent(renderer).expanded(1.05, 1.15)
+            # a margin of a few points, so that short labels side by side ("6" "4") do
+            # not read as one
+            box = ann.get_window_extent(renderer).expanded(1.05, 1.15).padded(2.0 * scale)
             outside = not (frame.x0 <= box.x0 and box.x1 <= frame.x1 and frame.y0 <= box.y0
                            and box.y1 <= frame.y1)
             cost = (sum(_overlap(box, b) for b in placed)
@@ -218,13 +220,21 @@ def _log_axis(axis) -> None:
     axis.set_minor_formatter(FuncFormatter(_minor_tick))
 
 
-def _score_axis(ax) -> None:
-    """Mean score on a log scale that keeps 0 (linear below 1), so runs that score tens
-    and runs that score thousands are both readable on one axis."""
-    ax.set_yscale("symlog", linthresh=1.0, linscale=0.4)
+def _score_axis(ax, rows: Sequence[dict[str, Any]], headroom: float = 2.5) -> None:
+    """Mean score on a log scale, so runs that score tens and runs that score thousands
+    are both readable on one axis: a plain log axis from half the lowest CI bound when
+    every mean and bound is positive, else one that keeps 0 (linear below 1)."""
+    lows = [r["ci_low"] if _finite(r["ci_low"]) else r["mean"] for r in rows]
+    highs = [r["ci_high"] if _finite(r["ci_high"]) else r["mean"] for r in rows]
+    top = max(max(highs), 1.0) * headroom
+    if min(lows + [r["mean"] for r in rows]) > 0:
+        ax.set_yscale("log")
+        ax.set_ylim(min(lows) / 2.0, top)
+    else:
+        ax.set_yscale("symlog", linthresh=1.0, linscale=0.4)
+        ax.set_ylim(0, top)
     _log_axis(ax.yaxis)
     ax.tick_params(axis="y", which="minor", labelsize=6)
-    ax.set_ylim(bottom=0)
 
 
 def _color(row: dict[str, Any]) -> str:
@@ -411,10 +421,7 @@ def frontier_figure(rows: Sequence[dict[str, Any]]):
         ax_key.axis("off")
     else:
         _frontier_panel(ax_mean, usable, "mean", "ci_low", "ci_high")
-        _score_axis(ax_mean)
-        top = max(max(r["ci_high"] if _finite(r["ci_high"]) else r["mean"] for r in usable),
-                  1.0)
-        ax_mean.set_ylim(0, top * 2.5)
+        _score_axis(ax_mean, usable)
         _frontier_panel(ax_cap, usable, "pct_cap", "pct_cap_low", "pct_cap_high")
         ax_cap.set_ylim(-4, 108)
         numbers = [str(i + 1) for i in range(len(usable))]
@@ -480,9 +487,9 @@ def k_scaling_figure(rows: Sequence[dict[str, Any]]):
             ax.set_xlabel("K (candidates per decision)")
             ax.grid(alpha=0.3)
             ax.legend(fontsize=8, loc="best")
-        _score_axis(ax_mean)
-        ax_mean.set_ylim(0, max(r["ci_high"] if _finite(r["ci_high"]) else r["mean"]
-                                for _, p in series for r in p) * 2.0)
+        _score_axis(ax_mean, [r for _, p in series for r in p], headroom=2.0)
+        for ax in (ax_mean, ax_ms):
+            ax.set_xlim(min(every_k) / 1.25, max(every_k) * 1.3)
         ax_ms.set_yscale("log")
         _log_axis(ax_ms.yaxis)
         ax_ms.tick_params(axis="y", which="minor", labelsize=6)

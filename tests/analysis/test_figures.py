@@ -137,7 +137,9 @@ def test_frontier_puts_tens_and_hundreds_on_one_readable_axis(rows):
     fig = F.frontier_figure(list(rows.values()))
     assert "?" in _suptitle(fig)
     ax_mean, ax_cap, ax_key = fig.axes
-    assert ax_mean.get_yscale() == "symlog" and ax_mean.get_xscale() == "log"
+    assert ax_mean.get_yscale() == "log" and ax_mean.get_xscale() == "log"
+    low, high = ax_mean.get_ylim()
+    assert low <= min(r["ci_low"] for r in usable) and high >= max(r["ci_high"] for r in usable)
     assert "cap" in ax_cap.get_title() and "> 0" not in ax_cap.get_title()
     # the right panel plots the share at the cap of every run, in the key's order
     ys = [c.lines[0].get_ydata()[0] for c in ax_cap.containers]
@@ -156,6 +158,12 @@ def test_frontier_puts_tens_and_hundreds_on_one_readable_axis(rows):
         for i, a in enumerate(boxes):
             assert frame.x0 <= a.x0 and a.x1 <= frame.x1 and frame.y0 <= a.y0 <= frame.y1
             assert not any(a.overlaps(b) for b in boxes[i + 1:])
+
+
+def test_a_run_that_scores_zero_keeps_a_log_axis_with_zero(rows):
+    zero = dict(rows["v1_mask"], mean=0.0, ci_low=0.0, ci_high=0.0, label="zero")
+    fig = F.frontier_figure(list(rows.values()) + [zero])
+    assert fig.axes[0].get_yscale() == "symlog" and fig.axes[0].get_ylim()[0] == 0.0
 
 
 def test_k_scaling_draws_each_architecture(rows):
