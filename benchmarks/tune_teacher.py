@@ -35,6 +35,7 @@ import numpy as np
 
 from difftetris_cli.game import engine as T
 from difftetris_cli.game.expert import TETRIS_TERMS, TetrisParams, tetris_scores_batch
+from difftetris_cli.game.seeds import TEACHER_TUNING
 
 OUT = Path(__file__).resolve().parent.parent / "difftetris_cli" / "game" / "tetris_weights.json"
 
@@ -204,7 +205,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
 
     t_start = time.time()
-    rng = np.random.default_rng([args.seed, 0xCE7])
+    rng = np.random.default_rng([args.seed, TEACHER_TUNING])
     mean = to_vector(START)
     std = np.array([START_STD[k] for k in TETRIS_TERMS] + [START_STD["high_stack"]])
     extra0 = args.noise * std

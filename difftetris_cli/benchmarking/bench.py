@@ -59,6 +59,7 @@ import torch
 
 from ..errors import check_choice, check_float, check_int
 from ..game import engine as T
+from ..game import seeds
 from ..game.states import realistic_states as game_states
 from ..planning.architectures import (
     ALL_RERANKS,
@@ -404,7 +405,7 @@ def _measure(cfg: BenchConfig, arch: Architecture, model: Any, critic: Any,
     build_s = time.perf_counter() - t_build
     reference = SequentialReference(model, cfg.K, cfg.H, cfg.S, cfg.tau, cfg.constraint,
                                     cfg.rerank, cfg.alpha, cfg.death_penalty, critic)
-    token_rng = np.random.default_rng([cfg.seed, 0xF10])
+    token_rng = np.random.default_rng([cfg.seed, seeds.BENCH_TOKENS])
     tokens = [floor_tokens(cfg.K, cfg.H, cfg.constraint, cfg.S, token_rng)
               for _ in range(min(len(states), FLOOR_STATES))]
     n = len(states)

@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 from ..game import engine as T
+from ..game import seeds
 from ..planning.base import Decision, PlanState, decision_regret
 from ..planning.maskgit import planner as D
 from ..planning.maskgit.model import ROT_MASK, X_MASK, PlanDenoiser
@@ -37,7 +38,7 @@ class SequentialReference:
         self.rng = np.random.default_rng(0)
 
     def start_episode(self, seed: int, episode: int) -> None:
-        self.rng = np.random.default_rng([int(seed), int(episode), 0x5E9])
+        self.rng = np.random.default_rng([int(seed), int(episode), seeds.SEQUENTIAL_REFERENCE])
 
     @torch.inference_mode()
     def _pass(self, state: PlanState, actions: np.ndarray, known: np.ndarray,

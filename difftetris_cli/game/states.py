@@ -10,6 +10,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from . import engine as T
+from . import seeds
 from .expert import expert_scores
 
 HEIGHT_BINS: tuple[tuple[int, int], ...] = ((0, 4), (5, 8), (9, 12))
@@ -55,7 +56,7 @@ def _realistic_states(n: int, seed: int, bins: tuple[tuple[int, int], ...],
             break
         eps = EXPLORATION[episode % len(EXPLORATION)]
         game = T.TetrisGame(seed, episode, max_steps=300)
-        rng = np.random.default_rng([seed, episode, 0xBE7C])
+        rng = np.random.default_rng([seed, episode, seeds.REALISTIC_STATES])
         while not game.done and not full():
             if game.steps >= 5 and game.steps % stride == 0:
                 h = max_height(game.rows)

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import OptionError, check_choice, check_float, check_int
+from ..game import seeds
 from .device import DEFAULT_DEVICE, DEVICES
 
 
@@ -104,7 +105,7 @@ class TrainedModel:
 
 def split_by_episode(episode_ids: np.ndarray, val_frac: float, seed: int):
     eps = np.unique(episode_ids)
-    rng = np.random.default_rng([seed, 17])
+    rng = np.random.default_rng([seed, seeds.DENOISER_SPLIT])
     n_val = int(round(len(eps) * val_frac)) if val_frac > 0 else 0
     if val_frac > 0 and len(eps) > 1:
         n_val = max(1, min(n_val, len(eps) - 1))

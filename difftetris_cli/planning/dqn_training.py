@@ -23,6 +23,7 @@ from torch import nn
 
 from ..errors import OptionError, check_choice, check_float, check_int
 from ..game import engine as T
+from ..game import seeds
 from ..game.training import TrainGames
 from .critic import HEADS, DQNConfig, QNetwork, masked_argmax, rows_to_boards, save_dqn
 from .device import DEFAULT_DEVICE, DEVICES, resolve_device
@@ -261,7 +262,7 @@ def train_dqn(cfg: DQNTrainConfig, registry=None, run_id: str | None = None,
     device = resolve_device(cfg.device)
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng([cfg.seed, 0xD0])
+    rng = np.random.default_rng([cfg.seed, seeds.DQN_TRAINING])
     t0 = time.perf_counter()
 
     online = QNetwork(cfg.model).to(device)  # initialised on the CPU, then moved

@@ -34,6 +34,7 @@ import numpy as np
 
 from ...errors import OptionError
 from ...game import engine as T
+from ...game import seeds
 from ...game.expert import eltetris_board_terms
 from ..base import (
     CRITIC_RERANKS,
@@ -56,8 +57,6 @@ from .spec import (
     TAILS,
 )
 
-SEED_SALT = 2
-"""The planner's generator is ``default_rng([seed, episode, SEED_SALT])`` (v1 uses 1)."""
 V2_RERANKS = RERANKS
 
 
@@ -89,7 +88,7 @@ class PlannerV2:
         self.timer: NullTimer | StageTimer = NO_TIMER
 
     def start_episode(self, seed: int, episode: int) -> None:
-        self.rng = np.random.default_rng([int(seed), int(episode), SEED_SALT])
+        self.rng = np.random.default_rng([int(seed), int(episode), seeds.CAUSAL_PLANNER])
 
     def prepare(self) -> None:  # nothing to compile: the cached steps run eagerly
         return None

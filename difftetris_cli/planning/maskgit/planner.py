@@ -35,6 +35,7 @@ import numpy as np
 
 from ...errors import OptionError
 from ...game import engine as T
+from ...game import seeds
 from ..base import Decision, PlanState, check_horizon, decision_regret, zscore
 from ..timing import NO_TIMER, NullTimer, StageTimer
 from .inference import DenoiserRunner
@@ -191,7 +192,7 @@ class DiffusionPlanner:
     def __init__(self, model: PlanDenoiser, K: int = 64, H: int = 4, S: int = 8,
                  tau: float = 1.0, constraint: str = "mask", rerank: str = "heuristic",
                  alpha: float = 0.05, death_penalty: float = T.DEFAULT_DEATH_PENALTY,
-                 oracle_pieces: bool = False, critic=None, seed_salt: int = 1,
+                 oracle_pieces: bool = False, critic=None, seed_salt: int = seeds.MASKGIT_PLANNER,
                  precision: str = "fp32", compile: bool = False):
         check_horizon(H, model.cfg.horizon)
         if rerank != "heuristic" and critic is None:
