@@ -16,6 +16,7 @@ import json
 import logging
 import os
 import signal
+import socket
 import sqlite3
 import subprocess
 import sys
@@ -224,6 +225,48 @@ def test_checkpoint_bytes_are_checked_on_arrival(cluster, ckpt):
     assert worker._build({"denoiser": [ray.put(ckpt.read_bytes())]}) is not None
 
 
+@pytest.fixture(scope="module")
+def other_model(tmp_path_factory) -> bytes:
+    """The bytes of another valid checkpoint (other weights): what a corrupted transfer
+    that still loads would hand a worker."""
+    return tiny_denoiser(tmp_path_factory.mktemp("other") / "other.safetensors",
+                         seed=1).read_bytes()
+
+
+def test_the_worker_hashes_the_bytes_that_arrived_not_its_local_file(cluster, ckpt,
+                                                                    other_model):
+    """The run's sha256 is right and the worker's local file (``cfg.denoiser``) has it,
+    but the bytes from the object store are another model's: refused."""
+    digest = hashlib.sha256(ckpt.read_bytes()).hexdigest()
+    cfg = EvalConfig(denoiser=str(ckpt), denoiser_sha256=digest, K=8, H=3)
+    worker = ray_backend.EpisodeWorker(cfg.to_dict(), 1)
+    with pytest.raises(ray_backend.CheckpointTransferError, match="arrived on a Ray worker"):
+        worker._build({"denoiser": [ray.put(other_model)]})
+    assert worker.planner is None
+
+
+def test_corrupted_checkpoint_bytes_stop_the_run_in_one_line(cluster, ckpt, other_model,
+                                                             tmp_path, capsys, monkeypatch):
+    """The same through the real path: the driver's object store hands the actors other
+    bytes under the run's sha256; the actor refuses and the run fails in one line."""
+    real_put = ray_backend.put_checkpoints
+
+    def put_other_bytes(ray_module, cfg):
+        blobs = real_put(ray_module, cfg)  # the driver's own check passes
+        return {**blobs, "denoiser": [ray_module.put(other_model)]}
+
+    monkeypatch.setattr(ray_backend, "put_checkpoints", put_other_bytes)
+    db = tmp_path / "runs.db"
+    code, out, err = run_cli(eval_args(ckpt, db, "--backend", "ray", "--workers", "1"), capsys)
+    monkeypatch.undo()
+    errors = [ln for ln in err.splitlines() if ln.startswith("Error")]
+    assert code == 2 and out == "" and "Traceback" not in err, err
+    assert len(errors) == 1 and "arrived on a Ray worker" in errors[0], err
+    (run_id,) = run_ids(db)
+    assert run_row(db, run_id)["status"] == "failed" and finished(db) == 0
+    wait_for_free_cpus()
+
+
 def test_resume_after_a_driver_crash_with_ray(cluster, ckpt, reference, tmp_path, capsys):
     db = tmp_path / "runs.db"
     assert run_cli(eval_args(ckpt, db), capsys)[0] == 0
@@ -376,12 +419,101 @@ def test_ray_not_installed_says_how_to_install_it(ckpt, tmp_path, capsys, monkey
     assert not db.exists()
 
 
+def closed_port() -> int:
+    """A local TCP port that nothing listens on (bound, then released)."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+# ``eval`` in a fresh process, once per case of argv[1] (a JSON list of [environment
+# changes, argv]), with two of Ray's functions replaced: ``ray.init`` ends the command
+# (a run that would join the cluster fails at once instead of retrying for minutes), and
+# the search for Ray processes on this machine finds none (other Ray instances here must
+# not decide where ``auto`` leads). Prints, per case: exit code, stdout, stderr, seconds.
+BEFORE_INIT = """
+import contextlib, io, json, os, sys, time
+import ray
+from ray._private import services
+
+def init(*args, **kwargs):
+    sys.exit("ray.init was called")
+
+def no_ray_processes():
+    return frozenset()
+
+no_ray_processes.cache_clear = lambda: None  # as Ray's (cached) search has
+ray.init = init
+services.find_gcs_addresses = no_ray_processes
+from difftetris_cli.cli import main
+
+results = []
+for env, argv in json.loads(sys.argv[1]):
+    os.environ.pop("RAY_ADDRESS", None)
+    os.environ.update(env)
+    out, err, start = io.StringIO(), io.StringIO(), time.monotonic()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            main(argv)
+            code = 0
+        except SystemExit as exc:
+            code = exc.code if isinstance(exc.code, int) else repr(exc.code)
+    results.append([code, out.getvalue(), err.getvalue(), time.monotonic() - start])
+print(json.dumps(results))
+"""
+
+
+def test_an_unreachable_cluster_is_refused_before_ray_init_from_every_source(ckpt, tmp_path):
+    """Wherever the address comes from (``--address``, ``$RAY_ADDRESS``, ``auto``, the
+    address file ``ray start`` leaves, here one whose cluster is gone): one line, exit
+    2, in seconds, before ``ray.init``, and nothing written."""
+    address = f"127.0.0.1:{closed_port()}"
+    empty, stale = tmp_path / "empty", tmp_path / "stale"  # $RAY_TMPDIR: the address file
+    for tmp in (empty, stale):
+        (tmp / "ray").mkdir(parents=True)
+    (stale / "ray" / "ray_current_cluster").write_text(address + "\n")
+    unreachable = ("cannot reach", address)
+    cases = {  # source: (environment, extra eval options, words of the error)
+        "--address": ({}, ["--address", address], (*unreachable, "check --address")),
+        "RAY_ADDRESS": ({"RAY_ADDRESS": address}, [],
+                        (*unreachable, "RAY_ADDRESS environment variable")),
+        "auto + RAY_ADDRESS": ({"RAY_ADDRESS": address}, ["--address", "auto"],
+                               (*unreachable, "RAY_ADDRESS environment variable")),
+        "auto + address file": ({}, ["--address", "auto"],
+                                (*unreachable, "ray_current_cluster", "ray stop")),
+        "address file": ({}, [], (*unreachable, "ray_current_cluster", "ray stop")),
+        "auto + nothing": ({}, ["--address", "auto"],
+                           ("--address auto", "no running Ray cluster", "ray start --head")),
+    }
+    runs = []
+    for source, (env, extra, _) in cases.items():
+        tmp = stale if "file" in source else empty
+        db = tmp_path / source.replace(" ", "") / "runs.db"
+        db.parent.mkdir()
+        runs.append([env | {"RAY_TMPDIR": str(tmp)},
+                     [str(a) for a in eval_args(ckpt, db, "--backend", "ray", *extra)]])
+    proc = subprocess.run([sys.executable, "-c", BEFORE_INIT, json.dumps(runs)],
+                          capture_output=True, text=True, timeout=180)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    results = json.loads(proc.stdout.strip().splitlines()[-1])
+    for (source, (_, _, words)), (code, out, err, seconds), (_, argv) in zip(
+            cases.items(), results, runs, strict=True):
+        try:
+            one_line_error(code, out, err, *words)
+        except AssertionError as exc:
+            raise AssertionError(f"{source}: {exc}") from None
+        assert seconds < 15, (source, seconds)  # the planner's load included
+        db = Path(argv[argv.index("--db") + 1])
+        assert list(db.parent.iterdir()) == [], source  # no registry file, so no run row
+
+
 def test_unreachable_address_in_a_fresh_process_fails_fast(ckpt, tmp_path):
-    """The real command, no Ray started: refused in seconds (ray.init would retry)."""
+    """The real command, no Ray started and nothing replaced, the address from
+    ``$RAY_ADDRESS``: refused in seconds (ray.init would retry for minutes)."""
     db = tmp_path / "runs.db"
     start = time.monotonic()
     proc = subprocess.run([sys.executable, "-m", "difftetris_cli", *eval_args(
-        ckpt, db, "--backend", "ray", "--address", "127.0.0.1:1")], capture_output=True,
-        text=True, timeout=120, env=os.environ | {"RAY_ADDRESS": ""})
-    one_line_error(proc.returncode, proc.stdout, proc.stderr, "cannot reach")
+        ckpt, db, "--backend", "ray")], capture_output=True, text=True, timeout=120,
+        env=os.environ | {"RAY_ADDRESS": f"127.0.0.1:{closed_port()}"})
+    one_line_error(proc.returncode, proc.stdout, proc.stderr, "cannot reach", "RAY_ADDRESS")
     assert time.monotonic() - start < 60 and not db.exists()
