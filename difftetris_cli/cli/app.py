@@ -18,6 +18,7 @@ except ImportError:  # pragma: no cover - older typer
 
 from ..errors import OptionError, UserError
 from ..planning.device import DEVICES
+from ..runs.lifecycle import MARKED_INTERRUPTED
 from ..runs.registry import DEFAULT_DB  # noqa: F401  (the --db default of every command)
 
 app = typer.Typer(
@@ -53,8 +54,19 @@ def _choice(name: str, value: str, choices: tuple[str, ...]) -> None:
         raise UserError(f"{name} must be one of {', '.join(choices)} (got {value!r})")
 
 
+def _interrupted(marked_before: int) -> str:
+    """The Ctrl-C line: it names the run this command marked ``interrupted`` and says
+    nothing of the registry when it marked none (a Ctrl-C before any run began)."""
+    marked = MARKED_INTERRUPTED[marked_before:]
+    if not marked:
+        return "Error: interrupted"
+    run_id, db = marked[-1]
+    return f"Error: interrupted (run {run_id} is marked 'interrupted' in the registry {db})"
+
+
 def main(argv: list[str] | None = None) -> None:
     """Console entry point: one-line errors, exit code 2."""
+    marked_before = len(MARKED_INTERRUPTED)
     try:
         rc = app(args=argv, standalone_mode=False, prog_name="difftetris")
         if rc == 130:  # typer turns Ctrl-C into Exit(130) and returns it
@@ -77,8 +89,7 @@ def main(argv: list[str] | None = None) -> None:
         print("Error: aborted", file=sys.stderr)
         sys.exit(130)
     except KeyboardInterrupt:
-        print("Error: interrupted (the run is marked 'interrupted' in the registry)",
-              file=sys.stderr)
+        print(_interrupted(marked_before), file=sys.stderr)
         sys.exit(130)
     except typer.Exit as exc:
         sys.exit(exc.exit_code)

@@ -146,23 +146,33 @@ def _play(cfg: EvalConfig, registry: Registry, planner: Any, db: str,
             # with several workers, each builds its own planner
             one = cfg.backend == "local" and resolve_workers(cfg.workers) == 1
             execute_run(cfg, registry, run_id, bar, planner if one else None)
-    except KeyboardInterrupt:  # Ctrl-C or SIGTERM: the run is marked interrupted
+    except KeyboardInterrupt:  # Ctrl-C or SIGTERM (the lifecycle marked the run)
         done = len(registry.finished_episodes(run_id))
-        print(f"Error: interrupted; run {run_id} has {done} of {cfg.episodes} episodes "
-              f"recorded; continue with `{_resume_command(cfg, run_id, db)}`",
-              file=sys.stderr)
+        print(f"Error: interrupted; run {run_id}{_marked(registry, run_id)} has {done} of "
+              f"{cfg.episodes} episodes recorded; continue with "
+              f"`{_resume_command(cfg, run_id, db)}`", file=sys.stderr)
         # SystemExit, not KeyboardInterrupt: typer turns the latter into a return
         # value that the entry point would drop, ending with exit status 0.
         raise SystemExit(130) from None
     except WorkerDied as exc:
         done = len(registry.finished_episodes(run_id))
-        raise UserError(f"{exc}; run {run_id} is marked failed with {done} of "
+        raise UserError(f"{exc}; run {run_id}{_marked(registry, run_id)} has {done} of "
                         f"{cfg.episodes} episodes recorded; continue with "
                         f"`{_resume_command(cfg, run_id, db)}`") from None
     finally:
         with contextlib.suppress(Exception):  # a stale claim of a dead pid is harmless
             registry.release_run(run_id)
     return summarize_run(registry, run_id)
+
+
+def _marked(registry: Registry, run_id: str) -> str:
+    """`` (marked STATUS)``, the run's status as the registry holds it now, or nothing
+    where it cannot be read: an error line never claims a status the run does not have."""
+    with contextlib.suppress(Exception):
+        status = (registry.get_run(run_id) or {}).get("status")
+        if status:
+            return f" (marked '{status}')"
+    return ""
 
 
 def _resume_command(cfg: EvalConfig, run_id: str, db: str) -> str:
@@ -175,7 +185,8 @@ def _resume_command(cfg: EvalConfig, run_id: str, db: str) -> str:
 
 def _reach_backend(cfg: EvalConfig) -> None:
     """Connect to the execution backend before any write (``ray``: the cluster, its CPUs);
-    a missing extra or an unreachable ``--address`` is one ``UserError``."""
+    a missing extra or an unreachable cluster (named by ``--address``, ``$RAY_ADDRESS``
+    or the address file of a local ``ray start``) is one ``UserError``."""
     if cfg.backend == "ray":
         from .backends.ray import connect
 

@@ -18,6 +18,10 @@ from collections.abc import Callable, Iterator
 
 from .registry import Registry
 
+MARKED_INTERRUPTED: list[tuple[str, str]] = []
+"""``(run_id, registry path)`` of every run this process marked ``interrupted``, in order:
+the CLI's Ctrl-C line names the run only when its command marked one."""
+
 
 class Terminated(KeyboardInterrupt):
     """SIGTERM, raised in the main thread so the run is marked interrupted."""
@@ -65,6 +69,7 @@ def run_lifecycle(registry: Registry, run_id: str,
         yield
     except KeyboardInterrupt:
         close("interrupted")
+        MARKED_INTERRUPTED.append((run_id, str(registry.path)))
         raise KeyboardInterrupt from None
     except BaseException as exc:
         close("failed", f"{type(exc).__name__}: {exc}")
