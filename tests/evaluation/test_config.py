@@ -194,3 +194,27 @@ def test_shipped_checkpoints_still_load_with_their_recorded_sha256():
     load_dqn(weights.CRITICS["dqn"])
     dqn_side = json.loads(weights.CRITICS["dqn"].with_suffix(".json").read_text())
     assert dqn_side["sha256"] == sha256_file(weights.CRITICS["dqn"])
+
+
+def test_execution_options_are_out_of_the_config_hash(tmp_path, capsys):
+    """workers, threads, backend, address, device and label never change a decision: two
+    configs that differ only in them hash the same, in the config and in the registry
+    (the Ray tests check it too, but they skip without Ray). A decision option does
+    change the hash."""
+    from dataclasses import replace
+
+    base = EvalConfig(denoiser="v1", denoiser_sha256="a" * 64, seed=3)
+    other = replace(base, workers=4, threads=3, backend="ray", address="10.0.0.7:6379",
+                    device="cuda", label="elsewhere")
+    assert base.hash_dict() == other.hash_dict()
+    assert replace(base, seed=4).hash_dict() != base.hash_dict()
+    assert replace(base, K=base.K + 1).hash_dict() != base.hash_dict()
+
+    db = tmp_path / "runs.db"
+    expert = ["eval", "--planner", "expert", "--episodes", "1", "--max-steps", "3", "--db", db]
+    assert run_cli(expert, capsys)[0] == 0
+    assert run_cli([*expert, "--workers", "2", "--threads", "2", "--label", "x"], capsys)[0] == 0
+    conn = connect(db)
+    hashes = [r[0] for r in conn.execute("SELECT config_hash FROM runs ORDER BY rowid")]
+    conn.close()
+    assert len(hashes) == 2 and hashes[0] == hashes[1]
