@@ -1,0 +1,109 @@
+"""``score.plan_values``: the teacher's ``tetris`` evaluation of whole plans. For plans of
+two placements it must give exactly the teacher's two-piece values (the best plan of each
+first action is the teacher's score of that action); longer plans sum their placements'
+terms as the teacher does over two."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from difftetris_cli.game import engine as T
+from difftetris_cli.game import expert as X
+from difftetris_cli.game.score import plan_values
+from difftetris_cli.game.states import realistic_states
+
+
+def two_piece_plans(rows, piece, nxt):
+    """Every (a1, a2) plan, its death flag, and single-placement plans that end the game."""
+    out, dead = [], []
+    for a1 in np.flatnonzero(T.valid_mask_rows(rows, np.array([piece]))[0]):
+        after, _, over = T.place_rows(rows, np.array([piece]), np.array([a1]))
+        second = np.flatnonzero(T.valid_mask_rows(after, np.array([nxt]))[0])
+        if over[0] or second.size == 0:
+            out.append([a1, -1])
+            dead.append(True)
+            continue
+        for a2 in second:
+            _, _, over2 = T.place_rows(after, np.array([nxt]), np.array([a2]))
+            out.append([a1, a2])
+            dead.append(bool(over2[0]))
+    return np.array(out), np.array(dead)
+
+
+def well_ready() -> tuple[np.ndarray, int, int]:
+    """Four rows full but for the well column, an I piece to play and an O after it: the
+    tetris (vertical I in the well) is on the table, and so are 1-3-line clears."""
+    board = np.zeros((T.ROWS, T.COLS), dtype=bool)
+    board[-4:, :-1] = True
+    board[-5, :3] = True
+    return T.pack_rows(board[None]), 0, 3
+
+
+STATES = [*realistic_states(12, seed=4), well_ready()]
+
+
+@pytest.mark.parametrize("i", range(len(STATES)))
+@pytest.mark.parametrize("high", [False, True])
+def test_two_placement_plans_give_the_teachers_scores(i, high):
+    rows, piece, nxt = STATES[i]
+    params = X.tetris_params()
+    if high:  # El-Tetris mode from the first row of stack
+        params = replace(params, high_stack=0)
+    plans, dead = two_piece_plans(rows, piece, nxt)
+    values = plan_values(rows, plans, np.array([piece, nxt]), dead, 100.0, params)
+    best = np.full(T.N_ACTIONS, -np.inf)
+    np.maximum.at(best, plans[:, 0], values)
+    teacher = X.tetris_scores_batch(
+        rows, np.array([piece]), np.array([nxt]), np.array([params.weights]),
+        np.array([params.high_stack]), np.array([params.death + 100.0]),
+        well_column=params.well_column, expectimax_plans=0)[0]
+    np.testing.assert_allclose(best, teacher, rtol=1e-12, atol=1e-9)
+
+
+def test_a_tetris_is_not_a_small_clear():
+    rows, piece, nxt = well_ready()
+    params = replace(X.tetris_params(), high_stack=T.ROWS + 1)
+    tetris = np.array([[1 * 10 + 9]])  # the vertical I at x = 9
+    single = np.array([[0 * 10 + 6]])  # a flat I on the fifth row: no line
+    v = plan_values(rows, np.concatenate([tetris, single]), np.array([piece]),
+                    np.zeros(2, bool), 0.0, params)
+    w = dict(zip(X.TETRIS_TERMS, params.weights, strict=True))
+    after, lines, _, lh, er = X.placement_parts(rows, np.array([piece]), tetris[0])
+    assert lines[0] == 4
+    b = X.tetris_board_features(after, params.well_column)[0]
+    expected = (w["landing_height"] * lh[0] + w["eroded_cells"] * er[0] + w["points"] * 60
+                + np.dot([w[k] for k in ("row_transitions", "col_transitions", "holes",
+                                         "wells", "well_cells", "max_height")],
+                         b[[0, 1, 2, 3, 4, 5]]))
+    assert v[0] == pytest.approx(expected, rel=1e-12)
+
+
+def test_a_longer_plan_sums_each_placements_terms():
+    rows, piece, nxt = STATES[3]
+    params = replace(X.tetris_params(), high_stack=T.ROWS + 1)
+    rng = np.random.default_rng(0)
+    pieces = np.array([piece, nxt, 2, 5, 0, 6])
+    cur, acts = rows.copy(), []
+    landing = eroded = points = 0.0
+    small = False
+    for p in pieces:
+        a = int(rng.choice(np.flatnonzero(T.valid_mask_rows(cur, np.array([p]))[0])))
+        after, lines, _, lh, er = X.placement_parts(cur, np.array([p]), np.array([a]))
+        landing, eroded = landing + lh[0], eroded + er[0]
+        points += T.POINTS[lines[0]]
+        small |= 0 < lines[0] < 4
+        cur = after
+        acts.append(a)
+    b = X.tetris_board_features(cur, params.well_column)[0]
+    w = dict(zip(X.TETRIS_TERMS, params.weights, strict=True))
+    by_hand = (w["landing_height"] * landing + w["eroded_cells"] * eroded
+               + w["row_transitions"] * b[0] + w["col_transitions"] * b[1]
+               + w["holes"] * b[2] + w["wells"] * b[3] + w["points"] * points
+               + w["well_cells"] * b[4] + w["small_clear"] * small + w["max_height"] * b[5])
+    got = plan_values(rows, np.array([acts, acts[:3] + [-1, -1, -1]]), pieces,
+                      np.array([False, True]), 50.0, params)
+    assert got[0] == pytest.approx(by_hand, rel=1e-12)
+    assert got[1] < -params.death  # the shorter plan died: it pays the death cost
