@@ -1,4 +1,4 @@
-"""``PlannerV2``: the Diffusion-MPC planner on the v2 plan model (issue 12).
+"""``PlannerV2``: the Diffusion-MPC planner on the v2 plan model.
 
 One decision:
 
@@ -12,7 +12,9 @@ One decision:
    pieces are handled as an expectation, not as one draw;
 4. play the first action of the best candidate (ties to the lowest index).
 
-Reranks (``--rerank``): ``heuristic`` (DESIGN §2's score at the leaf), ``eltetris``
+Reranks (``--rerank``): ``score`` (the score-seeking teacher's ``tetris`` evaluation of
+the plan: its points plus the value of the board it leaves, ``game.score``), ``heuristic``
+(DESIGN §2's score at the leaf), ``eltetris``
 (El-Tetris per-placement and board terms at the leaf, the same death penalty),
 ``dqn`` (the critic's value of the leaf, the paper's rule), ``hybrid`` (heuristic plus
 alpha times the z-scored critic over the alive candidates) and ``mpc`` (the plan's
@@ -35,7 +37,8 @@ import numpy as np
 from ...errors import OptionError
 from ...game import engine as T
 from ...game import seeds
-from ...game.expert import eltetris_board_terms
+from ...game.expert import eltetris_board_terms, tetris_params
+from ...game.score import plan_values
 from ..base import (
     CRITIC_RERANKS,
     Decision,
@@ -138,6 +141,13 @@ class PlannerV2:
         dies). With H <= 2 there is no tail and this is the prefix's score."""
         K, M = self.K, plans.leaf_rows.shape[1]
         usable = plans.usable
+        if self.rerank_mode == "score":  # the teacher's evaluation of the known prefix
+            L = min(self.H, 2)
+            tail_death = (plans.leaf_dead & ~plans.prefix_dead[:, None]).mean(axis=1)
+            base = plan_values(state.rows, plans.actions[:, :L],
+                               np.array([state.piece, state.next_piece][:L]),
+                               plans.prefix_dead, self.death_penalty)
+            return np.where(usable, base - self._death_cost() * tail_death, -np.inf), None
         if self.rerank_mode == "eltetris":
             base = (plans.prefix_terms + eltetris_board_terms(plans.prefix_rows)
                     - self.death_penalty * plans.prefix_dead)
@@ -178,6 +188,12 @@ class PlannerV2:
         if self.rerank_mode == "eltetris":  # the sampler summed the placement terms
             per = (plans.leaf_terms.reshape(-1) + eltetris_board_terms(leaf_rows)
                    - self.death_penalty * plans.leaf_dead.reshape(-1)).reshape(K, M)
+        elif self.rerank_mode == "score":  # the teacher's evaluation of each whole plan
+            seq = np.concatenate([np.full((M, 1), state.piece), np.full((M, 1), state.next_piece),
+                                  futures], axis=1)[:, : self.H]
+            pieces = np.repeat(seq[None], K, axis=0).reshape(K * M, self.H)
+            per = plan_values(state.rows, plans.future_actions.reshape(K * M, self.H), pieces,
+                              plans.leaf_dead.reshape(-1), self.death_penalty).reshape(K, M)
         else:
             per = T.heuristic_score_rows(leaf_rows, plans.leaf_lines.reshape(-1),
                                          plans.leaf_dead.reshape(-1),
@@ -195,10 +211,14 @@ class PlannerV2:
             per_c = v.reshape(K, M)
         return rollout, np.where(usable, per_c.mean(axis=1), -np.inf)
 
+    def _death_cost(self) -> float:
+        """What an imagined death costs under ``score``: the teacher's, plus the penalty."""
+        return tetris_params().death + self.death_penalty
+
     def _choose(self, rollout: np.ndarray, critic: np.ndarray | None, plans) -> int:
         """k* = argmax of the rerank value over usable candidates, ties to the lowest index."""
         mode = self.rerank_mode
-        if mode in ("heuristic", "eltetris"):
+        if mode in ("heuristic", "eltetris", "score"):
             return int(np.argmax(rollout))
         alive = plans.usable & ~plans.leaf_dead.all(axis=1)
         if mode in ("dqn", "mpc"):

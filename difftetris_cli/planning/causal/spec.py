@@ -4,8 +4,9 @@ planner)."""
 
 CHECKPOINT_FORMAT = "difftetris-denoiser-v2"
 """The ``format`` entry of a causal checkpoint (the maskgit loader refuses it)."""
-RERANKS = ("heuristic", "dqn", "hybrid", "eltetris", "mpc")
-"""Its reranks: DESIGN §6's three, El-Tetris' evaluation at the leaf, and the MPC value."""
+RERANKS = ("heuristic", "dqn", "hybrid", "eltetris", "mpc", "score")
+"""Its reranks: DESIGN §6's three, El-Tetris' evaluation at the leaf, the MPC value, and
+the score-seeking teacher's evaluation of the plan (its points and the board it leaves)."""
 TAILS = ("survival", "leaf")
 """How the imagined tail enters a candidate's value. ``survival`` (the default): the value
 is the known prefix's leaf score minus the death penalty times the share of futures in

@@ -307,3 +307,45 @@ def test_plan_plays_the_chosen_candidate(model):
     scores = d.rollout_scores
     assert d.chosen == int(np.flatnonzero(scores == scores.max())[0])
     assert T.valid_mask_rows(rows, np.array([I]))[0, d.action]
+
+
+# --------------------------------------------------------------------------- the score rerank
+def test_leaf_score_value_is_the_teachers_evaluation_in_expectation(model):
+    """``score`` with ``--tail leaf``: the mean over futures of the teacher's tetris
+    evaluation of each whole plan (``game.score.plan_values``), played with each future's
+    pieces; its death costs the teacher's death plus the penalty."""
+    from difftetris_cli.game.score import plan_values
+
+    state, plans = scene()
+    rollout, critic = planner(model, "score", tail="leaf")._score(state, plans, FUTURES)
+    assert critic is None
+    want = []
+    for k in range(3):
+        per = []
+        for m in range(2):
+            seq = np.array([I, O, *map(int, FUTURES[m])])[:3]
+            dead = plans.leaf_dead[k, m]
+            per.append(plan_values(state.rows, np.array([SCENE_PLANS[k][m]]), seq,
+                                   np.array([dead]), PENALTY)[0])
+        want.append(np.mean(per))
+    assert rollout.tolist() == pytest.approx(want, abs=1e-9)
+    # candidate 1 dies under future 0 only: it pays half the death cost of candidate 0
+    from difftetris_cli.game.expert import tetris_params
+
+    cost = tetris_params().death + PENALTY
+    assert rollout[2] - rollout[1] > cost / 2 - 1e3
+
+
+def test_survival_score_scores_the_prefix_and_charges_the_tail_death_once(model):
+    from difftetris_cli.game.expert import tetris_params
+    from difftetris_cli.game.score import plan_values
+
+    state, plans = scene()
+    rollout, _ = planner(model, "score")._score(state, plans, FUTURES)
+    cost = tetris_params().death + PENALTY
+    prefix = plan_values(state.rows, plans.actions[:, :2], np.array([I, O]),
+                         plans.prefix_dead, PENALTY)
+    tail_death = (plans.leaf_dead & ~plans.prefix_dead[:, None]).mean(axis=1)
+    assert rollout.tolist() == pytest.approx((prefix - cost * tail_death).tolist(), abs=1e-9)
+    assert tail_death.tolist() == [0.0, 0.5, 0.0]  # the prefix death is not charged twice
+    assert planner(model, "score")._choose(rollout, None, plans) == 2
