@@ -1,7 +1,7 @@
-"""Placements per second of the engine (``tetris.valid_mask_rows`` + ``place_rows``).
+"""Placements per second of the engine (``engine.valid_mask_rows`` + ``place_rows``).
 
 On the bench's realistic boards (expert play at several stack heights, see
-``difftetris_cli.benchmarking.bench.realistic_states``), one "placement" is what a planner
+``difftetris_cli.game.states.realistic_states``), one "placement" is what a planner
 does per candidate and horizon step: the feasibility mask of the piece on the
 board, then the hard drop of one feasible action. Timed for a batch of B = 1
 (one candidate at a time, the paper's way) and B = 64 (the K candidates of one

@@ -19,10 +19,10 @@ class SequentialReference:
     """The paper's sampler, one candidate at a time (a reference for ``bench`` only).
 
     For each candidate k and each horizon step h: one forward pass of batch 1 that
-    rebuilds the board tensor and the condition token (as the original code did),
+    rebuilds the board tensor and the condition token (as the paper's code does),
     its logits masked with that candidate's own board, a sample, a batch-1
     simulation. Candidates are then scored one at a time (rollout score, critic)
-    and reranked with ``diffusion.rerank``. Under ``--constraint none`` each
+    and reranked with ``maskgit.planner.rerank``. Under ``--constraint none`` each
     candidate is decoded by MaskGIT on its own (S passes of batch 1) and
     simulated on its own. The decisions are not those of the batched planner
     (the random draws differ); only the cost is compared.

@@ -1,6 +1,6 @@
 """``report``, ``regret`` and ``show``: reading the registry (DESIGN.md §7-8).
 
-``cli.py`` imports this module, and the commands add themselves to its ``app``.
+``cli/__init__.py`` imports this module; its commands add themselves to ``cli.app.app``.
 Results go to stdout (or ``--out``), notes to stderr, errors are ``UserError``.
 """
 

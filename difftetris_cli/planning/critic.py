@@ -4,7 +4,7 @@
 batched values the rerankers use) and ``DQNPlanner`` (the critic as a greedy policy).
 Training is ``dqn_training``.
 
-Rows of the board are ``(B, 20)`` int row masks as in ``tetris`` (bit ``c`` is
+Rows of the board are ``(B, 20)`` int row masks as in ``game.engine`` (bit ``c`` is
 column ``c``); the network sees them as ``(B, 1, 20, 10)`` float boards.
 Action id ``a = r * 10 + x``.
 
@@ -215,7 +215,7 @@ class DQNCritic:
                next_pieces: np.ndarray) -> np.ndarray:
         """``V(b) = max over feasible a of Q(b, c, n; a)``, ``(B,)`` float32.
 
-        Feasibility is ``tetris.valid_mask_rows(rows, pieces)``; an infeasible action's Q
+        Feasibility is ``engine.valid_mask_rows(rows, pieces)``; an infeasible action's Q
         never enters the max. A row with no feasible action (a dead board) gets
         ``NO_MOVE_VALUE`` (the most negative finite float32), below every live row.
         """

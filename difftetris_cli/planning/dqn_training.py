@@ -251,7 +251,7 @@ def train_dqn(cfg: DQNTrainConfig, registry=None, run_id: str | None = None,
     ``progress(transitions_done, info)`` is called every few hundred transitions.
 
     Deterministic for a seed on CPU: torch and numpy are seeded from ``cfg.seed``,
-    the games' pieces come from ``tetris.episode_rng`` and one thread is the default.
+    the games' pieces come from ``engine.episode_rng`` and one thread is the default.
     On ``cfg.device`` cuda or mps the networks start from the same (CPU-initialised)
     weights and see the same first batches, but their float results, hence training,
     drift from the CPU's (docs/device.md).

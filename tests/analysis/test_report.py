@@ -1,7 +1,7 @@
 """report / regret / show / figures against figures computed by hand.
 
 The registry is built row by row from the literal data below; every expected
-value is recomputed here with plain Python loops (no code shared with report.py).
+value is recomputed here with plain Python loops (no code shared with analysis/).
 """
 
 from __future__ import annotations

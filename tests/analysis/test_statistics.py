@@ -1,4 +1,4 @@
-"""The report's statistics on scipy give the figures of the hand-written versions."""
+"""The report's statistics (on scipy) give the figures of hand-written references."""
 
 from __future__ import annotations
 

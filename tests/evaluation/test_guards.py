@@ -1,4 +1,4 @@
-"""Tests that each fail on one single-line bug the rest of the suite let through (issue 11):
+"""Tests that each fail on one single-line bug the rest of the suite would let through:
 the hybrid z-score pool, the episode transaction, regret against the chosen candidate,
 and the masked fraction over live rows only."""
 

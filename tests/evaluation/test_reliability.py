@@ -1,4 +1,4 @@
-"""Evaluation you can trust (issue 5): resume after a crash, parallel workers, concurrent
+"""Evaluation you can trust: resume after a crash, parallel workers, concurrent
 writers, deterministic records, and one-line errors that write nothing.
 
 Every run here uses a tiny untrained denoiser (horizon 4) written to a temporary folder,
@@ -51,17 +51,17 @@ def eval_args(ckpt: Path, db: Path, *extra: str) -> list[str]:
 LAUNCHER = """
 import os, time
 import torch  # noqa: F401  (imported before the start signal)
-from difftetris_cli.planning.maskgit import planner as diffusion
+from difftetris_cli.planning.maskgit import planner as maskgit_planner
 from difftetris_cli.evaluation.backends import local
 from difftetris_cli.cli import main
 local.DECISION_FLUSH_S = float(os.environ.get("DT_FLUSH_S", "1.0"))
 delay = float(os.environ.get("DT_DELAY_S", "0"))
 if delay:
-    plan = diffusion.DiffusionPlanner.plan
+    plan = maskgit_planner.DiffusionPlanner.plan
     def slow_plan(self, state):
         time.sleep(delay)
         return plan(self, state)
-    diffusion.DiffusionPlanner.plan = slow_plan
+    maskgit_planner.DiffusionPlanner.plan = slow_plan
 if os.environ.get("DT_READY"):
     open(os.environ["DT_READY"], "w").close()
     while not os.path.exists(os.environ["DT_GO"]):

@@ -1,6 +1,6 @@
 """The v2 plan model: a piece-aware causal Transformer over H placements, with a KV cache.
 
-v1 (``denoiser.py``) denoises H action tokens in parallel and never sees the imagined
+v1 (``maskgit.model.PlanDenoiser``) denoises H action tokens in parallel and never sees the imagined
 pieces its plan places. v2 is autoregressive and conditions every placement on the
 piece it places:
 
@@ -257,7 +257,7 @@ class PlanModelV2(nn.Module):
         """``boards (B,20,10)`` float, ``pieces, next_pieces (B,)`` long -> ``(B, d)``
         (token 0 before its positional embedding). ``channels_last``: run the convolutions
         in that memory layout (the same function; for one board, as at inference, the
-        CPU's channels-last kernel took 50 us against 80 us for the second convolution)."""
+        CPU's channels-last kernel is the faster one for the second convolution)."""
         x = boards.unsqueeze(1)
         if channels_last:
             x = x.contiguous(memory_format=torch.channels_last)

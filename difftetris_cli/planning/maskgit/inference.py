@@ -1,7 +1,7 @@
 """What makes the planner's forward passes fast, kept apart from what they compute.
 
 The policy (samplers, simulation, reranking, ``DiffusionPlanner.plan``) is
-``diffusion``; this module is the machinery under it (issue 7):
+``maskgit.planner``; this module is the machinery under it:
 
 * ``DenoiserRunner``: the condition token once per decision, identical token rows
   de-duplicated through one packed int64 key per row, heads at the sampled position;
@@ -66,15 +66,14 @@ BUCKETS = (16, 32, 48, 64)
 """Batch sizes of the compiled graphs: a pass of n unique rows is padded up to the next
 one (beyond the last, to a multiple of it), so four graphs serve every pass of K <= 64.
 With the trained model the passes at K=64 hold 1, ~12, ~41 and then 59-64 unique rows;
-against (16, 64) these buckets pad 13% fewer rows at H=4 and 5% fewer at H=8, and in one
-process, interleaved, bf16+compile ran 17.0 vs 18.9 ms (H=4) and 53.7 vs 62.1 ms (H=8) per
-decision, same actions, for about 4 s more compiling per graph pair."""
+against (16, 64) these buckets pad 13% fewer rows at H=4 and 5% fewer at H=8, so a
+compiled decision is faster (the same actions) for a few seconds more compiling per graph
+pair (measured in docs/reproduction.md, "What moved the figures")."""
 REFERENCE_ROWS = 8
 """Passes of at most this many unique rows run the fp32 eager reference in every mode
-(step 0 of every decision has one row, step 1 about a dozen): there per-op costs
-dominate, and on this CPU bf16 eager was slower than fp32 below about 12 rows
-(1 row: 1.65 vs 1.17 ms; 8 rows: 2.24 vs 1.98 ms at H=4) and a compiled graph
-saved nothing. It also makes the first action's distribution exactly fp32's."""
+(step 0 of every decision has one row, step 1 about a dozen): there per-operation costs
+dominate, so bf16 eager is slower than fp32 below about 12 rows on a CPU and a compiled
+graph saves nothing. It also makes the first action's distribution exactly fp32's."""
 
 
 def bucket_size(n: int, buckets: tuple[int, ...] = BUCKETS) -> int:
@@ -286,10 +285,10 @@ class CompiledDenoiser:
 
     freezing = False
     """``torch._inductor.config.freezing`` while compiling (weights become constants of
-    the graph, prepacked for the CPU's GEMM library). Off: on this 2-core EPYC (no AMX)
-    it made no measurable difference to the forward (bf16 7.75 vs 7.86 ms, fp32 10.9 vs
-    10.8 ms at K=64 H=8), while frozen graphs miss inductor's FX graph cache, so every
-    process compiled from scratch (5 graphs: 49 s warm-cache vs 12 s unfrozen)."""
+    the graph, prepacked for the CPU's GEMM library). Off: on a CPU without AMX it makes
+    no measurable difference to the forward (docs/reproduction.md), while frozen graphs
+    miss inductor's FX graph cache, so every process would compile from scratch (several
+    times the start-up of unfrozen graphs, which the cache serves)."""
 
     def __init__(self, net: PlanDenoiser):
         import torch._dynamo

@@ -14,10 +14,11 @@ Inputs that are equal are computed once: the board CNN runs once per decision
 (the condition token is broadcast over K), and rows of identical tokens (every
 row at h = 0, then one per distinct prefix) share one forward pass.
 
-Speed (issue 7): rows are de-duplicated with one packed int64 key per row, and
+Speed: rows are de-duplicated with one packed int64 key per row, and
 ``DenoiserRunner`` has optional fast modes (``precision="bf16"``, ``compile=True``)
 that change float results and hence some decisions; the default, fp32 eager, is
-the reference and gives the same decisions as the plain implementation.
+the reference: it computes exactly what a plain implementation (``np.unique`` over
+the rows, every position encoded) computes.
 
 Sampling draws uniforms from the planner's own generator, seeded from
 (run seed, episode), by inverse CDF in float64, so an episode's decisions are
@@ -105,7 +106,7 @@ def sample_masked(runner: DenoiserRunner, state: PlanState, K: int, H: int, tau:
         masked_n += f.size
         with timer.detail("sampling"):
             a = sample_categorical(joint, rng.random(live.size))
-        plans.play(live, a)
+        plans.play(live, a, checked=True)  # every sampled action is feasible
         actions[live, h] = a
         known[live, h] = True
     return Candidates(actions, plans.rows, plans.lines, plans.dead, plans.usable, pieces,

@@ -10,7 +10,7 @@ import torch
 import torch.nn.functional as F
 
 from difftetris_cli.game import engine as T
-from difftetris_cli.planning.causal import sampler as sampler_v2
+from difftetris_cli.planning.causal import sampler as causal_sampler
 from difftetris_cli.planning.causal.model import (
     BOS,
     NEG,
@@ -417,8 +417,8 @@ def test_plans_stop_only_when_the_game_ends(monkeypatch):
     rows = stack(8)  # about half the plans die
     fut = _futures(rng, 2, 8)
     runs = {}
-    for compact in (0.0, sampler_v2.COMPACT, 1.01):  # never, by default, at every death
-        monkeypatch.setattr(sampler_v2, "COMPACT", compact)
+    for compact in (0.0, causal_sampler.COMPACT, 1.01):  # never, by default, at every death
+        monkeypatch.setattr(causal_sampler, "COMPACT", compact)
         runs[compact] = sample_plans_v2(model, rows, 2, 6, 64, 8, 1.0,
                                         np.random.default_rng(0), fut, keep_logits=True)
     plans = runs[0.0]

@@ -65,7 +65,7 @@ def test_train_denoiser_v2_refuses_a_dataset_without_plan_pieces(tmp_path, capsy
     data = tmp_path / "t.npz"
     assert run_cli(["gen-data", "--episodes", "2", "--max-steps", "20", "--horizon", "4",
                     "--top-pct", "100", "--out", data, "--db", tmp_path / "d.db"], capsys)[0] == 0
-    with np.load(data) as z:  # the same windows in the old format: no plan pieces
+    with np.load(data) as z:  # the same windows in the v1 dataset format: no plan pieces
         arrays = {k: z[k] for k in z.files if k not in ("plan_pieces", "meta")}
         meta = json.loads(str(z["meta"])) | {"format": "difftetris-dataset-v1"}
     old = tmp_path / "old.npz"

@@ -1,7 +1,7 @@
-"""The planner's speed paths (issue 7): what they compute, never how fast.
+"""The planner's speed paths: what they compute, never how fast.
 
 * default mode (fp32 eager) is the reference: the de-duplicated passes give exactly
-  the logits the plain implementation gave (bit for bit), and the logits and sampled
+  the logits of a plain implementation (bit for bit), and the logits and sampled
   actions of a straightforward full-batch forward;
 * the fast modes (bf16, compiled) are options: they run, stay close to fp32, sample
   only feasible actions under the mask, and fall back to eager (with one warning)
@@ -69,8 +69,8 @@ def token_rows(B: int, H: int, n_known: int | None, seed: int) -> tuple[np.ndarr
 @torch.inference_mode()
 def plain_logits(model: PlanDenoiser, cond: torch.Tensor, actions: np.ndarray,
                  known: np.ndarray, position: int | None) -> tuple[np.ndarray, np.ndarray]:
-    """The implementation before issue 7, verbatim: np.unique(axis=0) over rows with -1
-    for [MASK], ``encode`` on every position, then the position, then the heads."""
+    """The plain implementation: np.unique(axis=0) over rows with -1 for [MASK],
+    ``encode`` on every position, then the position, then the heads."""
     key = np.where(known, actions, -1)
     uniq, inverse = np.unique(key, axis=0, return_inverse=True)
     inverse = inverse.reshape(-1)
