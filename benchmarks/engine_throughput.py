@@ -63,7 +63,7 @@ def main() -> None:
     ap.add_argument("--states", type=int, default=48, help="realistic boards to draw from")
     ap.add_argument("--seed", type=int, default=0, help="seed of the boards and pieces")
     args = ap.parse_args()
-    result = {"engine": "tetris.valid_mask_rows + tetris.place_rows",
+    result = {"engine": "engine.valid_mask_rows + engine.place_rows",
               "cpu_count": os.cpu_count(), "numpy": np.__version__}
     for B in (1, 64):
         data = batches(args.states, B, args.seed)
