@@ -622,10 +622,12 @@ def registry_curves(registry: Registry, run_ids: Sequence[str] = ()) -> list[Cur
                 raise UserError(f"training run {run['run_id']} has no metrics in "
                                 f"{registry.path}")
             continue
-        digests = [a["sha256"] for a in registry.db.query(
-            "SELECT sha256 FROM artifacts WHERE run_id = ? AND kind = ?",
-            [run["run_id"], curves.kind])]
-        curves.sha256 = digests[-1] if digests else None
+        made = list(registry.db.query(
+            "SELECT sha256, path FROM artifacts WHERE run_id = ? AND kind = ? ORDER BY rowid",
+            [run["run_id"], curves.kind]))
+        if made:
+            curves.sha256 = made[-1]["sha256"]
+            curves.name += f": {Path(made[-1]['path']).name} (sha256 {curves.sha256[:8]})"
         if curves.sha256 in shipped:
             curves.name = f"{shipped[curves.sha256]}: run {run['run_id']}"
         out.append(curves)

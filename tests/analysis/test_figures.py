@@ -218,7 +218,8 @@ def test_registry_curves_and_a_run_that_trained_a_shipped_checkpoint(tmp_path):
         c = _train_run(reg, "train-dqn", [(10_000, {"loss": 0.9})], W.CRITICS["dqn"])
         _train_run(reg, "train-dqn", [])  # no metrics: left out
         curves = F.registry_curves(reg)
-        assert [x.name for x in curves[:2]] == [a, b]
+        assert [x.name for x in curves[:2]] == [
+            f"{a}: critic.safetensors (sha256 {_sha(mine)[:8]})", b]
         assert curves[0].series["loss"] == [(100.0, 2.0), (200.0, 1.5)]
         assert curves[1].kind == "denoiser"
         assert curves[2].name == f"shipped dqn (dqn.safetensors): run {c}"
