@@ -88,3 +88,34 @@ def snapshot(folder: Path) -> dict[str, str]:
     return {str(p.relative_to(folder)): (hashlib.sha256(p.read_bytes()).hexdigest()
                                          if p.is_file() else "dir")
             for p in sorted(folder.rglob("*"))}
+
+
+def small_eval_args(ckpt: Path, db: Path, label: str, episodes: int, seed: int,
+                    *extra: str) -> list[str]:
+    """A short eval of ``ckpt`` (K=8, H=3, 30 placements): the runs the reliability and Ray
+    tests replay, kill and resume."""
+    return ["eval", "--denoiser", str(ckpt), "--K", "8", "--H", "3", "--episodes",
+            str(episodes), "--max-steps", "30", "--seed", str(seed), "--label", label,
+            "--db", str(db), *extra]
+
+
+def run_row(db: Path, run_id: str) -> sqlite3.Row:
+    """The ``runs`` row of ``run_id``."""
+    conn = connect(db)
+    try:
+        return conn.execute("SELECT * FROM runs WHERE run_id = ?", [run_id]).fetchone()
+    finally:
+        conn.close()
+
+
+def emulate_crash(db: Path, run_id: str, keep: int = 1, partial_steps: int = 4) -> None:
+    """What a SIGKILL (of a process or of a driver) during episode ``keep`` leaves:
+    episodes 0..keep-1, a few decisions of episode ``keep``, status ``running``."""
+    conn = connect(db)
+    with conn:
+        conn.execute("DELETE FROM episodes WHERE run_id = ? AND episode >= ?", [run_id, keep])
+        conn.execute("DELETE FROM decisions WHERE run_id = ? AND (episode > ? OR "
+                     "(episode = ? AND step >= ?))", [run_id, keep, keep, partial_steps])
+        conn.execute("UPDATE runs SET status = 'running', finished_at = NULL WHERE run_id = ?",
+                     [run_id])
+    conn.close()

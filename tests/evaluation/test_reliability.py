@@ -22,10 +22,13 @@ import pytest
 import typer.main
 from helpers import (
     connect,
+    emulate_crash,
     foreign_safetensors,
     records,
     run_cli,
     run_ids,
+    run_row,
+    small_eval_args,
     snapshot,
     tiny_denoiser,
     truncated_copy,
@@ -40,9 +43,7 @@ EPISODES = 3
 
 
 def eval_args(ckpt: Path, db: Path, *extra: str) -> list[str]:
-    return ["eval", "--denoiser", str(ckpt), "--K", "8", "--H", "3", "--episodes",
-            str(EPISODES), "--max-steps", "30", "--seed", "7", "--label", "reliability",
-            "--db", str(db), *extra]
+    return small_eval_args(ckpt, db, "reliability", EPISODES, 7, *extra)
 
 
 # A subprocess eval with test-only knobs: DT_FLUSH_S (write an unfinished episode's
@@ -77,11 +78,6 @@ def launch(argv: list[str], **env: str) -> subprocess.Popen:
 
 
 @pytest.fixture(scope="module")
-def ckpt(tmp_path_factory) -> Path:
-    return tiny_denoiser(tmp_path_factory.mktemp("ckpt") / "tiny.safetensors")
-
-
-@pytest.fixture(scope="module")
 def reference(ckpt, tmp_path_factory):
     """One uninterrupted run, in this process, with --workers 1: what every run must equal."""
     db = tmp_path_factory.mktemp("reference") / "runs.db"
@@ -92,14 +88,6 @@ def reference(ckpt, tmp_path_factory):
     eps, decs = records(db, run_id)
     assert len(eps) == EPISODES and len(decs) == sum(e[4] for e in eps)
     return eps, decs
-
-
-def run_row(db: Path, run_id: str) -> sqlite3.Row:
-    conn = connect(db)
-    try:
-        return conn.execute("SELECT * FROM runs WHERE run_id = ?", [run_id]).fetchone()
-    finally:
-        conn.close()
 
 
 def progress_of(db: Path) -> tuple[str, int, int] | None:
@@ -121,19 +109,6 @@ def progress_of(db: Path) -> tuple[str, int, int] | None:
             conn.close()
     except sqlite3.Error:  # the file is being created
         return None
-
-
-def emulate_crash(db: Path, run_id: str, keep: int = 1, partial_steps: int = 4) -> None:
-    """What a SIGKILL during episode ``keep`` leaves: episodes 0..keep-1, a few decisions of
-    episode ``keep``, status ``running``."""
-    conn = connect(db)
-    with conn:
-        conn.execute("DELETE FROM episodes WHERE run_id = ? AND episode >= ?", [run_id, keep])
-        conn.execute("DELETE FROM decisions WHERE run_id = ? AND (episode > ? OR "
-                     "(episode = ? AND step >= ?))", [run_id, keep, keep, partial_steps])
-        conn.execute("UPDATE runs SET status = 'running', finished_at = NULL WHERE run_id = ?",
-                     [run_id])
-    conn.close()
 
 
 # ============================================================================ faults

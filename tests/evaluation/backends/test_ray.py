@@ -25,7 +25,16 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
-from helpers import connect, records, run_cli, run_ids, snapshot, tiny_denoiser
+from helpers import (
+    emulate_crash,
+    records,
+    run_cli,
+    run_ids,
+    run_row,
+    small_eval_args,
+    snapshot,
+    tiny_denoiser,
+)
 
 ray = pytest.importorskip("ray")
 
@@ -37,9 +46,7 @@ KILL_AT_DECISION = 5
 
 
 def eval_args(ckpt: Path, db: Path, *extra: str) -> list[str]:
-    return ["eval", "--denoiser", str(ckpt), "--K", "8", "--H", "3", "--episodes",
-            str(EPISODES), "--max-steps", "30", "--seed", "7", "--label", "ray",
-            "--db", str(db), *extra]
+    return small_eval_args(ckpt, db, "ray", EPISODES, 7, *extra)
 
 
 def fault_hook(arm: str, fired: str, always: str, after: int = KILL_AT_DECISION):
@@ -93,11 +100,6 @@ def cluster(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def ckpt(tmp_path_factory) -> Path:
-    return tiny_denoiser(tmp_path_factory.mktemp("ckpt") / "tiny.safetensors")
-
-
-@pytest.fixture(scope="module")
 def reference(ckpt, tmp_path_factory):
     """One uninterrupted local run (this process, --workers 1): what every run must equal."""
     db = tmp_path_factory.mktemp("reference") / "runs.db"
@@ -108,28 +110,6 @@ def reference(ckpt, tmp_path_factory):
     eps, decs = records(db, run_id)
     assert len(eps) == EPISODES and len(decs) == sum(e[4] for e in eps)
     return SimpleNamespace(records=(eps, decs), hash=run_row(db, run_id)["config_hash"])
-
-
-def run_row(db: Path, run_id: str) -> sqlite3.Row:
-    conn = connect(db)
-    try:
-        return conn.execute("SELECT * FROM runs WHERE run_id = ?", [run_id]).fetchone()
-    finally:
-        conn.close()
-
-
-def emulate_crash(db: Path, run_id: str, keep: int = 1, partial_steps: int = 4) -> None:
-    """What a SIGKILL of the driver during episode ``keep`` leaves (as in
-    test_reliability): episodes 0..keep-1, a few decisions of episode ``keep``, status
-    ``running``."""
-    conn = connect(db)
-    with conn:
-        conn.execute("DELETE FROM episodes WHERE run_id = ? AND episode >= ?", [run_id, keep])
-        conn.execute("DELETE FROM decisions WHERE run_id = ? AND (episode > ? OR "
-                     "(episode = ? AND step >= ?))", [run_id, keep, keep, partial_steps])
-        conn.execute("UPDATE runs SET status = 'running', finished_at = NULL WHERE run_id = ?",
-                     [run_id])
-    conn.close()
 
 
 def finished(db: Path) -> int:

@@ -23,7 +23,12 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
-from helpers import records, run_cli, run_ids, tiny_denoiser
+from helpers import (
+    records,
+    run_cli,
+    run_ids,
+    small_eval_args,
+)
 
 ray = pytest.importorskip("ray")
 
@@ -38,9 +43,7 @@ WITHIN_S = 120
 
 
 def eval_args(ckpt: Path, db: Path, *extra: str) -> list[str]:
-    return ["eval", "--denoiser", str(ckpt), "--K", "8", "--H", "3", "--episodes",
-            str(EPISODES), "--max-steps", "30", "--seed", "11", "--label", "nodes",
-            "--db", str(db), *extra]
+    return small_eval_args(ckpt, db, "nodes", EPISODES, 11, *extra)
 
 
 def slow_nodes(listing: str, pause_s: float):
@@ -85,11 +88,6 @@ def cluster(tmp_path_factory):
     finally:
         ray.shutdown()
         cluster.shutdown()
-
-
-@pytest.fixture(scope="module")
-def ckpt(tmp_path_factory) -> Path:
-    return tiny_denoiser(tmp_path_factory.mktemp("ckpt") / "tiny.safetensors")
 
 
 @pytest.fixture(scope="module")
