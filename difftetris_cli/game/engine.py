@@ -313,17 +313,10 @@ def play_step(rows: np.ndarray, pieces: np.ndarray, actions: np.ndarray,
     feasible = mask[np.arange(b), actions]
     every = bool(feasible.all())
     ok = slice(None) if every else np.flatnonzero(feasible)
-    with timer.stage("simulation"):
-        if place is None:
-            new, lines, over = place_rows(rows[ok], pieces[ok], actions[ok])
-            terms = None
-        else:
-            new, lines, over, terms = place(rows[ok], pieces[ok], actions[ok])
-    next_mask = None
     if next_pieces is not None:
-        with timer.stage("masks"):
-            next_mask = valid_mask_rows(new, np.asarray(next_pieces, dtype=np.int64)[ok])
-        over = over | ~next_mask.any(axis=1)
+        next_pieces = np.asarray(next_pieces, dtype=np.int64)[ok]
+    new, lines, over, next_mask, terms = _place_feasible(
+        rows[ok], pieces[ok], actions[ok], next_pieces, place, timer)
     if not every:  # back to all B boards; the infeasible ones as they were
         new = _scatter(rows.astype(np.int32), ok, new)
         lines = _scatter(np.zeros(b, np.int64), ok, lines)
@@ -338,6 +331,26 @@ def play_step(rows: np.ndarray, pieces: np.ndarray, actions: np.ndarray,
         if max_steps is not None:
             truncated = feasible & ~over & (steps >= max_steps)
     return Step(feasible, new, lines, POINTS[lines], over, next_mask, steps, truncated, terms)
+
+
+def _place_feasible(rows: np.ndarray, pieces: np.ndarray, actions: np.ndarray,
+                    next_pieces: np.ndarray | None, place: PlaceFn | None, timer: Any
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None,
+                               np.ndarray | None]:
+    """The core of ``play_step`` on boards whose actions are all feasible: ``(rows, lines,
+    game_over, next_mask or None, terms or None)``."""
+    with timer.stage("simulation"):
+        if place is None:
+            new, lines, over = place_rows(rows, pieces, actions)
+            terms = None
+        else:
+            new, lines, over, terms = place(rows, pieces, actions)
+    next_mask = None
+    if next_pieces is not None:
+        with timer.stage("masks"):
+            next_mask = valid_mask_rows(new, next_pieces)
+        over = over | ~next_mask.any(axis=1)
+    return new, lines, over, next_mask, terms
 
 
 def _scatter(full: np.ndarray, idx: np.ndarray, part: np.ndarray) -> np.ndarray:
@@ -382,37 +395,46 @@ class PlanReplay:
         n = rows.shape[0] if n is None else int(n)
         pieces = np.asarray(pieces, dtype=np.int64)
         shared = pieces.ndim == 1
-        if shared:
-            pieces = np.broadcast_to(pieces, (n, pieces.shape[0]))
-        if pieces.ndim != 2 or pieces.shape[0] != n or rows.shape[0] not in (1, n):
+        if not (shared or (pieces.ndim == 2 and pieces.shape[0] == n)) \
+                or rows.shape[0] not in (1, n):
             raise ValueError(f"PlanReplay: {n} rows need (1 or {n}, 20) boards and ({n}, P) "
                              f"or (P,) pieces (got {rows.shape} and {pieces.shape})")
         if reward is not None and reward not in REWARDS:
             raise ValueError(f"unknown reward {reward!r}; choose one of {', '.join(REWARDS)}")
         self.pieces = pieces
+        """``(P,)`` shared by all rows, or ``(N, P)``: the piece of each position."""
+        self._shared = shared
+        self.n_positions = pieces.shape[-1]
         self.place, self.reward, self.gamma = place, reward, float(gamma)
         self.timer = _NO_TIMER if timer is None else timer
         one_board = rows.shape[0] == 1 and n != 1
         self.rows = np.repeat(rows, n, axis=0) if one_board else rows.copy()
         with self.timer.stage("masks"):
-            if pieces.shape[1] == 0:  # no position to play
+            if self.n_positions == 0:  # no position to play
                 self.mask = np.zeros((n, N_ACTIONS), dtype=bool)
             elif one_board and shared:  # one board, one piece: one mask
-                self.mask = np.repeat(valid_mask_rows(rows, pieces[:1, 0]), n, axis=0)
+                self.mask = np.repeat(valid_mask_rows(rows, pieces[:1]), n, axis=0)
             else:
-                self.mask = valid_mask_rows(self.rows, pieces[:, 0])
-        self.dead = ~self.mask.any(axis=1) if pieces.shape[1] else np.zeros(n, dtype=bool)
+                first = np.full(n, pieces[0]) if shared else pieces[:, 0]
+                self.mask = valid_mask_rows(self.rows, first)
+        self.dead = ~self.mask.any(axis=1) if self.n_positions else np.zeros(n, dtype=bool)
         self.usable = np.ones(n, dtype=bool)
         self.active = ~self.dead
         """``(N,)`` the row still plays: not dead, usable, its plan not stopped."""
         self.lines = np.zeros(n, np.int64) if lines is None else np.array(lines, np.int64)
         self.points = np.zeros(n, dtype=np.int64)
-        self.placements = np.zeros(n, dtype=np.int64)
+        self._stopped_at = np.zeros(n, dtype=np.int64)
+        """``(N,)`` for a row no longer playing, the placements it made."""
         self.terms = None
         if place is not None:
             self.terms = np.zeros(n, np.float64) if terms is None else np.array(terms, np.float64)
         self.discounted_return = None if reward is None else np.zeros(n, dtype=np.float64)
         self.position = 0
+
+    @property
+    def placements(self) -> np.ndarray:
+        """``(N,)`` placements made (a row still playing made one per position)."""
+        return np.where(self.active, self.position, self._stopped_at)
 
     @property
     def death_step(self) -> np.ndarray:
@@ -425,44 +447,60 @@ class PlanReplay:
         return np.flatnonzero(self.active)
 
     def stop(self, idx: np.ndarray) -> None:
-        """End the plans of rows ``idx`` here (nothing else about them changes)."""
+        """End the plans of rows ``idx`` (still playing) here; nothing else about them
+        changes."""
         self.active[idx] = False
+        self._stopped_at[idx] = self.position
 
-    def play(self, idx: np.ndarray, actions: np.ndarray) -> Step:
-        """The rows still playing, ``idx = live()``, place ``actions`` at the next position;
-        returns their ``Step``. A row whose action is infeasible becomes unusable."""
+    def play(self, idx: np.ndarray, actions: np.ndarray, checked: bool = False) -> np.ndarray:
+        """The rows still playing, ``idx = live()``, place ``actions`` at the next position.
+
+        Returns ``(len(idx),)`` bool: the action was feasible. A row whose action is
+        infeasible places nothing and becomes unusable. ``checked``: the caller chose
+        every action among ``mask[idx]``'s (a masked sampler), so the check is skipped."""
         h = self.position
-        if h >= self.pieces.shape[1]:
+        if h >= self.n_positions:
             raise ValueError(f"PlanReplay: no piece for position {h}")
-        nxt = self.pieces[idx, h + 1] if h + 1 < self.pieces.shape[1] else None
-        before = self.rows[idx]
-        s = play_step(before, self.pieces[idx, h], actions, nxt, mask=self.mask[idx],
-                      place=self.place, timer=self.timer)
-        # rows with an infeasible action come back unchanged, with 0 lines and points
-        self.rows[idx] = s.rows
-        self.lines[idx] += s.lines
-        self.points[idx] += s.points
-        self.placements[idx] += s.feasible
-        if s.next_mask is not None:
-            self.mask[idx] = s.next_mask
-        self.dead[idx] = s.game_over
-        self.active[idx[s.game_over | ~s.feasible]] = False
-        fe = s.feasible
-        every = bool(fe.all())
-        if not every:
-            self.usable[idx[~fe]] = False
-        if self.terms is not None:  # an infeasible row's term is 0 (and it is unusable)
-            self.terms[idx] += s.terms
-        if self.discounted_return is not None:
-            if every:
-                r = placement_reward(self.reward, before, s.rows, s.lines, s.game_over)
-                self.discounted_return[idx] += self.gamma ** h * r
-            else:
-                r = placement_reward(self.reward, before[fe], s.rows[fe], s.lines[fe],
-                                     s.game_over[fe])
-                self.discounted_return[idx[fe]] += self.gamma ** h * r
+        actions = np.asarray(actions, dtype=np.int64)
+        if checked:
+            feasible = np.ones(idx.size, dtype=bool)
+        else:
+            feasible = self.mask[idx, actions]
+            if not feasible.all():  # those rows stop here; the step sees the feasible ones
+                bad = idx[~feasible]
+                self.usable[bad] = False
+                self.active[bad] = False
+                self._stopped_at[bad] = h
+                idx, actions = idx[feasible], actions[feasible]
         self.position = h + 1
-        return s
+        if idx.size == 0:
+            return feasible
+        last = h + 1 == self.n_positions  # no next piece given: only the row-0 rule
+        if self._shared:
+            piece = np.full(idx.size, self.pieces[h])
+            nxt = None if last else np.full(idx.size, self.pieces[h + 1])
+        else:
+            piece = self.pieces[idx, h]
+            nxt = None if last else self.pieces[idx, h + 1]
+        before = self.rows[idx]
+        new, lines, over, next_mask, terms = _place_feasible(before, piece, actions, nxt,
+                                                             self.place, self.timer)
+        self.rows[idx] = new
+        if lines.any():  # most placements clear nothing
+            self.lines[idx] += lines
+            self.points[idx] += POINTS[lines]
+        if next_mask is not None:
+            self.mask[idx] = next_mask
+        self.dead[idx] = over
+        ended = idx[over]
+        self.active[ended] = False
+        self._stopped_at[ended] = h + 1
+        if terms is not None:
+            self.terms[idx] += terms
+        if self.discounted_return is not None:
+            r = placement_reward(self.reward, before, new, lines, over)
+            self.discounted_return[idx] += self.gamma ** h * r
+        return feasible
 
 
 def replay_plans(rows: np.ndarray, actions: np.ndarray, pieces: np.ndarray, *,
@@ -477,13 +515,15 @@ def replay_plans(rows: np.ndarray, actions: np.ndarray, pieces: np.ndarray, *,
     actions = np.asarray(actions, dtype=np.int64)
     n, horizon = actions.shape
     rep = PlanReplay(rows, pieces, n, place=place, reward=reward, gamma=gamma, timer=timer)
+    ends_early = bool((actions < 0).any())
     for h in range(horizon):
         live = rep.live()
         a = actions[live, h]
-        ends = a < 0
-        if ends.any():
-            rep.stop(live[ends])
-            live, a = live[~ends], a[~ends]
+        if ends_early:
+            ends = a < 0
+            if ends.any():
+                rep.stop(live[ends])
+                live, a = live[~ends], a[~ends]
         if live.size == 0:
             break
         if masks is not None:

@@ -356,8 +356,7 @@ def test_stepping_a_plan_replay_equals_replaying_its_actions():
         for i in live:
             assert rep.mask[i].tolist() == ref.valid_actions(boards[i], int(pieces[i, h]))
         a = np.array([rng.choice(np.flatnonzero(rep.mask[i])) for i in live])
-        s = rep.play(live, a)
-        assert s.feasible.all()
+        assert rep.play(live, a).all()
         actions[live, h] = a
         for i, ai in zip(live, a, strict=True):
             boards[i] = ref.place(boards[i], int(pieces[i, h]), int(ai))[0]

@@ -318,7 +318,7 @@ def sample_plans_v2(model: PlanModelV2, rows: np.ndarray, piece: int, next_piece
         else:
             a = lg.argmax(axis=1)
         t_acts[live, j] = a
-        ok = tail.play(live, a).feasible  # all True when masked
+        ok = tail.play(live, a, checked=masked)  # masked: chosen among the feasible
         prev[live[ok]] = a[ok]
     t_rows, t_lines, t_dead, t_usable = tail.rows, tail.lines, tail.dead, tail.usable
     t_terms = p_terms[k_of] if tail.terms is None else tail.terms
