@@ -27,6 +27,8 @@ from typing import Any
 
 import numpy as np
 
+from . import seeds
+
 ROWS, COLS = 20, 10
 N_PIECES = 7
 N_ACTIONS = 40
@@ -564,7 +566,7 @@ def heuristic_score(
 # --------------------------------------------------------------------------- the real game
 def episode_rng(seed: int, episode: int) -> np.random.Generator:
     """Piece generator of episode ``episode`` of a run seeded ``seed`` (common random numbers)."""
-    return np.random.default_rng([int(seed), int(episode), 0x7E7])
+    return np.random.default_rng([int(seed), int(episode), seeds.PIECES])
 
 
 @dataclass
