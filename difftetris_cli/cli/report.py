@@ -93,8 +93,7 @@ def report_cmd(
     _choice("--format", format, FM.FORMATS)
     if out is not None:
         _check_out_path(out)
-    registry = _open(db)
-    try:
+    with _open(db) as registry:
         runs = TB.select_runs(registry, labels=label or (), run_ids=run or (),
                              all_runs=all_runs)
         rows = TB.table_rows(registry, runs)
@@ -106,8 +105,6 @@ def report_cmd(
                 raise UserError(f"--figures {fig_dir} is a file; give a folder")
             for path in write_figures(registry, runs, fig_dir):
                 typer.echo(f"wrote {path}", err=True)
-    finally:
-        registry.close()
     _emit(FM.format_table(rows, format, compare_paper=compare_paper), out)
 
 
@@ -121,12 +118,11 @@ def _draw_training_curves(out: str, db: str, run_ids: list[str], shipped: bool) 
         raise UserError(f"--training-curves {path} must end in .png, .svg or .pdf")
     if path.is_dir() or not path.parent.exists():
         raise UserError(f"--training-curves {path}: give a file in a folder that exists")
-    registry = None if shipped and not run_ids and not Path(db).exists() else _open(db)
-    try:
-        write_training_curves(path, registry, run_ids, shipped)
-    finally:
-        if registry is not None:
-            registry.close()
+    if shipped and not run_ids and not Path(db).exists():
+        write_training_curves(path, None, run_ids, shipped)
+    else:
+        with _open(db) as registry:
+            write_training_curves(path, registry, run_ids, shipped)
     typer.echo(f"wrote {path}", err=True)
 
 
@@ -151,12 +147,9 @@ def regret_cmd(
     _choice("--format", format, FM.FORMATS)
     if out is not None:
         _check_out_path(out)
-    registry = _open(db)
-    try:
+    with _open(db) as registry:
         runs = TB.select_runs(registry, labels=label or (), run_ids=run or ())
         rows = [TB.regret_row(registry, r) for r in runs]
-    finally:
-        registry.close()
     _emit(FM.format_regret(rows, format), out)
 
 
@@ -308,14 +301,11 @@ def show_cmd(
     for out_path in (gif, html):
         if out_path is not None:
             _check_out_path(out_path)
-    registry = _open(db)
-    try:
+    with _open(db) as registry:
         from ..analysis.table import episode_row as read_episode_row
 
         run, decisions = load_episode(registry, run_id, episode)
         episode_row = read_episode_row(registry, run_id, episode)
-    finally:
-        registry.close()
     steps = [int(d["step"]) for d in decisions]
     if step is None:
         index = 0

@@ -34,46 +34,46 @@ def hash_config(config: dict[str, Any]) -> dict[str, Any]:
 
 def run_gen_data(cfg: GenDataConfig, db: str) -> dict[str, Any]:
     """Play the teacher episodes, filter, save the ``.npz``, register run and artifact."""
-    registry = Registry(db)
-    out = Path(cfg.out)
-    if out.parent == Path("data"):
-        out.parent.mkdir(exist_ok=True)
-    if out.is_dir():
-        raise UserError(f"--out {out} is a directory; give a file path")
-    run_id = registry.start_run("gen-data", asdict(cfg), label=f"data-{cfg.variant}")
-    cfg_dict = asdict(cfg)
-    results: list[dict[str, Any]] = []
-    t0 = time.perf_counter()
-    with run_lifecycle(registry, run_id):
-        with make_progress() as progress:
-            task = progress.add_task("teacher episodes", total=cfg.episodes, info="")
+    with Registry(db) as registry:
+        out = Path(cfg.out)
+        if out.parent == Path("data"):
+            out.parent.mkdir(exist_ok=True)
+        if out.is_dir():
+            raise UserError(f"--out {out} is a directory; give a file path")
+        run_id = registry.start_run("gen-data", asdict(cfg), label=f"data-{cfg.variant}")
+        cfg_dict = asdict(cfg)
+        results: list[dict[str, Any]] = []
+        t0 = time.perf_counter()
+        with run_lifecycle(registry, run_id):
+            with make_progress() as progress:
+                task = progress.add_task("teacher episodes", total=cfg.episodes, info="")
 
-            def done(res: dict[str, Any]) -> None:
-                results.append(res)
-                mean = sum(r["score"] for r in results) / len(results)
-                progress.update(task, advance=1, info=f"mean score {mean:.0f}")
+                def done(res: dict[str, Any]) -> None:
+                    results.append(res)
+                    mean = sum(r["score"] for r in results) / len(results)
+                    progress.update(task, advance=1, info=f"mean score {mean:.0f}")
 
-            workers = min(resolve_workers(cfg.workers), cfg.episodes)
-            if workers <= 1:
-                for ep in range(cfg.episodes):
-                    done(play_teacher_episode(cfg_dict, ep))
-            else:
-                import multiprocessing as mp
-                from concurrent.futures import ProcessPoolExecutor, as_completed
+                workers = min(resolve_workers(cfg.workers), cfg.episodes)
+                if workers <= 1:
+                    for ep in range(cfg.episodes):
+                        done(play_teacher_episode(cfg_dict, ep))
+                else:
+                    import multiprocessing as mp
+                    from concurrent.futures import ProcessPoolExecutor, as_completed
 
-                with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-                    futs = [pool.submit(play_teacher_episode, cfg_dict, ep)
-                            for ep in range(cfg.episodes)]
-                    for fut in as_completed(futs):
-                        done(fut.result())
-        results.sort(key=lambda r: r["episode"])
-        arrays, meta = assemble(cfg, results)
-        meta["seconds"] = round(time.perf_counter() - t0, 1)
-        meta["run_id"] = run_id
-        save_dataset(cfg.out, arrays, meta)
-        digest = registry.add_artifact(cfg.out, "dataset", run_id, meta)
-    return {"run_id": run_id, "out": cfg.out, "sha256": digest, "windows": meta["windows"],
-            "teacher": meta["teacher"], "kept_episodes": len(meta["kept"]["episode_ids"])}
+                    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+                        futs = [pool.submit(play_teacher_episode, cfg_dict, ep)
+                                for ep in range(cfg.episodes)]
+                        for fut in as_completed(futs):
+                            done(fut.result())
+            results.sort(key=lambda r: r["episode"])
+            arrays, meta = assemble(cfg, results)
+            meta["seconds"] = round(time.perf_counter() - t0, 1)
+            meta["run_id"] = run_id
+            save_dataset(cfg.out, arrays, meta)
+            digest = registry.add_artifact(cfg.out, "dataset", run_id, meta)
+        return {"run_id": run_id, "out": cfg.out, "sha256": digest, "windows": meta["windows"],
+                "teacher": meta["teacher"], "kept_episodes": len(meta["kept"]["episode_ids"])}
 
 
 # ============================================================================ train-denoiser
@@ -110,36 +110,36 @@ def run_train_denoiser(cfg: DenoiserTrainConfig, db: str) -> dict[str, Any]:
         raise OptionError("horizon", f"{horizon} exceeds the dataset's window {meta['horizon']}")
     arch.check_data(arrays, meta, cfg.data)
     start = _init_model(cfg, arch, horizon)
-    registry = Registry(db)
-    data_sha = sha256_file(cfg.data)
-    config = asdict(cfg) | {"dataset_sha256": data_sha, "init_sha256": sha256_file(
-        checkpoint_path(cfg.init, "denoiser")) if cfg.init else None}
-    run_id = registry.start_run("train-denoiser", config, label=f"denoiser-{arch.name}",
-                                hash_config=hash_config(config))
-    t0 = time.perf_counter()
-    with run_lifecycle(registry, run_id), make_progress() as progress:
-        task = progress.add_task(f"train-denoiser {arch.name}", total=None, info="")
-        hooks = TrainHooks(
-            progress=lambda done, total, info: progress.update(task, completed=done,
-                                                               total=total, info=info),
-            metrics=lambda epoch, row: registry.add_metrics(run_id, epoch, row))
-        trained = arch.train(cfg, arrays, meta, horizon, device, start, hooks)
-        model, history = trained.model, trained.history
-        train_meta = config | {"run_id": run_id, "history": history,
-                               "params": model.n_params(), "train_windows": trained.n_train,
-                               "val_windows": int(trained.n_val),
-                               "seconds": round(time.perf_counter() - t0, 1)}
-        model.eval()
-        arch.save(model, cfg.out, train_meta, data_sha)
-        final = history[-1] if history else {}
-        digest = registry.add_artifact(cfg.out, "denoiser", run_id, {
-            "dataset_sha256": data_sha, "horizon": horizon, "params": model.n_params(),
-            "arch": arch.name, "final": final})
-        sidecar = Path(cfg.out).with_suffix(".json")
-        sidecar.write_text(json.dumps(train_meta | {"sha256": digest}, indent=2,
-                                      default=str) + "\n")
-    return {"run_id": run_id, "out": cfg.out, "sha256": digest, "params": model.n_params(),
-            "seconds": train_meta["seconds"], "final": final}
+    with Registry(db) as registry:
+        data_sha = sha256_file(cfg.data)
+        config = asdict(cfg) | {"dataset_sha256": data_sha, "init_sha256": sha256_file(
+            checkpoint_path(cfg.init, "denoiser")) if cfg.init else None}
+        run_id = registry.start_run("train-denoiser", config, label=f"denoiser-{arch.name}",
+                                    hash_config=hash_config(config))
+        t0 = time.perf_counter()
+        with run_lifecycle(registry, run_id), make_progress() as progress:
+            task = progress.add_task(f"train-denoiser {arch.name}", total=None, info="")
+            hooks = TrainHooks(
+                progress=lambda done, total, info: progress.update(task, completed=done,
+                                                                   total=total, info=info),
+                metrics=lambda epoch, row: registry.add_metrics(run_id, epoch, row))
+            trained = arch.train(cfg, arrays, meta, horizon, device, start, hooks)
+            model, history = trained.model, trained.history
+            train_meta = config | {"run_id": run_id, "history": history,
+                                   "params": model.n_params(), "train_windows": trained.n_train,
+                                   "val_windows": int(trained.n_val),
+                                   "seconds": round(time.perf_counter() - t0, 1)}
+            model.eval()
+            arch.save(model, cfg.out, train_meta, data_sha)
+            final = history[-1] if history else {}
+            digest = registry.add_artifact(cfg.out, "denoiser", run_id, {
+                "dataset_sha256": data_sha, "horizon": horizon, "params": model.n_params(),
+                "arch": arch.name, "final": final})
+            sidecar = Path(cfg.out).with_suffix(".json")
+            sidecar.write_text(json.dumps(train_meta | {"sha256": digest}, indent=2,
+                                          default=str) + "\n")
+        return {"run_id": run_id, "out": cfg.out, "sha256": digest, "params": model.n_params(),
+                "seconds": train_meta["seconds"], "final": final}
 
 
 # ============================================================================ train-dqn
@@ -155,23 +155,23 @@ def run_train_dqn(cfg, db: str) -> dict[str, Any]:
     if sidecar.is_dir():
         raise UserError(f"sidecar {sidecar} is a directory; choose another --out")
     check_db_path(db)
-    registry = Registry(db)
-    run_id = registry.start_run("train-dqn", cfg.to_dict(), label="dqn",
-                                hash_config=hash_config(cfg.to_dict()))
-    with run_lifecycle(registry, run_id):
-        with make_progress() as progress:
-            task = progress.add_task("train-dqn", total=cfg.steps, info="")
+    with Registry(db) as registry:
+        run_id = registry.start_run("train-dqn", cfg.to_dict(), label="dqn",
+                                    hash_config=hash_config(cfg.to_dict()))
+        with run_lifecycle(registry, run_id):
+            with make_progress() as progress:
+                task = progress.add_task("train-dqn", total=cfg.steps, info="")
 
-            def tick(done: int, info: str) -> None:
-                progress.update(task, completed=done, info=info)
+                def tick(done: int, info: str) -> None:
+                    progress.update(task, completed=done, info=info)
 
-            metrics = train_dqn(cfg, registry, run_id, tick)
-        meta = {"run_id": run_id, "config": cfg.model.to_dict(), "metrics": metrics}
-        digest = registry.add_artifact(out_path, "dqn", run_id, meta)
-        sidecar.write_text(json.dumps({"kind": "dqn", "run_id": run_id, "sha256": digest,
-                                       "checkpoint": out_path.name, "config": cfg.to_dict(),
-                                       "metrics": metrics}, indent=2, sort_keys=True) + "\n")
-    return {"run_id": run_id, "out": cfg.out, "sidecar": str(sidecar), "sha256": digest,
-            "transitions": metrics["transitions"], "updates": metrics["updates"],
-            "episodes": metrics["episodes"], "recent_score": metrics["recent_score"],
-            "recent_length": metrics["recent_length"], "seconds": metrics["seconds"]}
+                metrics = train_dqn(cfg, registry, run_id, tick)
+            meta = {"run_id": run_id, "config": cfg.model.to_dict(), "metrics": metrics}
+            digest = registry.add_artifact(out_path, "dqn", run_id, meta)
+            sidecar.write_text(json.dumps({"kind": "dqn", "run_id": run_id, "sha256": digest,
+                                           "checkpoint": out_path.name, "config": cfg.to_dict(),
+                                           "metrics": metrics}, indent=2, sort_keys=True) + "\n")
+        return {"run_id": run_id, "out": cfg.out, "sidecar": str(sidecar), "sha256": digest,
+                "transitions": metrics["transitions"], "updates": metrics["updates"],
+                "episodes": metrics["episodes"], "recent_score": metrics["recent_score"],
+                "recent_length": metrics["recent_length"], "seconds": metrics["seconds"]}
