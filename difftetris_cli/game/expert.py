@@ -379,7 +379,8 @@ def tetris_scores_batch(
     if rest.any():
         floor = np.where(np.isfinite(out), out, np.inf).min(axis=1, keepdims=True)
         top_two = np.where(rest, two, -np.inf).max(axis=1, keepdims=True)
-        out = np.where(rest, floor - 1.0 - (top_two - two), out)
+        below = floor - 1.0 - (top_two - np.where(rest, two, 0.0))  # finite where rest
+        out = np.where(rest, below, out)
     return out
 
 
