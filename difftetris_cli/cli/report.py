@@ -103,7 +103,11 @@ def report_cmd(
             fig_dir = Path(figures)
             if fig_dir.exists() and not fig_dir.is_dir():
                 raise UserError(f"--figures {fig_dir} is a file; give a folder")
-            for path in write_figures(registry, runs, fig_dir):
+            from ..analysis.score_figures import HORIZON_FIGURE, write_horizon_figure
+
+            written = write_figures(registry, runs, fig_dir)
+            horizon = write_horizon_figure(registry, runs, fig_dir / HORIZON_FIGURE)
+            for path in [*written, *([horizon] if horizon else [])]:
                 typer.echo(f"wrote {path}", err=True)
     _emit(FM.format_table(rows, format, compare_paper=compare_paper), out)
 

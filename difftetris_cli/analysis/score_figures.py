@@ -1,0 +1,105 @@
+"""Figures for planners that play for the score (DESIGN §11): does a longer horizon buy
+points, and how many of the lines come in tetrises?
+
+``horizon_figure`` draws, for every series of diffusion runs that differ only in H (the
+same checkpoint, rerank, futures, tail, K, seed and cap), the mean episode score against H
+with its 95% bootstrap CI, and beside it the share of lines cleared by tetrises; expert
+runs (the teachers) are drawn as horizontal reference lines. Runs are grouped by their
+stored configs, never by their labels.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from ..runs.registry import Registry
+from .figures import _blank_figure, _save, arch_name, figure_rows, run_arch, run_config
+
+HORIZON_FIGURE = "score_horizon.png"
+SERIES_KEYS = ("denoiser", "rerank", "futures", "tail", "K", "constraint", "seed", "max_steps")
+"""What a series of runs shares (everything but H)."""
+
+
+def _series_name(cfg: dict[str, Any], arch: str | None) -> str:
+    futures = cfg.get("futures", 1)
+    extra = f", M={futures}" if futures and futures != 1 else ""
+    return (f"{cfg.get('denoiser')} ({arch or arch_name(arch)}), {cfg.get('rerank')},"
+            f" K={cfg.get('K')}{extra}")
+
+
+def horizon_series(registry: Registry, runs: Sequence[dict[str, Any]]
+                   ) -> tuple[dict[str, list[dict[str, Any]]], list[dict[str, Any]]]:
+    """``(series name -> rows sorted by H, teacher rows)``; a series needs two horizons."""
+    rows = figure_rows(registry, runs)
+    groups: dict[tuple, list[dict[str, Any]]] = defaultdict(list)
+    names: dict[tuple, str] = {}
+    teachers = []
+    for run, row in zip(runs, rows, strict=True):
+        cfg = run_config(run)
+        row["H"] = cfg.get("H")
+        if cfg.get("planner") == "expert":
+            row["name"] = f"expert ({cfg.get('expert_eval')})"
+            teachers.append(row)
+            continue
+        if cfg.get("planner", "diffusion") != "diffusion" or row["H"] is None:
+            continue
+        key = tuple(cfg.get(k) for k in SERIES_KEYS)
+        groups[key].append(row)
+        names[key] = _series_name(cfg, run_arch(run))
+    series = {}
+    for key, members in groups.items():
+        by_h = {}
+        for r in members:  # the latest run of each H (runs come oldest first)
+            by_h[r["H"]] = r
+        if len(by_h) >= 2:
+            series[names[key]] = [by_h[h] for h in sorted(by_h)]
+    return series, teachers
+
+
+def horizon_figure(series: dict[str, list[dict[str, Any]]], teachers: list[dict[str, Any]]):
+    """The figure object (two panels: score with CI, tetris share; against H)."""
+    fig = _blank_figure(11.0, 4.4)
+    ax_s, ax_t = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
+    colors = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b"]
+    for i, (name, rows) in enumerate(sorted(series.items())):
+        c = colors[i % len(colors)]
+        hs = [r["H"] for r in rows]
+        means = [r["mean"] for r in rows]
+        err = [[max(0.0, r["mean"] - r["ci_low"]) if r["ci_low"] is not None else 0.0
+                for r in rows],
+               [max(0.0, r["ci_high"] - r["mean"]) if r["ci_high"] is not None else 0.0
+                for r in rows]]
+        ax_s.errorbar(hs, means, yerr=err, color=c, marker="o", capsize=4, label=name)
+        ax_t.plot(hs, [100.0 * r["tetris_share"] for r in rows], color=c, marker="o",
+                  label=name)
+    for j, t in enumerate(teachers):
+        style = dict(color="0.35", linestyle=["--", ":", "-."][j % 3], linewidth=1.2)
+        ax_s.axhline(t["mean"], label=f"{t['name']}: {t['mean']:.0f}", **style)
+        ax_t.axhline(100.0 * t["tetris_share"], label=f"{t['name']}", **style)
+    all_h = sorted({r["H"] for rows in series.values() for r in rows})
+    for ax in (ax_s, ax_t):
+        ax.set_xlabel("planning horizon H (placements)")
+        if all_h:
+            ax.set_xticks(all_h)
+        ax.grid(alpha=0.3)
+    ax_s.set_ylabel("mean episode score (95% bootstrap CI)")
+    ax_t.set_ylabel("lines cleared by tetrises (%)")
+    ax_t.set_ylim(0, 100)
+    ax_s.set_title("score")
+    ax_t.set_title("tetris share")
+    ax_s.legend(fontsize=7, loc="lower right")
+    fig.suptitle("Does looking further ahead buy points?", fontsize=12)
+    fig.tight_layout()
+    return fig
+
+
+def write_horizon_figure(registry: Registry, runs: Sequence[dict[str, Any]],
+                         path: str | Path) -> Path | None:
+    """Write the figure when some series has two horizons; None otherwise."""
+    series, teachers = horizon_series(registry, runs)
+    if not series:
+        return None
+    return _save(horizon_figure(series, teachers), path)

@@ -1,0 +1,60 @@
+"""The score-against-horizon figure groups runs by their stored configs (everything but H),
+draws the teachers as reference lines, and is written only when a series has two H."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from helpers import run_cli
+
+from difftetris_cli.analysis import table as TB
+from difftetris_cli.analysis.score_figures import horizon_series, write_horizon_figure
+from difftetris_cli.runs.registry import Registry
+
+
+@pytest.fixture(scope="module")
+def db(tmp_path_factory):
+    path = tmp_path_factory.mktemp("hz") / "runs.db"
+    common = ["--episodes", "2", "--max-steps", "12", "--db", str(path), "--format", "json"]
+    runs = [
+        ["--denoiser", "v2", "--K", "4", "--H", "2", "--rerank", "score", "--tail", "leaf",
+         "--label", "same label"],
+        ["--denoiser", "v2", "--K", "4", "--H", "3", "--rerank", "score", "--tail", "leaf",
+         "--label", "same label"],
+        ["--denoiser", "v2", "--K", "4", "--H", "3", "--rerank", "eltetris",
+         "--label", "same label"],  # another series with one H: not drawn
+        ["--planner", "expert", "--expert-eval", "tetris"],
+    ]
+    for argv in runs:
+        from difftetris_cli.cli import main
+
+        try:
+            main(["eval", *argv, *common])
+        except SystemExit as exc:
+            assert exc.code in (0, None)
+    return path
+
+
+def test_series_are_grouped_by_config_not_label(db):
+    with Registry(db, create=False) as reg:
+        runs = TB.eval_runs(reg)
+        series, teachers = horizon_series(reg, runs)
+    assert len(series) == 1
+    (rows,) = series.values()
+    assert [r["H"] for r in rows] == [2, 3]
+    assert "score" in next(iter(series)) and "causal" in next(iter(series))
+    assert [t["name"] for t in teachers] == ["expert (tetris)"]
+
+
+def test_the_figure_is_written_by_report(db, tmp_path, capsys):
+    out = tmp_path / "figs"
+    code, _, err = run_cli(["report", "--db", str(db), "--all", "--figures", str(out)], capsys)
+    assert code == 0, err
+    assert (out / "score_horizon.png").stat().st_size > 10_000
+
+
+def test_no_series_no_figure(db, tmp_path):
+    with Registry(db, create=False) as reg:
+        runs = [r for r in TB.eval_runs(reg) if json.loads(r["config"]).get("H") != 2]
+        assert write_horizon_figure(reg, runs, tmp_path / "x.png") is None
