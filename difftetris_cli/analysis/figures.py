@@ -39,6 +39,7 @@ from .. import weights as W
 from ..errors import UserError
 from ..evaluation.config import stored_arch
 from ..game import engine as EN
+from ..planning.architectures import ARCHITECTURES
 from ..runs.registry import Registry
 from . import formats as FM
 from . import statistics as ST
@@ -53,11 +54,13 @@ GIF_FPS = 4.0
 GIF_MAX_FRAMES = 300
 """Decisions ``show --gif`` animates at most (a 2000-step episode would be a huge file)."""
 
-ARCH_NAMES = {"maskgit": "v1 (maskgit)", "causal": "v2 (causal)"}
+ARCH_NAMES = {a.name: f"{a.shipped} ({a.name})" for a in ARCHITECTURES.values()}
 """How a figure names each plan-model architecture (its shipped checkpoint, its name)."""
 OTHER_ARCH = "no plan model"
 """The group of runs without one (``--planner expert`` or ``dqn``)."""
-ARCH_ORDER = ("maskgit", "causal", None)
+ARCH_ORDER = (*ARCHITECTURES, None)
+PAPER_ARCH = next(iter(ARCHITECTURES))
+"""The paper's architecture (the table's first): drawn with hollow markers, the rest filled."""
 
 MASKING_ROLES = (("none", "heuristic", "No mask\n+ heuristic"),
                  ("mask", "heuristic", "Mask\n+ heuristic"),
@@ -332,7 +335,7 @@ def _marker(row: dict[str, Any]) -> tuple[str, str]:
     if row.get("arch") is None:
         return "s", color
     marker = "X" if row.get("constraint") == "none" else "o"
-    return marker, ("white" if row.get("arch") == "maskgit" else color)
+    return marker, ("white" if row.get("arch") == PAPER_ARCH else color)
 
 
 def _frontier_panel(ax, usable: Sequence[dict[str, Any]], key: str, lo: str, hi: str) -> None:
@@ -391,12 +394,12 @@ def _frontier_key(ax, usable: Sequence[dict[str, Any]], on_front: set[int]) -> N
                        label=f"rerank {rr}" if rr in _RERANK_COLORS else (rr or "other"))
                 for rr in reranks]
     archs = _archs(usable)
-    if "maskgit" in archs:
+    if PAPER_ARCH in archs:
         handles.append(Line2D([], [], ls="", marker="o", color="0.3", mfc="white",
-                              label=f"hollow: {arch_name('maskgit')}"))
-    if "causal" in archs:
+                              label=f"hollow: {arch_name(PAPER_ARCH)}"))
+    for other in (a for a in archs if a is not None and a != PAPER_ARCH):
         handles.append(Line2D([], [], ls="", marker="o", color="0.3",
-                              label=f"filled: {arch_name('causal')}"))
+                              label=f"filled: {arch_name(other)}"))
     if any(r.get("constraint") == "none" for r in usable):
         handles.append(Line2D([], [], ls="", marker="X", color="0.3", mfc="white",
                               label="X: --constraint none"))
@@ -466,10 +469,10 @@ def k_scaling_figure(rows: Sequence[dict[str, Any]]):
     for arch, picked in series:
         ks = [r["K"] for r in picked]
         every_k |= set(ks)
-        style = dict(mfc="white") if arch == "maskgit" else {}
+        style = dict(mfc="white") if arch == PAPER_ARCH else {}
         name = arch_name(arch)
         errs = np.array([_err(r, "mean", "ci_low", "ci_high") for r in picked]).T
-        line = "--" if arch == "maskgit" else "-"
+        line = "--" if arch == PAPER_ARCH else "-"
         ax_mean.errorbar(ks, [r["mean"] for r in picked], yerr=errs, fmt="o", ls=line,
                          capsize=4, color="#1f77b4", label=name, ms=7, **style)
         ax_ms.plot(ks, [r["ms_per_decision"] for r in picked], marker="s", ls=line,
