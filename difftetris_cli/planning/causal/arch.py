@@ -15,6 +15,7 @@ from typing import Any
 from ...errors import check_choice, check_float, check_int
 from ..base import Architecture
 from .spec import (
+    ARCH_NAME,
     CHECKPOINT_FORMAT,
     DEFAULT_FUTURES,
     DEFAULT_GAMMA,
@@ -82,7 +83,7 @@ def _model_config() -> type:
 
 
 CAUSAL = Architecture(
-    name="causal", summary="a piece-aware causal plan model with a key/value cache "
+    name=ARCH_NAME, summary="a piece-aware causal plan model with a key/value cache "
                            "(beam-searched prefixes, greedy tails over imagined futures)",
     shipped="v2", checkpoint_format=CHECKPOINT_FORMAT, model_config=_model_config,
     options=CausalOptions, reranks=RERANKS, capabilities=frozenset(),

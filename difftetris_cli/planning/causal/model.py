@@ -36,7 +36,7 @@ from torch import nn
 
 from ...game import engine as T
 from ..checkpoints import check_format, load_weights, parse_config, read_metadata, save_checkpoint
-from .spec import CHECKPOINT_FORMAT
+from .spec import ARCH_NAME, CHECKPOINT_FORMAT
 
 BOS = T.N_ACTIONS
 """``prev_emb`` index of the token before the first placement (there is no a_0)."""
@@ -502,7 +502,7 @@ def save_plan_model_v2(model: PlanModelV2, path: str | Path, train: dict[str, An
     the metadata carries the config, so ``load_plan_model_v2`` needs nothing else."""
     save_checkpoint(model, path, "denoiser", CHECKPOINT_FORMAT, asdict(model.cfg), train,
                     extra={"dataset_sha256": dataset_sha256 or "",
-                           "horizon": str(model.cfg.horizon), "arch": "v2"})
+                           "horizon": str(model.cfg.horizon), "arch": ARCH_NAME})
 
 
 def load_plan_model_v2(path: str | Path) -> PlanModelV2:

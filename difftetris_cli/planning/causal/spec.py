@@ -2,6 +2,8 @@
 its reranks, the tails and the defaults of its own options (read by its record, model and
 planner)."""
 
+ARCH_NAME = "causal"
+"""The architecture's name in the table (``planning.architectures``) and in its files."""
 CHECKPOINT_FORMAT = "difftetris-denoiser-v2"
 """The ``format`` entry of a causal checkpoint (the maskgit loader refuses it)."""
 RERANKS = ("heuristic", "dqn", "hybrid", "eltetris", "mpc", "score")
