@@ -112,10 +112,13 @@ def stored_arch(config: Mapping[str, Any]) -> str | None:
     from .. import weights
 
     digest = config.get("denoiser_sha256")
-    for name, path in weights.DENOISERS.items():
+    for path in weights.DENOISERS.values():
         if digest and path.is_file() and weights.sha256(path) == digest:
-            return SHIPPED_ARCH.get(name, MASKGIT.name)
-    return SHIPPED_ARCH.get(str(config.get("denoiser")), MASKGIT.name)
+            return of_file(str(path)).name
+    shipped = weights.DENOISERS.get(str(config.get("denoiser")))
+    if shipped is not None and shipped.is_file():
+        return of_file(str(shipped)).name
+    return MASKGIT.name
 
 
 __all__ = ["ALL_RERANKS", "ARCHITECTURES", "ARCH_NAMES", "Architecture", "ArchitectureOptions",

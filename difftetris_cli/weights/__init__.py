@@ -2,8 +2,9 @@
 
 ``--denoiser`` and ``--dqn`` take a shipped name or a path: ``v1`` is the paper's
 PlanDenoiser (``denoiser.safetensors``), ``v2`` the piece-aware causal planner model
-(``denoiser_v2.safetensors``), ``dqn`` the critic. Every file has a JSON sidecar (same
-stem) with its training options, run id and dataset sha256.
+(``denoiser_v2.safetensors``), ``tetris`` the causal model fine-tuned on the score-seeking
+teacher (``denoiser_tetris.safetensors``), ``dqn`` the critic. Every file has a JSON
+sidecar (same stem) with its training options, run id and dataset sha256.
 """
 
 from __future__ import annotations
@@ -12,7 +13,8 @@ from collections.abc import Callable
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-DENOISERS = {"v1": HERE / "denoiser.safetensors", "v2": HERE / "denoiser_v2.safetensors"}
+DENOISERS = {"v1": HERE / "denoiser.safetensors", "v2": HERE / "denoiser_v2.safetensors",
+             "tetris": HERE / "denoiser_tetris.safetensors"}
 CRITICS = {"dqn": HERE / "dqn.safetensors"}
 DEFAULT_DENOISER = "v2"
 """The denoiser ``eval`` uses without ``--denoiser``: v2, the stronger and faster one
