@@ -143,6 +143,63 @@ ROWS_V2 := row-v2-nomask-heur row-v2-mask-heur row-v2-mask-heur-k16 row-v2-mask-
 table-v2: $(ROWS_V2)
 	$(DT) report --db $(DB) --format markdown --all
 
+# ---------------------------------------------------------------- playing for the score
+# The score-seeking teacher (--expert-eval tetris; docs/teacher.md): `make teacher-weights`
+# reruns its cross-entropy search and rewrites the committed weights; its data and the
+# causal plan model trained on it (shipped as `tetris`, fine-tuned from v2) are file targets
+# below; `make table-score` plays the score-seeking configurations (20 episodes at the cap
+# by default, on the seed SEED) and prints the report.
+TETRIS_WEIGHTS  := difftetris_cli/game/tetris_weights.json
+DATA_TETRIS     ?= data/teacher_tetris.npz
+TETRIS_EPISODES ?= 50
+DENOISER_TETRIS := $(WEIGHTS)/denoiser_tetris.safetensors
+SCORE_EPISODES  ?= 20
+
+teacher-weights: install
+	$(BIN)/python benchmarks/tune_teacher.py --seed 0 --population 24 --iterations 10 \
+		--episodes 4 --length 400 --workers 2
+
+data-tetris: $(DATA_TETRIS)
+$(DATA_TETRIS): $(TETRIS_WEIGHTS) | $(VENV)/.installed
+	mkdir -p $(dir $@)
+	$(DT) gen-data --episodes $(TETRIS_EPISODES) --variant loose --top-pct 100 --horizon 8 \
+		--expert-eval tetris --seed 0 --workers 2 --out $@ --db $(PIPEDB)
+
+denoiser-tetris: $(DENOISER_TETRIS)
+$(DENOISER_TETRIS): $(DATA_TETRIS) | $(VENV)/.installed
+	$(DT) train-denoiser --arch causal --init v2 --data $(DATA_TETRIS) --out $@ \
+		--epochs 6 --batch-size 512 --lr 5e-4 --warmup-steps 100 --threads 2 --seed 0 \
+		--db $(PIPEDB)
+
+ROW_SCORE = $(DT) eval --episodes $(SCORE_EPISODES) --seed $(SEED) --workers $(WORKERS) \
+	--max-steps $(MAX_STEPS) --backend $(BACKEND) $(if $(RAY_ADDRESS),--address $(RAY_ADDRESS)) \
+	--db $(DB) $(FLAGS)
+ROWS_SCORE := row-score-h8 row-score-h2 row-score-h8-m4 row-score-h8-leaf row-score-teacher \
+	row-score-eltetris row-score-critic row-score-v2
+
+row-score-h8: install
+	$(ROW_SCORE) --denoiser tetris --K 64 --H 8 --rerank score --label "Score (H=8)"
+row-score-h2: install
+	$(ROW_SCORE) --denoiser tetris --K 64 --H 2 --rerank score --label "Score (H=2)"
+row-score-h8-m4: install
+	$(ROW_SCORE) --denoiser tetris --K 64 --H 8 --rerank score --futures 4 \
+		--label "Score (H=8, M=4)"
+row-score-h8-leaf: install
+	$(ROW_SCORE) --denoiser tetris --K 64 --H 8 --rerank score --tail leaf \
+		--label "Score (H=8, leaf tail)"
+row-score-teacher: install
+	$(ROW_SCORE) --planner expert --expert-eval tetris --label "Teacher (tetris)"
+row-score-eltetris: install
+	$(ROW_SCORE) --planner expert --expert-eval eltetris --label "El-Tetris expert"
+row-score-critic: install
+	$(ROW_SCORE) --planner dqn --label "Greedy critic"
+row-score-v2: install
+	$(ROW_SCORE) --denoiser v2 --K 64 --H 4 --rerank eltetris --label "v2 (El-Tetris rerank, H=4)"
+
+.PHONY: teacher-weights data-tetris denoiser-tetris table-score $(ROWS_SCORE)
+table-score: $(ROWS_SCORE)
+	$(DT) report --db $(DB) --format markdown --all
+
 figures: install
 	$(DT) report --db $(DB) --figures docs/figures
 
