@@ -174,8 +174,8 @@ $(DENOISER_TETRIS): $(DATA_TETRIS) | $(VENV)/.installed
 ROW_SCORE = $(DT) eval --episodes $(SCORE_EPISODES) --seed $(SEED) --workers $(WORKERS) \
 	--max-steps $(MAX_STEPS) --backend $(BACKEND) $(if $(RAY_ADDRESS),--address $(RAY_ADDRESS)) \
 	--db $(DB) $(FLAGS)
-ROWS_SCORE := row-score-h8 row-score-h2 row-score-h8-m4 row-score-h8-leaf row-score-teacher \
-	row-score-eltetris row-score-critic row-score-v2
+ROWS_SCORE := row-score-h8 row-score-h2 row-score-h8-m4 row-score-h8-leaf row-score-h8-expectimax \
+	row-score-teacher row-score-eltetris row-score-critic row-score-v2
 
 row-score-h8: install
 	$(ROW_SCORE) --denoiser tetris --K 64 --H 8 --rerank score --label "Score (H=8)"
@@ -187,6 +187,9 @@ row-score-h8-m4: install
 row-score-h8-leaf: install
 	$(ROW_SCORE) --denoiser tetris --K 64 --H 8 --rerank score --tail leaf \
 		--label "Score (H=8, leaf tail)"
+row-score-h8-expectimax: install
+	$(ROW_SCORE) --denoiser tetris --K 64 --H 8 --rerank score --tail expectimax \
+		--label "Score (H=8, expectimax)"
 row-score-teacher: install
 	$(ROW_SCORE) --planner expert --expert-eval tetris --label "Teacher (tetris)"
 row-score-eltetris: install

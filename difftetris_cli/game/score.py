@@ -19,6 +19,8 @@ from . import engine as T
 from .expert import (
     ELTETRIS_WEIGHTS,
     TetrisParams,
+    _group_max,
+    _Plans,
     eltetris_board_terms,
     placement_parts,
     stack_height,
@@ -67,3 +69,61 @@ def plan_values(rows: np.ndarray, actions: np.ndarray, pieces: np.ndarray, dead:
         value = (w["landing_height"] * landing + w["eroded_cells"] * eroded
                  + eltetris_board_terms(cur))
     return value - (p.death + death_penalty) * np.asarray(dead, dtype=bool)
+
+
+def expectimax_values(rows: np.ndarray, prefix: np.ndarray, pieces: np.ndarray,
+                      dead: np.ndarray, death_penalty: float, top: int,
+                      params: TetrisParams | None = None) -> np.ndarray:
+    """The teacher's expectimax ply over the unknown third piece, for given two-placement
+    prefixes: ``(N,)`` float64.
+
+    ``prefix (N, 2)`` action pairs from ``rows (1, 20)`` with ``pieces`` (c, n) (a second
+    action -1 where the first ended the game); ``dead (N,)`` as in ``plan_values``. The
+    ``top`` prefixes of highest two-placement value are each continued by every feasible
+    placement of each of the 7 pieces; the best placement of each piece is averaged over
+    the 7 (a piece with no feasible placement costs the death), as the teacher does over
+    its own best plans. The other prefixes keep their two-placement order below all of
+    those expectations. ``top`` <= 0: the two-placement values.
+    """
+    p = tetris_params() if params is None else params
+    two = plan_values(rows, prefix, pieces, dead, death_penalty, p)
+    n = two.shape[0]
+    if top <= 0 or n == 0:
+        return two
+    order = np.argsort(-two, kind="stable")
+    keep = order[: min(top, n)]
+    keep = keep[np.isfinite(two[keep]) & ~np.asarray(dead, bool)[keep]]
+    if keep.size == 0:
+        return two
+    # the kept prefixes' boards and per-placement sums, as the teacher's plans hold them
+    root = np.asarray(rows, dtype=np.int32).reshape(1, T.ROWS)
+    cur = np.repeat(root, keep.size, axis=0)
+    landing = np.zeros(keep.size)
+    eroded = np.zeros(keep.size)
+    points = np.zeros(keep.size)
+    small = np.zeros(keep.size, dtype=bool)
+    for h in range(prefix.shape[1]):
+        after, lines, _, lh, er = placement_parts(cur, np.full(keep.size, pieces[h]),
+                                                  prefix[keep, h])
+        cur, landing, eroded = after, landing + lh, eroded + er
+        points += T.POINTS[lines]
+        small |= (lines > 0) & (lines < 4)
+    plans = _Plans(np.zeros(keep.size, dtype=np.int64), prefix[keep, 0], cur, landing, eroded,
+                   points, small, np.zeros(keep.size, dtype=bool))
+    each = np.repeat(np.arange(keep.size), T.N_PIECES)
+    third = np.tile(np.arange(T.N_PIECES), keep.size)
+    sub = plans.take(each)
+    i3, p3 = sub.children(third)
+    low = stack_height(root, p.well_column) < p.high_stack
+    death = np.array([p.death + death_penalty])
+    v3 = p3.values(np.array([p.weights]), low, p.well_column, death)
+    best = _group_max(i3, v3, each.size)
+    blocked = ~np.isfinite(best)
+    best[blocked] = two[keep][each[blocked]] - death[0]
+    expect = best.reshape(keep.size, T.N_PIECES).mean(axis=1)
+    out = two.copy()
+    rest = np.setdiff1d(np.flatnonzero(np.isfinite(two)), keep)
+    if rest.size:  # below every expectation, in their two-placement order
+        out[rest] = expect.min() - 1.0 - (two[rest].max() - two[rest])
+    out[keep] = expect
+    return out

@@ -107,3 +107,24 @@ def test_a_longer_plan_sums_each_placements_terms():
                       np.array([False, True]), 50.0, params)
     assert got[0] == pytest.approx(by_hand, rel=1e-12)
     assert got[1] < -params.death  # the shorter plan died: it pays the death cost
+
+
+@pytest.mark.parametrize("i", range(len(STATES)))
+def test_the_expectimax_ply_over_all_plans_gives_the_teachers_scores(i):
+    """Given every two-placement plan as a prefix, the expectimax over the third piece of
+    the best 16 equals the teacher's expectimax scores of their first actions, and the
+    best first action is the teacher's."""
+    from difftetris_cli.game.score import expectimax_values
+
+    rows, piece, nxt = STATES[i]
+    params = replace(X.tetris_params(), expectimax_plans=16)
+    plans, dead = two_piece_plans(rows, piece, nxt)
+    values = expectimax_values(rows, plans, np.array([piece, nxt]), dead, 100.0, 16, params)
+    mine = np.full(T.N_ACTIONS, -np.inf)
+    np.maximum.at(mine, plans[:, 0], values)
+    teacher = X.tetris_scores(rows, piece, nxt, 100.0, params)
+    two = plan_values(rows, plans, np.array([piece, nxt]), dead, 100.0, params)
+    kept = np.argsort(-two, kind="stable")[:16]
+    kept_first = np.unique(plans[kept[~dead[kept]], 0])
+    np.testing.assert_allclose(mine[kept_first], teacher[kept_first], rtol=1e-12, atol=1e-9)
+    assert int(np.argmax(mine)) == int(np.argmax(teacher))

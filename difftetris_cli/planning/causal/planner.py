@@ -38,7 +38,7 @@ from ...errors import OptionError
 from ...game import engine as T
 from ...game import seeds
 from ...game.expert import eltetris_board_terms, tetris_params
-from ...game.score import plan_values
+from ...game.score import expectimax_values, plan_values
 from ..base import (
     CRITIC_RERANKS,
     Decision,
@@ -86,6 +86,8 @@ class PlannerV2:
         self.gamma, self.critic_reward = float(gamma), critic_reward
         if tail not in TAILS:
             raise OptionError("tail", f"must be one of {', '.join(TAILS)} (got {tail!r})")
+        if tail == "expectimax" and rerank != "score":
+            raise OptionError("tail", f"expectimax goes with --rerank score (got {rerank})")
         self.tail = tail
         self.rng = np.random.default_rng(0)
         self.timer: NullTimer | StageTimer = NO_TIMER
@@ -129,9 +131,9 @@ class PlannerV2:
     def _score(self, state: PlanState, plans, futures: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray | None]:
         """``(rollout (K,), critic value (K,) or None)``, both -inf where unusable."""
-        if self.tail == "survival":
-            return self._score_survival(state, plans, futures)
-        return self._score_leaf(state, plans, futures)
+        if self.tail == "leaf":
+            return self._score_leaf(state, plans, futures)
+        return self._score_survival(state, plans, futures)
 
     def _score_survival(self, state: PlanState, plans, futures: np.ndarray
                         ) -> tuple[np.ndarray, np.ndarray | None]:
@@ -144,9 +146,14 @@ class PlannerV2:
         if self.rerank_mode == "score":  # the teacher's evaluation of the known prefix
             L = min(self.H, 2)
             tail_death = (plans.leaf_dead & ~plans.prefix_dead[:, None]).mean(axis=1)
-            base = plan_values(state.rows, plans.actions[:, :L],
-                               np.array([state.piece, state.next_piece][:L]),
-                               plans.prefix_dead, self.death_penalty)
+            known = np.array([state.piece, state.next_piece][:L])
+            if self.tail == "expectimax" and L == 2:
+                base = expectimax_values(state.rows, plans.actions[:, :L], known,
+                                         plans.prefix_dead, self.death_penalty,
+                                         tetris_params().expectimax_plans)
+            else:
+                base = plan_values(state.rows, plans.actions[:, :L], known,
+                                   plans.prefix_dead, self.death_penalty)
             return np.where(usable, base - self._death_cost() * tail_death, -np.inf), None
         if self.rerank_mode == "eltetris":
             base = (plans.prefix_terms + eltetris_board_terms(plans.prefix_rows)

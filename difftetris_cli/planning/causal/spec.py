@@ -9,10 +9,13 @@ CHECKPOINT_FORMAT = "difftetris-denoiser-v2"
 RERANKS = ("heuristic", "dqn", "hybrid", "eltetris", "mpc", "score")
 """Its reranks: DESIGN §6's three, El-Tetris' evaluation at the leaf, the MPC value, and
 the score-seeking teacher's evaluation of the plan (its points and the board it leaves)."""
-TAILS = ("survival", "leaf")
+TAILS = ("survival", "leaf", "expectimax")
 """How the imagined tail enters a candidate's value. ``survival`` (the default): the value
 is the known prefix's leaf score minus the death penalty times the share of futures in
-which the greedy tail dies; ``leaf``: the score of the board at the end of the tail."""
+which the greedy tail dies; ``leaf``: the score of the board at the end of the tail;
+``expectimax`` (``--rerank score`` only): the known prefix's value in expectation over the
+7 possible third pieces, each placed at its best (the teacher's ply), minus the death
+cost times the share of futures in which the greedy tail dies."""
 DEFAULT_FUTURES = 1
 """One imagined future: the speed target at K=64, H=8 holds with it (docs/reproduction.md)."""
 DEFAULT_TAIL = "survival"

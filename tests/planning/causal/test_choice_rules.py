@@ -349,3 +349,19 @@ def test_survival_score_scores_the_prefix_and_charges_the_tail_death_once(model)
     assert rollout.tolist() == pytest.approx((prefix - cost * tail_death).tolist(), abs=1e-9)
     assert tail_death.tolist() == [0.0, 0.5, 0.0]  # the prefix death is not charged twice
     assert planner(model, "score")._choose(rollout, None, plans) == 2
+
+
+def test_expectimax_tail_is_the_teachers_ply_over_the_prefixes(model):
+    from difftetris_cli.errors import OptionError
+    from difftetris_cli.game.expert import tetris_params
+    from difftetris_cli.game.score import expectimax_values
+
+    state, plans = scene()
+    rollout, _ = planner(model, "score", tail="expectimax")._score(state, plans, FUTURES)
+    cost = tetris_params().death + PENALTY
+    ply = expectimax_values(state.rows, plans.actions[:, :2], np.array([I, O]),
+                            plans.prefix_dead, PENALTY, tetris_params().expectimax_plans)
+    tail_death = (plans.leaf_dead & ~plans.prefix_dead[:, None]).mean(axis=1)
+    assert rollout.tolist() == pytest.approx((ply - cost * tail_death).tolist(), abs=1e-9)
+    with pytest.raises(OptionError, match="expectimax goes with --rerank score"):
+        planner(model, "eltetris", tail="expectimax")
