@@ -156,8 +156,8 @@ DENOISER_TETRIS := $(WEIGHTS)/denoiser_tetris.safetensors
 SCORE_EPISODES  ?= 20
 
 teacher-weights: install
-	$(BIN)/python benchmarks/tune_teacher.py --seed 0 --population 24 --iterations 10 \
-		--episodes 4 --length 400 --workers 2
+	$(BIN)/python benchmarks/tune_teacher.py --seed 0 --population 16 --iterations 10 \
+		--episodes 3 --length 400 --workers 2
 
 data-tetris: $(DATA_TETRIS)
 $(DATA_TETRIS): $(TETRIS_WEIGHTS) | $(VENV)/.installed
