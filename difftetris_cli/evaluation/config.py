@@ -61,7 +61,7 @@ LIMITS = {"episodes": 1_000_000, "max_steps": 10_000_000, "K": 65_536, "H": 64,
           "workers": 1024, "threads": 1024}
 """Upper bounds of the integer options (far above any sensible run; they keep a typo from
 allocating the machine away)."""
-RESUME_KEEPS = ("denoiser_sha256", "dqn_sha256", "dataset_sha256", "arch")
+RESUME_KEEPS = ("denoiser_sha256", "dqn_sha256", "dataset_sha256", "arch", "teacher_sha256")
 """Config entries no command-line option sets (never reported as ignored on resume)."""
 
 
@@ -89,6 +89,10 @@ class EvalConfig(PlannerOptions, ArchitectureOptions):
     dataset_sha256: str | None = None  # the denoiser's training data (from its metadata)
     arch: str | None = None
     """The denoiser's architecture (``planning.architectures``), from its checkpoint."""
+    teacher_sha256: str | None = None
+    """The sha256 of the ``tetris`` evaluation's weights file where the run plays by it
+    (``--expert-eval tetris``, ``--rerank score``): the weights change play as a checkpoint
+    does."""
     label: str | None = None
     workers: int = 1
     threads: int = 1
@@ -105,6 +109,8 @@ class EvalConfig(PlannerOptions, ArchitectureOptions):
         d = self.to_dict()
         for k in EXECUTION_ONLY + LOCATION_ONLY + DERIVED:
             d.pop(k, None)
+        if d.get("teacher_sha256") is None:  # runs that use no tuned weights hash as before
+            d.pop("teacher_sha256", None)
         return d
 
     @classmethod
@@ -177,6 +183,7 @@ def resolve_checkpoints(cfg: EvalConfig) -> None:
         cfg.dataset_sha256 = meta.get("dataset_sha256") or None
     else:
         cfg.denoiser, cfg.denoiser_sha256, cfg.arch = None, None, None
+    cfg.teacher_sha256 = teacher_weights_sha256(cfg)
     if needs_dqn:
         cfg.dqn = cfg.dqn or weights.DEFAULT_DQN
         path = checkpoint_path(cfg.dqn, "dqn")
@@ -184,6 +191,17 @@ def resolve_checkpoints(cfg: EvalConfig) -> None:
         cfg.dqn_sha256 = sha256_file(path)
     else:
         cfg.dqn, cfg.dqn_sha256 = None, None
+
+
+def teacher_weights_sha256(cfg: EvalConfig) -> str | None:
+    """The sha256 of the tuned ``tetris`` weights where ``cfg`` plays by them, else None."""
+    uses = ((cfg.planner == "expert" and cfg.expert_eval == "tetris")
+            or (cfg.planner == "diffusion" and cfg.rerank == "score"))
+    if not uses:
+        return None
+    from ..game.expert import tetris_weights_path
+
+    return weights.sha256(Path(str(tetris_weights_path())))
 
 
 def _exists(path: str, kind: str) -> None:

@@ -188,6 +188,13 @@ class TetrisParams:
 _TETRIS_PARAMS: TetrisParams | None = None
 
 
+def tetris_weights_path():
+    """The file the shipped ``tetris`` evaluation reads (package data)."""
+    from importlib import resources
+
+    return resources.files(__package__).joinpath(TETRIS_WEIGHTS_FILE)
+
+
 def tetris_params() -> TetrisParams:
     """The shipped ``tetris`` evaluation, read once from tetris_weights.json."""
     global _TETRIS_PARAMS

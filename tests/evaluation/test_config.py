@@ -218,3 +218,26 @@ def test_execution_options_are_out_of_the_config_hash(tmp_path, capsys):
     hashes = [r[0] for r in conn.execute("SELECT config_hash FROM runs ORDER BY rowid")]
     conn.close()
     assert len(hashes) == 2 and hashes[0] == hashes[1]
+
+
+def test_the_tuned_teacher_weights_are_recorded_and_hashed(tmp_path, capsys):
+    """A run that plays by the tetris evaluation records the weights file's sha256 and its
+    hash covers it; a run that does not keeps no such entry and hashes as before."""
+    import hashlib
+
+    from difftetris_cli.game.expert import tetris_weights_path
+
+    db = tmp_path / "r.db"
+    for argv in (["--planner", "expert", "--expert-eval", "tetris"],
+                 ["--planner", "expert", "--expert-eval", "eltetris"]):
+        code, _, err = run_cli(["eval", *argv, "--episodes", "1", "--max-steps", "3",
+                                "--db", db], capsys)
+        assert code == 0, err
+    con = connect(db)
+    rows = [json.loads(c) for (c,) in con.execute("SELECT config FROM runs ORDER BY rowid")]
+    digest = hashlib.sha256(Path(str(tetris_weights_path())).read_bytes()).hexdigest()
+    assert rows[0]["teacher_sha256"] == digest and rows[1]["teacher_sha256"] is None
+    cfg = EvalConfig.from_dict(rows[0])
+    other = EvalConfig.from_dict(rows[0] | {"teacher_sha256": "0" * 64})
+    assert cfg.hash_dict() != other.hash_dict()
+    assert "teacher_sha256" not in EvalConfig.from_dict(rows[1]).hash_dict()
