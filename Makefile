@@ -175,7 +175,8 @@ ROW_SCORE = $(DT) eval --episodes $(SCORE_EPISODES) --seed $(SEED) --workers $(W
 	--max-steps $(MAX_STEPS) --backend $(BACKEND) $(if $(RAY_ADDRESS),--address $(RAY_ADDRESS)) \
 	--db $(DB) $(FLAGS)
 ROWS_SCORE := row-score-h8 row-score-h2 row-score-h8-m4 row-score-h8-leaf row-score-h8-expectimax \
-	row-score-teacher row-score-eltetris row-score-critic row-score-v2
+	row-score-h2-expectimax \
+	row-score-teacher row-score-eltetris row-score-critic row-score-v2 row-score-v2-h2 row-score-v2-h8
 
 row-score-h8: install
 	$(ROW_SCORE) --denoiser tetris --K 64 --H 8 --rerank score --label "Score (H=8)"
@@ -190,6 +191,9 @@ row-score-h8-leaf: install
 row-score-h8-expectimax: install
 	$(ROW_SCORE) --denoiser tetris --K 64 --H 8 --rerank score --tail expectimax \
 		--label "Score (H=8, expectimax)"
+row-score-h2-expectimax: install
+	$(ROW_SCORE) --denoiser tetris --K 64 --H 2 --rerank score --tail expectimax \
+		--label "Score (H=2, expectimax)"
 row-score-teacher: install
 	$(ROW_SCORE) --planner expert --expert-eval tetris --label "Teacher (tetris)"
 row-score-eltetris: install
@@ -198,6 +202,10 @@ row-score-critic: install
 	$(ROW_SCORE) --planner dqn --label "Greedy critic"
 row-score-v2: install
 	$(ROW_SCORE) --denoiser v2 --K 64 --H 4 --rerank eltetris --label "v2 (El-Tetris rerank, H=4)"
+row-score-v2-h2: install
+	$(ROW_SCORE) --denoiser v2 --K 64 --H 2 --rerank eltetris --label "v2 (El-Tetris rerank, H=2)"
+row-score-v2-h8: install
+	$(ROW_SCORE) --denoiser v2 --K 64 --H 8 --rerank eltetris --label "v2 (El-Tetris rerank, H=8)"
 
 .PHONY: teacher-weights data-tetris denoiser-tetris table-score $(ROWS_SCORE)
 table-score: $(ROWS_SCORE)

@@ -27,7 +27,7 @@ def _series_name(cfg: dict[str, Any], arch: str | None) -> str:
     futures = cfg.get("futures", 1)
     extra = f", M={futures}" if futures and futures != 1 else ""
     return (f"{cfg.get('denoiser')} ({arch or arch_name(arch)}), {cfg.get('rerank')},"
-            f" K={cfg.get('K')}{extra}")
+            f" tail {cfg.get('tail')}, K={cfg.get('K')}{extra}")
 
 
 def horizon_series(registry: Registry, runs: Sequence[dict[str, Any]]
@@ -48,7 +48,12 @@ def horizon_series(registry: Registry, runs: Sequence[dict[str, Any]]
             continue
         key = tuple(cfg.get(k) for k in SERIES_KEYS)
         groups[key].append(row)
-        names[key] = _series_name(cfg, run_arch(run))
+        if key not in names:
+            name = _series_name(cfg, run_arch(run))
+            taken = set(names.values())
+            if name in taken:  # same checkpoint and options, another seed or cap
+                name += f", seed {cfg.get('seed')}, cap {cfg.get('max_steps')}"
+            names[key] = name
     series = {}
     for key, members in groups.items():
         by_h = {}
@@ -90,7 +95,7 @@ def horizon_figure(series: dict[str, list[dict[str, Any]]], teachers: list[dict[
     ax_t.set_ylim(0, 100)
     ax_s.set_title("score")
     ax_t.set_title("tetris share")
-    ax_s.legend(fontsize=7, loc="lower right")
+    ax_s.legend(fontsize=7, loc="upper right")
     fig.suptitle("Does looking further ahead buy points?", fontsize=12)
     fig.tight_layout()
     return fig
