@@ -134,6 +134,23 @@ def teacher_stats(results: list[dict[str, Any]], max_steps: int) -> dict[str, fl
     }
 
 
+def expert_meta(cfg: GenDataConfig) -> dict[str, Any]:
+    """How the teacher searched: the two-piece search, with the expectimax ply over the third
+    piece and the tuned weights' sha256 where the ``tetris`` evaluation played."""
+    meta: dict[str, Any] = {"search": "two-piece", "evaluation": cfg.expert_eval,
+                            "death_penalty": cfg.death_penalty}
+    if cfg.expert_eval == "tetris":
+        import hashlib
+
+        from .expert import tetris_params, tetris_weights_path
+
+        plans = tetris_params().expectimax_plans
+        if plans > 0:
+            meta["search"] = f"two-piece + expectimax over the third piece (best {plans} plans)"
+        meta["weights_sha256"] = hashlib.sha256(tetris_weights_path().read_bytes()).hexdigest()
+    return meta
+
+
 def assemble(cfg: GenDataConfig, results: list[dict[str, Any]]) -> tuple[dict, dict]:
     """Filter episodes and windows; return (arrays, metadata)."""
     top_pct, health = cfg.resolved()
@@ -143,8 +160,7 @@ def assemble(cfg: GenDataConfig, results: list[dict[str, Any]]) -> tuple[dict, d
     meta = {
         "format": DATASET_FORMAT, "config": asdict(cfg), "variant": cfg.variant,
         "top_pct": top_pct, "board_health": health, "horizon": cfg.horizon,
-        "expert": {"search": "two-piece", "evaluation": cfg.expert_eval,
-                   "death_penalty": cfg.death_penalty},
+        "expert": expert_meta(cfg),
         "teacher": teacher_stats(results, cfg.max_steps),
         "kept": teacher_stats(kept, cfg.max_steps) | {
             "episode_ids": [int(r["episode"]) for r in kept]},

@@ -365,3 +365,18 @@ def test_shipped_weights_load_and_play():
         assert np.array_equal(np.isfinite(choice.scores), game.valid_actions())
         game.step(choice.action)
     assert game.termination == "max_steps" and game.score > 0
+
+
+def test_dataset_metadata_names_the_search_and_the_weights():
+    import hashlib
+
+    from difftetris_cli.game.dataset import GenDataConfig, expert_meta
+    from difftetris_cli.game.expert import tetris_params, tetris_weights_path
+
+    meta = expert_meta(GenDataConfig(expert_eval="tetris"))
+    assert meta["weights_sha256"] == hashlib.sha256(
+        tetris_weights_path().read_bytes()).hexdigest()
+    assert ("expectimax" in meta["search"]) == (tetris_params().expectimax_plans > 0)
+    plain = expert_meta(GenDataConfig(expert_eval="eltetris"))
+    assert plain == {"search": "two-piece", "evaluation": "eltetris",
+                     "death_penalty": GenDataConfig().death_penalty}
