@@ -158,6 +158,8 @@ SCORE_EPISODES  ?= 20
 teacher-weights: install
 	$(BIN)/python benchmarks/tune_teacher.py --seed 0 --population 16 --iterations 10 \
 		--episodes 3 --length 400 --workers 2
+	$(BIN)/python benchmarks/tune_teacher.py --validate $(TETRIS_WEIGHTS) --val-episodes 20 \
+		--val-expectimax 0 16 --workers 2
 
 data-tetris: $(DATA_TETRIS)
 $(DATA_TETRIS): $(TETRIS_WEIGHTS) | $(VENV)/.installed
