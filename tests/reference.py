@@ -105,6 +105,23 @@ def place(board: list[list[bool]], piece: int, action: int) -> tuple[list[list[b
     return after, lines, any(after[0])
 
 
+def random_play_board(seed: int, placements: int) -> np.ndarray:
+    """A board reached by random feasible play on the per-cell rules (holes, overhangs,
+    uneven stacks), as a ``(20, 10)`` bool array; play stops before a top-out."""
+    rng = np.random.default_rng(seed)
+    board = [[False] * 10 for _ in range(20)]
+    for _ in range(placements):
+        p = int(rng.integers(7))
+        ok = [a for a, f in enumerate(valid_actions(board, p)) if f]
+        if not ok:
+            break
+        after, _, over = place(board, p, int(rng.choice(ok)))
+        if over:
+            break
+        board = after
+    return to_array(board)
+
+
 def column_heights(board: list[list[bool]]) -> list[int]:
     heights = []
     for c in range(COLS):

@@ -12,22 +12,6 @@ from difftetris_cli.game import engine as T
 from difftetris_cli.game.expert import expert_scores
 
 
-def midgame_board(seed: int, placements: int) -> np.ndarray:
-    """A board reached by random feasible play (holes, overhangs, uneven stacks)."""
-    rng = np.random.default_rng(seed)
-    board = [[False] * 10 for _ in range(20)]
-    for _ in range(placements):
-        p = int(rng.integers(7))
-        ok = [a for a, f in enumerate(ref.valid_actions(board, p)) if f]
-        if not ok:
-            break
-        after, _, over = ref.place(board, p, int(rng.choice(ok)))
-        if over:
-            break
-        board = after
-    return ref.to_array(board)
-
-
 def tall_board() -> np.ndarray:
     """High stack with a narrow opening: many first actions die (both rules)."""
     board = np.zeros((20, 10), dtype=bool)
@@ -47,10 +31,10 @@ def blocked_next_board() -> np.ndarray:
 
 
 CASES = [
-    (midgame_board(1, 12), 2, 6, 100.0),
-    (midgame_board(2, 25), 0, 3, 100.0),
-    (midgame_board(3, 40), 6, 1, 100.0),
-    (midgame_board(4, 8), 4, 5, 7.0),
+    (ref.random_play_board(1, 12), 2, 6, 100.0),
+    (ref.random_play_board(2, 25), 0, 3, 100.0),
+    (ref.random_play_board(3, 40), 6, 1, 100.0),
+    (ref.random_play_board(4, 8), 4, 5, 7.0),
     (np.zeros((20, 10), dtype=bool), 3, 3, 100.0),
     (tall_board(), 0, 6, 100.0),
     (tall_board(), 3, 0, 100.0),
@@ -246,7 +230,7 @@ def random_stack(rng: np.random.Generator) -> np.ndarray:
 def random_boards() -> list[np.ndarray]:
     """Boards of random play, rough random stacks, and uniformly random cells."""
     rng = np.random.default_rng(20)
-    boards = [midgame_board(seed, int(n)) for seed, n in
+    boards = [ref.random_play_board(seed, int(n)) for seed, n in
               zip(range(100, 130), rng.integers(5, 60, size=30), strict=True)]
     boards += [random_stack(rng) for _ in range(60)]
     boards += [rng.random((20, 10)) < rng.uniform(0.1, 0.9) for _ in range(30)]
@@ -289,7 +273,7 @@ def test_eltetris_weights_are_el_tetris():
 
 
 @pytest.mark.parametrize("board,piece,next_piece", [
-    (midgame_board(1, 12), 2, 6), (midgame_board(3, 40), 6, 1), (WELLS_BOARD, 0, 3),
+    (ref.random_play_board(1, 12), 2, 6), (ref.random_play_board(3, 40), 6, 1), (WELLS_BOARD, 0, 3),
     (tall_board(), 3, 0), (blocked_next_board(), 0, 3),
 ])
 def test_eltetris_expert_scores_match_brute_force(board, piece, next_piece):

@@ -57,22 +57,6 @@ ONE_LINE = board_from_text("""
 """The bottom row full but for the well: a piece reaching its last cell clears a single."""
 
 
-def random_board(seed: int, placements: int) -> np.ndarray:
-    """A board of random feasible play (holes, overhangs, cells in the well)."""
-    rng = np.random.default_rng(seed)
-    board = [[False] * 10 for _ in range(20)]
-    for _ in range(placements):
-        p = int(rng.integers(7))
-        ok = [a for a, f in enumerate(ref.valid_actions(board, p)) if f]
-        if not ok:
-            break
-        after, _, over = ref.place(board, p, int(rng.choice(ok)))
-        if over:
-            break
-        board = after
-    return ref.to_array(board)
-
-
 def raised(board: np.ndarray, rows: int) -> np.ndarray:
     """``board`` with ``rows`` garbage rows (one gap each, never in the well) pushed under."""
     out = np.zeros_like(board)
@@ -204,7 +188,7 @@ def test_reference_features_by_hand():
 
 @pytest.mark.parametrize("board", [
     WELL_BOARD, TETRIS_READY, ONE_LINE, np.zeros((20, 10), bool),
-    random_board(1, 30), random_board(2, 60), random_board(3, 15),
+    ref.random_play_board(1, 30), ref.random_play_board(2, 60), ref.random_play_board(3, 15),
 ])
 def test_board_features_match_reference(board):
     got = X.tetris_board_features(T.pack_rows(board[None]), WELL)[0]
@@ -213,7 +197,7 @@ def test_board_features_match_reference(board):
 
 
 def test_well_column_is_a_parameter():
-    board = random_board(4, 40)
+    board = ref.random_play_board(4, 40)
     for well in (0, 4):
         got = X.tetris_board_features(T.pack_rows(board[None]), well)[0]
         assert got.tolist() == ref_board_features(ref.to_lists(board), well)
@@ -253,8 +237,9 @@ def test_small_clear_penalty_is_gated_by_the_stack_height():
 
 
 CASES = [
-    (WELL_BOARD, 2, 6), (TETRIS_READY, 0, 1), (ONE_LINE, 6, 4), (random_board(5, 45), 5, 0),
-    (raised(random_board(6, 10), 13), 1, 2), (raised(random_board(7, 8), 16), 0, 3),
+    (WELL_BOARD, 2, 6), (TETRIS_READY, 0, 1), (ONE_LINE, 6, 4),
+    (ref.random_play_board(5, 45), 5, 0), (raised(ref.random_play_board(6, 10), 13), 1, 2),
+    (raised(ref.random_play_board(7, 8), 16), 0, 3),
 ]
 
 
@@ -338,7 +323,8 @@ def test_blocked_third_piece_counts_as_death():
 # --------------------------------------------------------------------------- batch and shipped
 def test_batch_uses_each_boards_own_weights():
     """One batched call over boards with different weights equals one call per board."""
-    boards = [WELL_BOARD, random_board(8, 30), ONE_LINE, raised(random_board(9, 5), 14)]
+    boards = [WELL_BOARD, ref.random_play_board(8, 30), ONE_LINE,
+              raised(ref.random_play_board(9, 5), 14)]
     rng = np.random.default_rng(3)
     params = [X.TetrisParams(tuple(rng.normal(0, 3, len(X.TETRIS_TERMS))), int(h), WELL,
                              float(d), 4) for h, d in zip((10, 16, 3, 18), (1.0, 10.0, 1e3, 0.0),
