@@ -119,3 +119,13 @@ def emulate_crash(db: Path, run_id: str, keep: int = 1, partial_steps: int = 4) 
         conn.execute("UPDATE runs SET status = 'running', finished_at = NULL WHERE run_id = ?",
                      [run_id])
     conn.close()
+
+
+def local_reference(argv: list[str], db: Path, episodes: int) -> tuple[str, list, list]:
+    """Play ``difftetris ARGV`` (an eval into ``db``) once in this process: ``(run id,
+    episodes rows, decisions rows)``, what every run of the same config must equal."""
+    main([str(a) for a in argv])
+    (run_id,) = run_ids(db)
+    eps, decs = records(db, run_id)
+    assert len(eps) == episodes and len(decs) == sum(e[4] for e in eps)
+    return run_id, eps, decs

@@ -24,6 +24,7 @@ from helpers import (
     connect,
     emulate_crash,
     foreign_safetensors,
+    local_reference,
     records,
     run_cli,
     run_ids,
@@ -81,12 +82,7 @@ def launch(argv: list[str], **env: str) -> subprocess.Popen:
 def reference(ckpt, tmp_path_factory):
     """One uninterrupted run, in this process, with --workers 1: what every run must equal."""
     db = tmp_path_factory.mktemp("reference") / "runs.db"
-    from difftetris_cli.cli import main
-
-    main(eval_args(ckpt, db))
-    (run_id,) = run_ids(db)
-    eps, decs = records(db, run_id)
-    assert len(eps) == EPISODES and len(decs) == sum(e[4] for e in eps)
+    _, eps, decs = local_reference(eval_args(ckpt, db), db, EPISODES)
     return eps, decs
 
 

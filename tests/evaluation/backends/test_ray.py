@@ -27,6 +27,7 @@ from types import SimpleNamespace
 import pytest
 from helpers import (
     emulate_crash,
+    local_reference,
     records,
     run_cli,
     run_ids,
@@ -103,12 +104,7 @@ def cluster(tmp_path_factory):
 def reference(ckpt, tmp_path_factory):
     """One uninterrupted local run (this process, --workers 1): what every run must equal."""
     db = tmp_path_factory.mktemp("reference") / "runs.db"
-    from difftetris_cli.cli import main
-
-    main(eval_args(ckpt, db))
-    (run_id,) = run_ids(db)
-    eps, decs = records(db, run_id)
-    assert len(eps) == EPISODES and len(decs) == sum(e[4] for e in eps)
+    run_id, eps, decs = local_reference(eval_args(ckpt, db), db, EPISODES)
     return SimpleNamespace(records=(eps, decs), hash=run_row(db, run_id)["config_hash"])
 
 

@@ -24,6 +24,7 @@ from types import SimpleNamespace
 
 import pytest
 from helpers import (
+    local_reference,
     records,
     run_cli,
     run_ids,
@@ -93,12 +94,9 @@ def cluster(tmp_path_factory):
 @pytest.fixture(scope="module")
 def reference(ckpt, tmp_path_factory):
     """The records of a local run of the same config (this process, one worker)."""
-    from difftetris_cli.cli import main
-
     db = tmp_path_factory.mktemp("local") / "runs.db"
-    main(eval_args(ckpt, db))
-    (run_id,) = run_ids(db)
-    return records(db, run_id)
+    _, eps, decs = local_reference(eval_args(ckpt, db), db, EPISODES)
+    return eps, decs
 
 
 def add_node(cluster, cpus: int):
