@@ -16,17 +16,34 @@ from __future__ import annotations
 import numpy as np
 
 from . import engine as T
-from .expert import (
-    ELTETRIS_WEIGHTS,
-    TetrisParams,
-    _group_max,
-    _Plans,
-    eltetris_board_terms,
-    placement_parts,
-    stack_height,
-    tetris_board_features,
-    tetris_params,
-)
+from .expert import TetrisParams, _group_max, _Plans, stack_height, tetris_params
+
+
+def _replayed(rows: np.ndarray, actions: np.ndarray, pieces: np.ndarray) -> _Plans:
+    """The teacher's plan records (``expert._Plans``: last board and per-placement sums) of
+    N plans played from one board; a plan stops at its first -1 action."""
+    actions = np.asarray(actions, dtype=np.int64)
+    n, length = actions.shape
+    pieces = np.broadcast_to(np.asarray(pieces, dtype=np.int64), (n, length))
+    root = np.asarray(rows, dtype=np.int32).reshape(1, T.ROWS)
+    plans = _Plans(np.zeros(n, dtype=np.int64), actions[:, 0], np.repeat(root, n, axis=0),
+                   np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n, dtype=bool),
+                   np.zeros(n, dtype=bool))
+    for h in range(length):
+        idx = np.flatnonzero(actions[:, h] >= 0)
+        if idx.size == 0:
+            break
+        step = plans.take(idx).extend(np.arange(idx.size), pieces[idx, h], actions[idx, h])
+        for name in ("rows", "landing", "eroded", "points", "small", "over"):
+            getattr(plans, name)[idx] = getattr(step, name)
+    return plans
+
+
+def _params_arrays(rows: np.ndarray, p: TetrisParams, death_penalty: float):
+    """``_Plans.values``' per-root arguments for the one root board ``rows``."""
+    root = np.asarray(rows, dtype=np.int32).reshape(1, T.ROWS)
+    low = stack_height(root, p.well_column) < p.high_stack
+    return np.array([p.weights]), low, np.array([p.death + death_penalty])
 
 
 def plan_values(rows: np.ndarray, actions: np.ndarray, pieces: np.ndarray, dead: np.ndarray,
@@ -38,37 +55,13 @@ def plan_values(rows: np.ndarray, actions: np.ndarray, pieces: np.ndarray, dead:
     samplers pad it); ``pieces (N, L)`` or ``(L,)``: the piece each position places;
     ``dead (N,)``: the plan's imagined game ended (it pays ``params.death`` plus
     ``death_penalty``). Every non-negative action must be feasible where it is played.
+    The value is the teacher's own (``expert._Plans.values``) of the replayed plan.
     """
     p = tetris_params() if params is None else params
-    actions = np.asarray(actions, dtype=np.int64)
-    n, length = actions.shape
-    pieces = np.broadcast_to(np.asarray(pieces, dtype=np.int64), (n, length))
-    cur = np.repeat(np.asarray(rows, dtype=np.int32).reshape(1, T.ROWS), n, axis=0)
-    landing = np.zeros(n)
-    eroded = np.zeros(n)
-    points = np.zeros(n)
-    small = np.zeros(n, dtype=bool)
-    for h in range(length):
-        idx = np.flatnonzero(actions[:, h] >= 0)
-        if idx.size == 0:
-            break
-        after, lines, _, lh, er = placement_parts(cur[idx], pieces[idx, h], actions[idx, h])
-        cur[idx] = after
-        landing[idx] += lh
-        eroded[idx] += er
-        points[idx] += T.POINTS[lines]
-        small[idx] |= (lines > 0) & (lines < 4)
-    low = bool(stack_height(np.asarray(rows).reshape(1, T.ROWS), p.well_column)[0]
-               < p.high_stack)
-    if low:
-        b = tetris_board_features(cur, p.well_column)
-        feats = np.column_stack([landing, eroded, b[:, :4], points, b[:, 4], small, b[:, 5]])
-        value = feats @ np.asarray(p.weights, dtype=np.float64)
-    else:
-        w = ELTETRIS_WEIGHTS
-        value = (w["landing_height"] * landing + w["eroded_cells"] * eroded
-                 + eltetris_board_terms(cur))
-    return value - (p.death + death_penalty) * np.asarray(dead, dtype=bool)
+    plans = _replayed(rows, actions, pieces)
+    plans.over = np.asarray(dead, dtype=bool)
+    weights, low, death = _params_arrays(rows, p, death_penalty)
+    return plans.values(weights, low, p.well_column, death)
 
 
 def expectimax_values(rows: np.ndarray, prefix: np.ndarray, pieces: np.ndarray,
@@ -95,28 +88,13 @@ def expectimax_values(rows: np.ndarray, prefix: np.ndarray, pieces: np.ndarray,
     keep = keep[np.isfinite(two[keep]) & ~np.asarray(dead, bool)[keep]]
     if keep.size == 0:
         return two
-    # the kept prefixes' boards and per-placement sums, as the teacher's plans hold them
-    root = np.asarray(rows, dtype=np.int32).reshape(1, T.ROWS)
-    cur = np.repeat(root, keep.size, axis=0)
-    landing = np.zeros(keep.size)
-    eroded = np.zeros(keep.size)
-    points = np.zeros(keep.size)
-    small = np.zeros(keep.size, dtype=bool)
-    for h in range(prefix.shape[1]):
-        after, lines, _, lh, er = placement_parts(cur, np.full(keep.size, pieces[h]),
-                                                  prefix[keep, h])
-        cur, landing, eroded = after, landing + lh, eroded + er
-        points += T.POINTS[lines]
-        small |= (lines > 0) & (lines < 4)
-    plans = _Plans(np.zeros(keep.size, dtype=np.int64), prefix[keep, 0], cur, landing, eroded,
-                   points, small, np.zeros(keep.size, dtype=bool))
+    plans = _replayed(rows, prefix[keep], pieces)
+    plans.over = np.zeros(keep.size, dtype=bool)
     each = np.repeat(np.arange(keep.size), T.N_PIECES)
     third = np.tile(np.arange(T.N_PIECES), keep.size)
-    sub = plans.take(each)
-    i3, p3 = sub.children(third)
-    low = stack_height(root, p.well_column) < p.high_stack
-    death = np.array([p.death + death_penalty])
-    v3 = p3.values(np.array([p.weights]), low, p.well_column, death)
+    i3, p3 = plans.take(each).children(third)
+    weights, low, death = _params_arrays(rows, p, death_penalty)
+    v3 = p3.values(weights, low, p.well_column, death)
     best = _group_max(i3, v3, each.size)
     blocked = ~np.isfinite(best)
     best[blocked] = two[keep][each[blocked]] - death[0]
