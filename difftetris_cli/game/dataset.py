@@ -140,14 +140,13 @@ def expert_meta(cfg: GenDataConfig) -> dict[str, Any]:
     meta: dict[str, Any] = {"search": "two-piece", "evaluation": cfg.expert_eval,
                             "death_penalty": cfg.death_penalty}
     if cfg.expert_eval == "tetris":
-        import hashlib
-
+        from ..weights import file_sha256
         from .expert import tetris_params, tetris_weights_path
 
         plans = tetris_params().expectimax_plans
         if plans > 0:
             meta["search"] = f"two-piece + expectimax over the third piece (best {plans} plans)"
-        meta["weights_sha256"] = hashlib.sha256(tetris_weights_path().read_bytes()).hexdigest()
+        meta["weights_sha256"] = file_sha256(str(tetris_weights_path()))
     return meta
 
 

@@ -30,6 +30,7 @@ import sqlite_utils
 
 from .. import __version__
 from ..errors import UserError
+from ..weights import file_sha256
 
 DEFAULT_DB = "runs.db"
 """The registry every command uses without ``--db`` (at the top of the checkout)."""
@@ -90,12 +91,9 @@ def config_hash(config: dict[str, Any]) -> str:
     return hashlib.sha256(canonical_json(config).encode()).hexdigest()[:16]
 
 
-def sha256_file(path: str | os.PathLike) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+sha256_file = file_sha256
+"""The sha256 of a file (artifacts, checkpoints, datasets): never cached, so a file
+rewritten in place is hashed afresh."""
 
 
 def git_commit() -> str | None:

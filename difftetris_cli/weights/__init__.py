@@ -9,6 +9,8 @@ sidecar (same stem) with its training options, run id and dataset sha256.
 
 from __future__ import annotations
 
+import hashlib
+import os
 from collections.abc import Callable
 from pathlib import Path
 
@@ -62,17 +64,21 @@ def shipped_with_sha256(digest: str | None, kind: str,
 _SHA256: dict[tuple[str, int, float], str] = {}
 
 
-def sha256(path: str | Path) -> str:
-    """The sha256 of a file, remembered per (path, size, mtime) within the process."""
-    import hashlib
+def file_sha256(path: str | os.PathLike) -> str:
+    """The sha256 of a file's bytes (read in 1 MiB blocks), hex."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
+
+def sha256(path: str | Path) -> str:
+    """``file_sha256``, remembered per (path, size, mtime) within the process (for the
+    shipped files, which lookups by digest hash again and again)."""
     p = Path(path)
     st = p.stat()
     key = (str(p.resolve()), st.st_size, st.st_mtime)
     if key not in _SHA256:
-        h = hashlib.sha256()
-        with open(p, "rb") as f:
-            for block in iter(lambda: f.read(1 << 20), b""):
-                h.update(block)
-        _SHA256[key] = h.hexdigest()
+        _SHA256[key] = file_sha256(p)
     return _SHA256[key]
