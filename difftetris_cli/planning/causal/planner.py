@@ -88,6 +88,8 @@ class PlannerV2:
             raise OptionError("tail", f"must be one of {', '.join(TAILS)} (got {tail!r})")
         if tail == "expectimax" and rerank != "score":
             raise OptionError("tail", f"expectimax goes with --rerank score (got {rerank})")
+        if tail == "expectimax" and H < 2:
+            raise OptionError("tail", "expectimax values two known placements: it needs H >= 2")
         self.tail = tail
         self.rng = np.random.default_rng(0)
         self.timer: NullTimer | StageTimer = NO_TIMER
@@ -147,7 +149,7 @@ class PlannerV2:
             L = min(self.H, 2)
             tail_death = (plans.leaf_dead & ~plans.prefix_dead[:, None]).mean(axis=1)
             known = np.array([state.piece, state.next_piece][:L])
-            if self.tail == "expectimax" and L == 2:
+            if self.tail == "expectimax":
                 base = expectimax_values(state.rows, plans.actions[:, :L], known,
                                          plans.prefix_dead, self.death_penalty,
                                          tetris_params().expectimax_plans)
