@@ -77,7 +77,7 @@ from ..planning.base import (
     PlanState,
     check_horizon,
 )
-from ..planning.critic import DQNCritic, load_dqn
+from ..planning.critic import DQNCritic, load_critic
 from ..planning.device import DEFAULT_DEVICE, DEVICES, resolve_device, synchronize
 from ..planning.maskgit import planner as D
 from ..planning.maskgit.inference import DenoiserRunner
@@ -169,9 +169,9 @@ def checkpoint_name(name_or_path: str) -> str:
 
 
 def load_bench_critic(name_or_path: str | None) -> tuple[DQNCritic, str]:
-    """The critic for ``--rerank dqn|hybrid`` (a path or the shipped one) and its file."""
+    """The critic for the critic reranks (a path or the shipped one) and its file."""
     path = checkpoint_path(name_or_path, "dqn")
-    return DQNCritic(load_dqn(path)), checkpoint_name(name_or_path or "dqn")
+    return load_critic(path), checkpoint_name(name_or_path or "dqn")
 
 
 def realistic_states(n: int, seed: int = 0) -> list[PlanState]:

@@ -302,14 +302,14 @@ def build_planner(cfg: EvalConfig):
     device = resolve_device(cfg.device)
     if cfg.planner == "expert":
         return ExpertPlanner(cfg.expert_eval, cfg.death_penalty)
-    from ..planning.critic import DQNCritic, DQNPlanner, load_dqn
+    from ..planning.critic import DQNPlanner, load_critic
 
     if cfg.planner == "dqn":
-        return DQNPlanner(DQNCritic(load_dqn(checkpoint_path(cfg.dqn, "dqn")).to(device)),
+        return DQNPlanner(load_critic(checkpoint_path(cfg.dqn, "dqn"), device),
                           cfg.death_penalty)
     critic = None
     if cfg.rerank in CRITIC_RERANKS:
-        critic = DQNCritic(load_dqn(checkpoint_path(cfg.dqn, "dqn")).to(device))
+        critic = load_critic(checkpoint_path(cfg.dqn, "dqn"), device)
     path = checkpoint_path(cfg.denoiser, "denoiser")
     arch = of_checkpoint(read_metadata(path, "denoiser"), path)
     if cfg.arch is not None and cfg.arch != arch.name:

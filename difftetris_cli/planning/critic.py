@@ -16,6 +16,7 @@ with a one-line ``CheckpointError``.
 
 from __future__ import annotations
 
+import json
 import os
 import time
 from dataclasses import asdict, dataclass, fields
@@ -42,6 +43,10 @@ from .timing import NO_TIMER
 CHECKPOINT_KIND = "dqn"
 CHECKPOINT_FORMAT = "1"
 HEADS = ("column", "dense")
+
+DEFAULT_CRITIC_REWARD = "shaped"
+"""``train-dqn``'s default reward, and what a critic whose checkpoint names none is taken
+to be trained on."""
 
 NO_MOVE_VALUE = float(np.finfo(np.float32).min)
 """``DQNCritic.values`` of a board on which the piece has no feasible action (a dead board):
@@ -179,6 +184,26 @@ def load_dqn(path: str | os.PathLike) -> QNetwork:
     return load_weights(net, path, CHECKPOINT_KIND, "QNetwork")
 
 
+def load_critic(path: str | os.PathLike, device: str | torch.device = "cpu") -> DQNCritic:
+    """``load_dqn`` wrapped as a ``DQNCritic`` on ``device`` that knows what its values are
+    returns of: the training reward (``engine.REWARDS``) and discount of its ``train``
+    metadata (``shaped`` and None for a file that does not say; a bad entry is a one-line
+    ``CheckpointError``)."""
+    net = load_dqn(path).to(device)
+    try:
+        train = json.loads(read_metadata(path, CHECKPOINT_KIND).get("train") or "{}")
+    except json.JSONDecodeError:
+        raise CheckpointError(f"critic checkpoint {path} has unreadable training options "
+                              "in its metadata") from None
+    reward = train.get("reward", DEFAULT_CRITIC_REWARD) if isinstance(train, dict) else None
+    if reward not in T.REWARDS:
+        raise CheckpointError(f"critic checkpoint {path} was trained on an unknown reward "
+                              f"{reward!r} (known: {', '.join(T.REWARDS)})")
+    gamma = train.get("gamma")
+    return DQNCritic(net, reward=reward,
+                     gamma=float(gamma) if isinstance(gamma, (int, float)) else None)
+
+
 # ============================================================================ critic API
 class DQNCritic:
     """A loaded Q-network as a batched critic for rerankers (numpy in, numpy out).
@@ -188,8 +213,13 @@ class DQNCritic:
     values come back as CPU numpy).
     """
 
-    def __init__(self, net: QNetwork):
+    def __init__(self, net: QNetwork, reward: str = "shaped", gamma: float | None = None):
         self.net = net.eval()
+        self.reward = reward
+        """The reward (``engine.REWARDS``) whose discounted return the Q-values estimate:
+        what ``--rerank mpc`` sums along a plan before adding the leaf value."""
+        self.gamma = gamma
+        """The discount the critic was trained with (None: not recorded)."""
 
     @property
     def device(self) -> torch.device:

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from difftetris_cli import weights
 from difftetris_cli.cli import main
 from difftetris_cli.errors import UserError
 from difftetris_cli.game import engine as T
@@ -205,6 +206,23 @@ def test_save_load_round_trip(tmp_path):
     dense = D.DQNConfig(conv_channels=(4, 4), head="dense", hidden=8)
     D.save_dqn(D.QNetwork(dense), path)
     assert D.load_dqn(path).config == dense
+
+
+def test_a_loaded_critic_knows_the_reward_and_discount_it_was_trained_on(tmp_path):
+    """``load_critic`` reads ``reward`` and ``gamma`` from the training options: what mpc
+    sums along a plan. A file that names no reward is taken as the default (shaped); an
+    unknown reward is refused in one line."""
+    path = tmp_path / "q.safetensors"
+    D.save_dqn(D.QNetwork(TINY_MODEL), path, train={"reward": "env", "gamma": 0.97})
+    critic = D.load_critic(path)
+    assert (critic.reward, critic.gamma) == ("env", 0.97)
+    D.save_dqn(D.QNetwork(TINY_MODEL), path, train={"steps": 1})
+    assert (D.load_critic(path).reward, D.load_critic(path).gamma) == ("shaped", None)
+    D.save_dqn(D.QNetwork(TINY_MODEL), path, train={"reward": "lines"})
+    with pytest.raises(UserError, match="unknown reward 'lines'"):
+        D.load_critic(path)
+    shipped = D.load_critic(weights.resolve("dqn", "dqn"))
+    assert (shipped.reward, shipped.gamma) == ("shaped", 0.9)
 
 
 def test_load_errors_are_one_line_user_errors(tmp_path):

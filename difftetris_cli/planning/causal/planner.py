@@ -18,8 +18,9 @@ the plan: its points plus the value of the board it leaves, ``game.score``), ``h
 (El-Tetris per-placement and board terms at the leaf, the same death penalty),
 ``dqn`` (the critic's value of the leaf, the paper's rule), ``hybrid`` (heuristic plus
 alpha times the z-scored critic over the alive candidates) and ``mpc`` (the plan's
-discounted rewards, in the critic's own reward, plus gamma^L times the critic's value
-of the leaf).
+discounted rewards, in the critic's own training reward -- ``env``, the game's points,
+for a points critic; ``shaped`` for the shipped one -- plus gamma^L times the critic's
+value of the leaf).
 
 What is recorded (DESIGN §10): ``rollout_scores`` is the leaf score the heuristic-family
 reranks rank by (the heuristic's expectation; El-Tetris' under ``eltetris``), -inf for
@@ -47,7 +48,7 @@ from ..base import (
     decision_regret,
     zscore,
 )
-from ..critic import NO_MOVE_VALUE
+from ..critic import DEFAULT_CRITIC_REWARD, NO_MOVE_VALUE
 from ..scoring import mpc_values, replay
 from ..timing import NO_TIMER, NullTimer, StageTimer
 from .model import PlanModelV2
@@ -70,7 +71,7 @@ class PlannerV2:
                  constraint: str = "mask", rerank: str = "heuristic", alpha: float = 0.05,
                  death_penalty: float = T.DEFAULT_DEATH_PENALTY, oracle_pieces: bool = False,
                  critic=None, futures: int = DEFAULT_FUTURES, gamma: float = DEFAULT_GAMMA,
-                 critic_reward: str = "shaped", tail: str = DEFAULT_TAIL):
+                 critic_reward: str | None = None, tail: str = DEFAULT_TAIL):
         check_horizon(H, model.cfg.horizon)
         if rerank not in V2_RERANKS:
             raise OptionError("rerank", f"must be one of {', '.join(V2_RERANKS)} "
@@ -83,7 +84,10 @@ class PlannerV2:
         self.death_penalty, self.oracle = death_penalty, oracle_pieces
         self.critic = critic if rerank in CRITIC_RERANKS else None
         self.M = 1 if oracle_pieces else int(futures)
-        self.gamma, self.critic_reward = float(gamma), critic_reward
+        self.gamma = float(gamma)
+        # mpc sums the reward the critic's values are returns of (``critic.reward``, read
+        # from its checkpoint); ``critic_reward`` overrides it
+        self.critic_reward = critic_reward or getattr(self.critic, "reward", DEFAULT_CRITIC_REWARD)
         if tail not in TAILS:
             raise OptionError("tail", f"must be one of {', '.join(TAILS)} (got {tail!r})")
         if tail == "expectimax" and rerank != "score":

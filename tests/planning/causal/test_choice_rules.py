@@ -189,6 +189,22 @@ def test_survival_mpc_value_by_hand(model):
     assert value.tolist() == pytest.approx(want, abs=1e-6)
 
 
+def test_mpc_sums_the_reward_the_critic_was_trained_on(model):
+    """Without ``critic_reward`` the plan's rewards are in the critic's own reward: a critic
+    trained on ``env`` (the game's points) gives the env sums above, one trained on
+    ``shaped`` the shaped ones -- not one fixed reward for every critic."""
+    state, plans = scene()
+    env_critic, shaped_critic = CellCritic(), CellCritic()
+    env_critic.reward, shaped_critic.reward = "env", "shaped"
+    by_critic = {c.reward: planner(model, "mpc", c, critic_reward=None)._score(
+        state, plans, FUTURES)[1] for c in (env_critic, shaped_critic)}
+    for reward in ("env", "shaped"):
+        named = planner(model, "mpc", CellCritic(), critic_reward=reward)._score(
+            state, plans, FUTURES)[1]
+        assert by_critic[reward].tolist() == named.tolist()
+    assert by_critic["env"].tolist() != pytest.approx(by_critic["shaped"].tolist())
+
+
 def test_survival_dqn_value_by_hand(model):
     state, plans = scene()
     _, value = planner(model, "dqn", CellCritic())._score(state, plans, FUTURES)
