@@ -46,7 +46,8 @@ def train_dqn_cmd(
     reward: str = typer.Option(_D.reward, help="env: DESIGN §1 (points + 0.2 per "
                                "placement, -10 on game over); shaped: DESIGN §6 (line "
                                "bonus - 2 d(holes) - 0.05 d(height) - 0.02 d(bump), -10 "
-                               "at top-out)."),
+                               "at top-out); points: env plus shaped's board terms (the "
+                               "game's points, shaped)."),
     num_envs: int = typer.Option(_D.num_envs, help="Training games played side by side."),
     replay_size: int = typer.Option(_D.replay_size, help="Replay buffer capacity "
                                     "(transitions)."),

@@ -202,8 +202,9 @@ GAME_OVER_REWARD = -10.0
 """... and this when it ends the game (§1); §6's shaped reward ends a game the same way."""
 SHAPED_LINE_REWARD = np.array([0.0, 2.0, 6.0, 15.0, 40.0])
 """The shaped reward's bonus for 0..4 cleared lines (DESIGN §6, the original code's)."""
-REWARDS = ("env", "shaped")
-"""The rewards of a placement: ``env_reward`` (DESIGN §1) and ``shaped_reward`` (§6)."""
+REWARDS = ("env", "shaped", "points")
+"""The rewards of a placement: ``env_reward`` (DESIGN §1), ``shaped_reward`` (§6) and
+``points_reward`` (§1's, with §6's board terms as shaping)."""
 
 
 def env_reward(points: np.ndarray, game_over: np.ndarray) -> np.ndarray:
@@ -211,6 +212,24 @@ def env_reward(points: np.ndarray, game_over: np.ndarray) -> np.ndarray:
     ``(B,)`` float64."""
     return (np.asarray(points, dtype=np.float64) + ENV_STEP_REWARD
             + GAME_OVER_REWARD * np.asarray(game_over, dtype=np.float64))
+
+
+def board_shaping(before: np.ndarray, after: np.ndarray) -> np.ndarray:
+    """DESIGN §6's board terms of a placement: ``-2 d(holes) - 0.05 d(height)
+    - 0.02 d(bump)`` from the board ``before`` it to the one ``after``; ``(B,)`` float64."""
+    h0, he0, b0, _ = features_rows(before)
+    h1, he1, b1, _ = features_rows(after)
+    return -2.0 * (h1 - h0) - 0.05 * (he1 - he0) - 0.02 * (b1 - b0)
+
+
+def points_reward(before: np.ndarray, after: np.ndarray, lines: np.ndarray,
+                  game_over: np.ndarray) -> np.ndarray:
+    """The game's points as the reward, shaped: DESIGN §1's ``env_reward`` (the points
+    {1:2, 2:5, 3:15, 4:60} + 0.2, -10 at a game over) plus §6's board terms
+    (``board_shaping``); ``(B,)`` float64. The board terms telescope along an episode (a
+    difference of one board function), so over a game they add only the last board's
+    value minus the first's: the points stay what is paid for."""
+    return env_reward(POINTS[lines], game_over) + board_shaping(before, after)
 
 
 def shaped_reward(before: np.ndarray, after: np.ndarray, lines: np.ndarray,
@@ -232,6 +251,8 @@ def placement_reward(kind: str, before: np.ndarray, after: np.ndarray, lines: np
         return env_reward(POINTS[lines], game_over)
     if kind == "shaped":
         return shaped_reward(before, after, lines, game_over)
+    if kind == "points":
+        return points_reward(before, after, lines, game_over)
     raise ValueError(f"unknown reward {kind!r}; choose one of {', '.join(REWARDS)}")
 
 

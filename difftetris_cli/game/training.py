@@ -1,7 +1,7 @@
 """The training game of the critic: ``n`` section-1 games stepped side by side.
 
-Only Tetris here (restarts and transitions; the rules and both rewards are the
-engine's ``play_step``, ``env_reward`` and ``shaped_reward``); the learning algorithm is
+Only Tetris here (restarts and transitions; the rules and the rewards are the
+engine's ``play_step`` and ``placement_reward``); the learning algorithm is
 ``planning.dqn_training``.
 """
 

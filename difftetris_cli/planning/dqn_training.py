@@ -25,7 +25,15 @@ from ..errors import OptionError, check_choice, check_float, check_int
 from ..game import engine as T
 from ..game import seeds
 from ..game.training import TrainGames
-from .critic import HEADS, DQNConfig, QNetwork, masked_argmax, rows_to_boards, save_dqn
+from .critic import (
+    DEFAULT_CRITIC_REWARD,
+    HEADS,
+    DQNConfig,
+    QNetwork,
+    masked_argmax,
+    rows_to_boards,
+    save_dqn,
+)
 from .device import DEFAULT_DEVICE, DEVICES, resolve_device
 
 MAX_COUNT = 2**31 - 1
@@ -58,7 +66,7 @@ class DQNTrainConfig:
     double_dqn: bool = True
     huber_delta: float = 1.0
     grad_clip: float = 10.0
-    reward: str = "shaped"
+    reward: str = DEFAULT_CRITIC_REWARD
     max_steps: int = 500
     seed: int = 0
     threads: int = 1

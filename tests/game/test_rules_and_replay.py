@@ -106,8 +106,10 @@ def reference_reward(kind, before, after, lines, game_over) -> float:
         return ref.POINTS[lines] + 0.2 - (10.0 if game_over else 0.0)
     h0, he0, b0, _ = ref.features(before)
     h1, he1, b1, _ = ref.features(after)
-    r = SHAPED_LINES[lines] - 2.0 * (h1 - h0) - 0.05 * (he1 - he0) - 0.02 * (b1 - b0)
-    return r - (10.0 if game_over else 0.0)
+    board_terms = -2.0 * (h1 - h0) - 0.05 * (he1 - he0) - 0.02 * (b1 - b0)
+    if kind == "points":  # the game's points (and §1's other terms), §6's board terms
+        return ref.POINTS[lines] + 0.2 - (10.0 if game_over else 0.0) + board_terms
+    return SHAPED_LINES[lines] + board_terms - (10.0 if game_over else 0.0)
 
 
 def reference_replay(board, pieces, actions, gamma, kind):
@@ -257,9 +259,9 @@ def test_placement_rewards_match_the_reference(kind):
 def test_unknown_reward_is_an_error():
     z = np.zeros((1, T.ROWS), np.int32)
     with pytest.raises(ValueError, match="unknown reward"):
-        T.placement_reward("points", z, z, np.zeros(1, np.int64), np.zeros(1, bool))
+        T.placement_reward("lines", z, z, np.zeros(1, np.int64), np.zeros(1, bool))
     with pytest.raises(ValueError, match="unknown reward"):
-        T.PlanReplay(z, np.zeros(2, np.int64), reward="points")
+        T.PlanReplay(z, np.zeros(2, np.int64), reward="lines")
 
 
 # --------------------------------------------------------------------------- plan replay
