@@ -84,6 +84,11 @@ def train_dqn_cmd(
     piece_emb: int = typer.Option(_M.piece_emb, help="Piece embedding size (c and n)."),
     hidden: int = typer.Option(_M.hidden, help="Hidden width of the value / dense MLP."),
     head: str = typer.Option(_M.head, help=f"Q head: {' or '.join(HEADS)}."),
+    demos: str | None = typer.Option(_D.demos, help="A teacher dataset (gen-data, format v2) "
+                                     "whose steps are replayed beside the critic's own "
+                                     "transitions; its sha256 is recorded."),
+    demo_fraction: float = typer.Option(_D.demo_fraction, help="With --demos: the share of "
+                                        "every batch drawn from them."),
 ) -> None:
     """Train the DQN critic (double DQN, replay, target network; DESIGN §6)."""
     from ..runs.jobs import run_train_dqn
@@ -98,6 +103,6 @@ def train_dqn_cmd(
         train_frequency=train_frequency, target_sync=target_sync, double_dqn=double_dqn,
         huber_delta=huber_delta, grad_clip=grad_clip, reward=reward, max_steps=max_steps,
         seed=seed, threads=threads, device=device, metrics_interval=metrics_interval,
-        model=model, out=out)
+        model=model, out=out, demos=demos, demo_fraction=demo_fraction)
     _check_out_path(out)
     typer.echo(json.dumps(run_train_dqn(cfg, db)))

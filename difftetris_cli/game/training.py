@@ -88,3 +88,50 @@ class TrainGames:
         out["finished"] = finished
         return out
 
+
+
+def demo_transitions(arrays: dict[str, np.ndarray], reward: str = "env",
+                     source: str = "dataset") -> dict[str, np.ndarray]:
+    """A teacher dataset's steps as critic transitions: the first placement of every window
+    (``game.dataset``: one window per kept step of an episode).
+
+    ``(board_t, c_t, n_t)``, the teacher's ``a_t``, the ``reward`` of that placement
+    (``engine.REWARDS``), and the next state: the board the placement leaves with the
+    pieces of the window of step t+1 of the same episode, its feasibility mask, and
+    whether the placement ended the game. A step with no such window that did not end the
+    game (the last step of an episode at its cap, or the step before a window the
+    dataset's variant dropped) is left out: its next state is not known. Keys as
+    ``ReplayBuffer.add`` takes them. An infeasible recorded action, or a next window whose
+    board is not the one the placement leaves, is a one-line ``DatasetError``."""
+    from .dataset import DatasetError
+
+    if "episode" not in arrays or "step" not in arrays:
+        raise DatasetError(f"{source} does not say which episode and step each window is")
+    order = np.lexsort((arrays["step"], arrays["episode"]))
+    episode, step = arrays["episode"][order], arrays["step"][order]
+    rows = T.pack_rows(arrays["boards"][order])
+    piece = arrays["pieces"][order].astype(np.int64)
+    next_piece = arrays["next_pieces"][order].astype(np.int64)
+    action = arrays["actions"][order, 0].astype(np.int64)
+    s = T.play_step(rows, piece, action, next_piece)
+    if not s.feasible.all():
+        bad = int(order[np.flatnonzero(~s.feasible)[0]])
+        raise DatasetError(f"{source}: window {bad} plays an infeasible action "
+                           f"{int(arrays['actions'][bad, 0])}")
+    linked = np.zeros(len(rows), dtype=bool)  # the window of step t+1 follows in `order`
+    linked[:-1] = (episode[1:] == episode[:-1]) & (step[1:] == step[:-1] + 1)
+    linked &= ~s.game_over
+    after = np.flatnonzero(linked)
+    if not (s.rows[after] == rows[after + 1]).all():
+        raise DatasetError(f"{source}: a window's board is not the one its previous step's "
+                           "placement leaves")
+    if not (piece[after + 1] == next_piece[after]).all():
+        raise DatasetError(f"{source}: a window's piece is not its previous step's next piece")
+    next_next = np.zeros(len(rows), dtype=np.int64)
+    next_next[after] = next_piece[after + 1]
+    keep = linked | s.game_over
+    r = T.placement_reward(reward, rows, s.rows, s.lines, s.game_over)
+    out = {"rows": rows, "piece": piece, "next_piece": next_piece, "action": action,
+           "reward": r.astype(np.float32), "next_rows": s.rows, "next_next_piece": next_next,
+           "next_mask": s.next_mask & ~s.game_over[:, None], "terminal": s.game_over}
+    return {k: v[keep] for k, v in out.items()}

@@ -76,10 +76,19 @@ class DQNTrainConfig:
     metrics_interval: int = 10_000
     model: DQNConfig = field(default_factory=DQNConfig)
     out: str | None = None
+    demos: str | None = None
+    """A teacher dataset (``gen-data``, format v2) whose steps are replayed beside the
+    critic's own transitions (``game.training.demo_transitions``); None: none."""
+    demo_fraction: float = 0.25
+    """With ``demos``: the share of every batch drawn from them."""
 
     def to_dict(self) -> dict[str, Any]:
+        """Every option; the demo options only when ``demos`` is set, so a run without them
+        stores (and hashes) the options it did before they existed."""
         d = asdict(self)
         d["model"] = self.model.to_dict()
+        if self.demos is None:
+            del d["demos"], d["demo_fraction"]
         return d
 
     def validate(self) -> None:
@@ -98,6 +107,9 @@ class DQNTrainConfig:
         for name in ("eps_start", "eps_end"):
             check_float(name, getattr(self, name), 0.0, 1.0)
         check_float("eps_fraction", self.eps_fraction, 0.0, 1.0, lo_open=True)
+        check_float("demo_fraction", self.demo_fraction, 0.0, 1.0)
+        if self.demos is None and self.demo_fraction != DQNTrainConfig.demo_fraction:
+            raise OptionError("demo_fraction", "needs --demos (a teacher dataset)")
         check_choice("reward", self.reward, T.REWARDS)
         check_choice("device", self.device, DEVICES)
         check_choice("head", self.model.head, HEADS)
@@ -248,8 +260,27 @@ def dqn_loss(online: QNetwork, target: QNetwork, batch: dict[str, torch.Tensor],
 ProgressFn = Callable[[int, str], None]
 
 
+def demo_buffer(transitions: dict[str, np.ndarray]) -> ReplayBuffer:
+    """A replay buffer holding exactly ``transitions`` (``game.training.demo_transitions``)."""
+    buffer = ReplayBuffer(max(1, len(transitions["action"])))
+    buffer.add(**transitions)
+    return buffer
+
+
+def sample_batch(buffer: ReplayBuffer, demos: ReplayBuffer | None, batch_size: int,
+                 demo_fraction: float, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """``batch_size`` transitions: ``round(batch_size * demo_fraction)`` from ``demos``
+    (when given and not empty), the rest from the critic's own ``buffer``."""
+    if demos is None or len(demos) == 0:
+        return buffer.sample(batch_size, rng)
+    n_demo = int(round(batch_size * demo_fraction))
+    own, demo = buffer.sample(batch_size - n_demo, rng), demos.sample(n_demo, rng)
+    return {k: np.concatenate([own[k], demo[k]]) for k in own}
+
+
 def train_dqn(cfg: DQNTrainConfig, registry=None, run_id: str | None = None,
-              progress: ProgressFn | None = None) -> dict[str, Any]:
+              progress: ProgressFn | None = None,
+              demos: dict[str, np.ndarray] | None = None) -> dict[str, Any]:
     """Train a critic by (double) DQN; save it to ``cfg.out`` if set; return metrics.
 
     ``registry.add_metrics(run_id, transitions, {...})`` receives, every
@@ -257,6 +288,9 @@ def train_dqn(cfg: DQNTrainConfig, registry=None, run_id: str | None = None,
     batches), ``episode_score`` and ``episode_length`` (means over the training games
     that ended in the interval, when any did), ``episodes``, ``epsilon`` and ``lr``.
     ``progress(transitions_done, info)`` is called every few hundred transitions.
+    ``demos`` (the transitions of ``cfg.demos``, loaded by the caller) fill a second,
+    fixed buffer from which ``cfg.demo_fraction`` of every batch is drawn: the critic
+    learns from the teacher's states and actions as well as from its own play.
 
     Deterministic for a seed on CPU: torch and numpy are seeded from ``cfg.seed``,
     the games' pieces come from ``engine.episode_rng`` and one thread is the default.
@@ -278,6 +312,7 @@ def train_dqn(cfg: DQNTrainConfig, registry=None, run_id: str | None = None,
     target.eval()
     optimizer = torch.optim.Adam(online.parameters(), lr=cfg.lr)
     buffer = ReplayBuffer(cfg.replay_size)
+    demo = demo_buffer(demos) if demos is not None else None
     games = TrainGames(cfg.num_envs, cfg.seed, cfg.max_steps, cfg.reward)
 
     transitions = updates = 0
@@ -318,7 +353,8 @@ def train_dqn(cfg: DQNTrainConfig, registry=None, run_id: str | None = None,
                 update_credit -= 1.0
                 for group in optimizer.param_groups:
                     group["lr"] = lr_at(cfg, transitions)
-                batch = _batch_tensors(buffer.sample(cfg.batch_size, rng), device)
+                batch = _batch_tensors(sample_batch(buffer, demo, cfg.batch_size,
+                                                    cfg.demo_fraction, rng), device)
                 loss, q_sa = dqn_loss(online, target, batch, cfg.gamma, cfg.double_dqn,
                                       cfg.huber_delta)
                 optimizer.zero_grad(set_to_none=True)

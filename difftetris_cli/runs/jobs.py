@@ -155,9 +155,17 @@ def run_train_dqn(cfg, db: str) -> dict[str, Any]:
     if sidecar.is_dir():
         raise UserError(f"sidecar {sidecar} is a directory; choose another --out")
     check_db_path(db)
+    config, demos = cfg.to_dict(), None
+    if cfg.demos is not None:  # the teacher's steps, replayed beside the critic's own
+        from ..game.dataset import load_dataset
+        from ..game.training import demo_transitions
+
+        arrays, _ = load_dataset(cfg.demos)
+        demos = demo_transitions(arrays, cfg.reward, f"dataset {cfg.demos}")
+        config |= {"demos_sha256": sha256_file(cfg.demos)}
     with Registry(db) as registry:
-        run_id = registry.start_run("train-dqn", cfg.to_dict(), label="dqn",
-                                    hash_config=hash_config(cfg.to_dict()))
+        run_id = registry.start_run("train-dqn", config, label="dqn",
+                                    hash_config=hash_config(config))
         with run_lifecycle(registry, run_id):
             with make_progress() as progress:
                 task = progress.add_task("train-dqn", total=cfg.steps, info="")
@@ -165,11 +173,13 @@ def run_train_dqn(cfg, db: str) -> dict[str, Any]:
                 def tick(done: int, info: str) -> None:
                     progress.update(task, completed=done, info=info)
 
-                metrics = train_dqn(cfg, registry, run_id, tick)
+                metrics = train_dqn(cfg, registry, run_id, tick, demos)
+            if demos is not None:
+                metrics["demo_transitions"] = len(demos["action"])
             meta = {"run_id": run_id, "config": cfg.model.to_dict(), "metrics": metrics}
             digest = registry.add_artifact(out_path, "dqn", run_id, meta)
             sidecar.write_text(json.dumps({"kind": "dqn", "run_id": run_id, "sha256": digest,
-                                           "checkpoint": out_path.name, "config": cfg.to_dict(),
+                                           "checkpoint": out_path.name, "config": config,
                                            "metrics": metrics}, indent=2, sort_keys=True) + "\n")
         return {"run_id": run_id, "out": cfg.out, "sidecar": str(sidecar), "sha256": digest,
                 "transitions": metrics["transitions"], "updates": metrics["updates"],
