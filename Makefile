@@ -173,12 +173,22 @@ $(DENOISER_TETRIS): $(DATA_TETRIS) | $(VENV)/.installed
 		--epochs 6 --batch-size 512 --lr 5e-4 --warmup-steps 100 --threads 2 --seed 0 \
 		--db $(PIPEDB)
 
+# The points critic: double DQN on the game's points (--reward points: DESIGN §1's reward
+# with §6's board terms as shaping), gamma 0.97, a quarter of every batch from the
+# teacher's steps (--demos); shipped as `--dqn points`, the leaf value of the mpc rows.
+DQN_POINTS := $(WEIGHTS)/dqn_points.safetensors
+
+dqn-points: $(DQN_POINTS)
+$(DQN_POINTS): $(DATA_TETRIS) | $(VENV)/.installed
+	$(DT) train-dqn --reward points --gamma 0.97 --demos $(DATA_TETRIS) --demo-fraction 0.25 \
+		--out $@ --db $(PIPEDB)
+
 ROW_SCORE = $(DT) eval --episodes $(SCORE_EPISODES) --seed $(SEED) --workers $(WORKERS) \
 	--max-steps $(MAX_STEPS) --backend $(BACKEND) $(if $(RAY_ADDRESS),--address $(RAY_ADDRESS)) \
 	--db $(DB) $(FLAGS)
 ROWS_SCORE := row-score-h8 row-score-h2 row-score-h8-m4 row-score-h8-leaf row-score-h8-expectimax \
-	row-score-h2-expectimax \
-	row-score-teacher row-score-eltetris row-score-critic row-score-v2 row-score-v2-h2 row-score-v2-h8
+	row-score-h2-expectimax row-score-h2-expectimax-k128 row-score-mpc-h2 row-score-mpc-h8 row-score-mpc-h8-leaf \
+	row-score-critic-points row-score-teacher row-score-eltetris row-score-critic row-score-v2 row-score-v2-h2 row-score-v2-h8
 
 row-score-h8: install
 	$(ROW_SCORE) --denoiser tetris --K 64 --H 8 --rerank score --label "Score (H=8)"
@@ -196,6 +206,20 @@ row-score-h8-expectimax: install
 row-score-h2-expectimax: install
 	$(ROW_SCORE) --denoiser tetris --K 64 --H 2 --rerank score --tail expectimax \
 		--label "Score (H=2, expectimax)"
+row-score-h2-expectimax-k128: install
+	$(ROW_SCORE) --denoiser tetris --K 128 --H 2 --rerank score --tail expectimax \
+		--label "Score (H=2, expectimax, K=128)"
+row-score-mpc-h2: install
+	$(ROW_SCORE) --denoiser tetris --K 64 --H 2 --rerank mpc --dqn points --gamma 0.97 \
+		--label "MPC, points critic (H=2)"
+row-score-mpc-h8: install
+	$(ROW_SCORE) --denoiser tetris --K 64 --H 8 --rerank mpc --dqn points --gamma 0.97 \
+		--label "MPC, points critic (H=8)"
+row-score-mpc-h8-leaf: install
+	$(ROW_SCORE) --denoiser tetris --K 64 --H 8 --rerank mpc --dqn points --gamma 0.97 \
+		--tail leaf --label "MPC, points critic (H=8, leaf)"
+row-score-critic-points: install
+	$(ROW_SCORE) --planner dqn --dqn points --label "Greedy points critic"
 row-score-teacher: install
 	$(ROW_SCORE) --planner expert --expert-eval tetris --label "Teacher (tetris)"
 row-score-eltetris: install
@@ -209,7 +233,7 @@ row-score-v2-h2: install
 row-score-v2-h8: install
 	$(ROW_SCORE) --denoiser v2 --K 64 --H 8 --rerank eltetris --label "v2 (El-Tetris rerank, H=8)"
 
-.PHONY: teacher-weights data-tetris denoiser-tetris table-score $(ROWS_SCORE)
+.PHONY: teacher-weights data-tetris denoiser-tetris dqn-points table-score $(ROWS_SCORE)
 table-score: $(ROWS_SCORE)
 	$(DT) report --db $(DB) --format markdown --all
 

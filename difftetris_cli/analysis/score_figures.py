@@ -2,7 +2,8 @@
 points, and how many of the lines come in tetrises?
 
 ``horizon_figure`` draws, for every series of diffusion runs that differ only in H (the
-same checkpoint, rerank, futures, tail, K, seed and cap), the mean episode score against H
+same checkpoint, rerank, futures, tail, K, seed and cap, and the same critic and discount
+where a critic reranks), the mean episode score against H
 with its 95% bootstrap CI, and beside it the share of lines cleared by tetrises; expert
 runs (the teachers) are drawn as horizontal reference lines. Runs are grouped by their
 stored configs, never by their labels.
@@ -19,13 +20,16 @@ from ..runs.registry import Registry
 from .figures import _blank_figure, _save, arch_name, figure_rows, run_arch, run_config
 
 HORIZON_FIGURE = "score_horizon.png"
-SERIES_KEYS = ("denoiser", "rerank", "futures", "tail", "K", "constraint", "seed", "max_steps")
-"""What a series of runs shares (everything but H)."""
+SERIES_KEYS = ("denoiser", "rerank", "futures", "tail", "K", "constraint", "seed", "max_steps",
+               "dqn_sha256", "gamma")
+"""What a series of runs shares (everything but H): a critic rerank's critic included."""
 
 
 def _series_name(cfg: dict[str, Any], arch: str | None) -> str:
     futures = cfg.get("futures", 1)
     extra = f", M={futures}" if futures and futures != 1 else ""
+    if cfg.get("dqn_sha256"):  # a critic took part: name it
+        extra += f", critic {cfg.get('dqn')}"
     return (f"{cfg.get('denoiser')} ({arch or arch_name(arch)}), {cfg.get('rerank')},"
             f" tail {cfg.get('tail')}, K={cfg.get('K')}{extra}")
 

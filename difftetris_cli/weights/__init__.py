@@ -3,8 +3,10 @@
 ``--denoiser`` and ``--dqn`` take a shipped name or a path: ``v1`` is the paper's
 PlanDenoiser (``denoiser.safetensors``), ``v2`` the piece-aware causal planner model
 (``denoiser_v2.safetensors``), ``tetris`` the causal model fine-tuned on the score-seeking
-teacher (``denoiser_tetris.safetensors``), ``dqn`` the critic. Every file has a JSON
-sidecar (same stem) with its training options, run id and dataset sha256.
+teacher (``denoiser_tetris.safetensors``), ``dqn`` the critic, ``points`` a critic of the
+game's points that learned beside the score-seeking teacher's steps
+(``dqn_points.safetensors``). Every file has a JSON sidecar (same stem) with its training
+options, run id and dataset sha256.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 DENOISERS = {"v1": HERE / "denoiser.safetensors", "v2": HERE / "denoiser_v2.safetensors",
              "tetris": HERE / "denoiser_tetris.safetensors"}
-CRITICS = {"dqn": HERE / "dqn.safetensors"}
+CRITICS = {"dqn": HERE / "dqn.safetensors", "points": HERE / "dqn_points.safetensors"}
 DEFAULT_DENOISER = "v2"
 """The denoiser ``eval`` uses without ``--denoiser``: v2, the stronger and faster one
 (docs/reproduction.md §6). The paper's rows and ``bench`` pin v1."""

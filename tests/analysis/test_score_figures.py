@@ -25,6 +25,9 @@ def db(tmp_path_factory):
         ["--denoiser", "v2", "--K", "4", "--H", "3", "--rerank", "eltetris",
          "--label", "same label"],  # another series with one H: not drawn
         ["--planner", "expert", "--expert-eval", "tetris"],
+        ["--denoiser", "v2", "--K", "4", "--H", "2", "--rerank", "mpc"],
+        ["--denoiser", "v2", "--K", "4", "--H", "3", "--rerank", "mpc", "--gamma", "0.8"],
+        ["--denoiser", "v2", "--K", "4", "--H", "4", "--rerank", "mpc"],
     ]
     for argv in runs:
         from difftetris_cli.cli import main
@@ -40,10 +43,12 @@ def test_series_are_grouped_by_config_not_label(db):
     with Registry(db, create=False) as reg:
         runs = TB.eval_runs(reg)
         series, teachers = horizon_series(reg, runs)
-    assert len(series) == 1
-    (rows,) = series.values()
-    assert [r["H"] for r in rows] == [2, 3]
-    assert "score" in next(iter(series)) and "causal" in next(iter(series))
+    # the score pair, and the mpc runs of one discount (H=3 has another: not drawn)
+    assert len(series) == 2
+    score = next(v for k, v in series.items() if "score" in k and "causal" in k)
+    assert [r["H"] for r in score] == [2, 3]
+    mpc = next(k for k in series if "mpc" in k)
+    assert "critic dqn" in mpc and [r["H"] for r in series[mpc]] == [2, 4]
     assert [t["name"] for t in teachers] == ["expert (tetris)"]
 
 

@@ -183,7 +183,7 @@ def test_checkpoint_config_with_unknown_keys_is_refused(tmp_path):
 
 
 def test_shipped_checkpoints_still_load_with_their_recorded_sha256():
-    from difftetris_cli.planning.critic import load_dqn
+    from difftetris_cli.planning.critic import load_critic, load_dqn
     from difftetris_cli.runs.registry import sha256_file
 
     for name, path in weights.DENOISERS.items():
@@ -191,9 +191,15 @@ def test_shipped_checkpoints_still_load_with_their_recorded_sha256():
             model, meta = load_denoiser(path)
             side = json.loads(Path(path).with_suffix(".json").read_text())
             assert side["dataset_sha256"] == meta["dataset_sha256"]
-    load_dqn(weights.CRITICS["dqn"])
-    dqn_side = json.loads(weights.CRITICS["dqn"].with_suffix(".json").read_text())
-    assert dqn_side["sha256"] == sha256_file(weights.CRITICS["dqn"])
+    for name, path in weights.CRITICS.items():
+        load_dqn(path)
+        side = json.loads(path.with_suffix(".json").read_text())
+        assert side["sha256"] == sha256_file(path), name
+        critic = load_critic(path)  # what mpc sums is what the sidecar says it learned
+        assert (critic.reward, critic.gamma) == (side["config"]["reward"],
+                                                 side["config"]["gamma"]), name
+    points = json.loads(weights.CRITICS["points"].with_suffix(".json").read_text())
+    assert points["config"]["reward"] == "points" and points["config"]["demos_sha256"]
 
 
 def test_execution_options_are_out_of_the_config_hash(tmp_path, capsys):
