@@ -323,7 +323,11 @@ def test_first_action_metrics():
     assert 0 <= m["top1"] <= m["top5"] <= m["top10"] <= 1
     assert m["accuracy"] == pytest.approx(m["top1"])
     assert m["accuracy"] >= m["accuracy_unmasked"] - 1e-12
-    assert m == first_action_metrics(model, boards, p, nxt, torch.from_numpy(actions), None)
+    # the same figures in one default batch: the counts exactly, the mean NLL to float
+    # rounding (a CPU's kernels may sum a batch of 16 and one of 31 in another order)
+    whole = first_action_metrics(model, boards, p, nxt, torch.from_numpy(actions), None)
+    assert whole.pop("nll") == pytest.approx(m.pop("nll"), rel=1e-6)
+    assert m == whole
     only = np.zeros((len(rows), 40), dtype=bool)
     only[np.arange(len(rows)), actions[:, 0]] = True
     m1 = first_action_metrics(model, boards, p, nxt, torch.from_numpy(actions[:, 0]), only)
