@@ -240,12 +240,14 @@ table-score: $(ROWS_SCORE)
 figures: install
 	$(DT) report --db $(DB) --figures docs/figures
 
-# CI: every row at 2 episodes x 30 placements, then the report.
+# CI: every row (the paper's, v2's and the score-seeking ones) at 2 episodes x 30
+# placements, then the report.
 SMOKE_DB ?= scratch/smoke.db
 smoke: install
 	mkdir -p $(dir $(SMOKE_DB))
 	rm -f $(SMOKE_DB) $(SMOKE_DB)-wal $(SMOKE_DB)-shm
 	$(MAKE) $(ROWS) $(ROWS_V2) EPISODES=2 MAX_STEPS=30 WORKERS=1 DB=$(SMOKE_DB)
+	$(MAKE) $(ROWS_SCORE) SCORE_EPISODES=2 MAX_STEPS=30 WORKERS=1 DB=$(SMOKE_DB)
 	$(DT) report --db $(SMOKE_DB) --format markdown --all
 
 docs-table: install
