@@ -99,9 +99,13 @@ def horizon_figure(series: dict[str, list[dict[str, Any]]], teachers: list[dict[
     ax_t.set_ylim(0, 100)
     ax_s.set_title("score")
     ax_t.set_title("tetris share")
-    ax_s.legend(fontsize=7, loc="upper right")
+    # one legend under both panels, where it covers no line
+    handles, labels = ax_s.get_legend_handles_labels()
+    rows = -(-len(labels) // 2)
+    fig.set_size_inches(11.0, 4.4 + 0.22 * rows)
+    fig.legend(handles, labels, loc="lower center", ncol=2, fontsize=8, frameon=False)
     fig.suptitle("Does looking further ahead buy points?", fontsize=12)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0.0, (0.05 + 0.22 * rows) / (4.4 + 0.22 * rows) + 0.02, 1.0, 1.0))
     return fig
 
 
