@@ -84,7 +84,7 @@ def train_dqn_cmd(
     piece_emb: int = typer.Option(_M.piece_emb, help="Piece embedding size (c and n)."),
     hidden: int = typer.Option(_M.hidden, help="Hidden width of the value / dense MLP."),
     head: str = typer.Option(_M.head, help=f"Q head: {' or '.join(HEADS)}."),
-    demos: str | None = typer.Option(_D.demos, help="A teacher dataset (gen-data, format v2) "
+    demos: str | None = typer.Option(_D.demos, help="A teacher dataset (gen-data) "
                                      "whose steps are replayed beside the critic's own "
                                      "transitions; its sha256 is recorded."),
     demo_fraction: float = typer.Option(_D.demo_fraction, help="With --demos: the share of "

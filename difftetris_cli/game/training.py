@@ -89,7 +89,6 @@ class TrainGames:
         return out
 
 
-
 def demo_transitions(arrays: dict[str, np.ndarray], reward: str = "env",
                      source: str = "dataset") -> dict[str, np.ndarray]:
     """A teacher dataset's steps as critic transitions: the first placement of every window

@@ -193,9 +193,11 @@ def load_critic(path: str | os.PathLike, device: str | torch.device = "cpu") -> 
     try:
         train = json.loads(read_metadata(path, CHECKPOINT_KIND).get("train") or "{}")
     except json.JSONDecodeError:
+        train = None
+    if not isinstance(train, dict):
         raise CheckpointError(f"critic checkpoint {path} has unreadable training options "
-                              "in its metadata") from None
-    reward = train.get("reward", DEFAULT_CRITIC_REWARD) if isinstance(train, dict) else None
+                              "in its metadata")
+    reward = train.get("reward", DEFAULT_CRITIC_REWARD)
     if reward not in T.REWARDS:
         raise CheckpointError(f"critic checkpoint {path} was trained on an unknown reward "
                               f"{reward!r} (known: {', '.join(T.REWARDS)})")
@@ -213,7 +215,8 @@ class DQNCritic:
     values come back as CPU numpy).
     """
 
-    def __init__(self, net: QNetwork, reward: str = "shaped", gamma: float | None = None):
+    def __init__(self, net: QNetwork, reward: str = DEFAULT_CRITIC_REWARD,
+                 gamma: float | None = None):
         self.net = net.eval()
         self.reward = reward
         """The reward (``engine.REWARDS``) whose discounted return the Q-values estimate:

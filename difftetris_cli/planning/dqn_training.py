@@ -77,7 +77,7 @@ class DQNTrainConfig:
     model: DQNConfig = field(default_factory=DQNConfig)
     out: str | None = None
     demos: str | None = None
-    """A teacher dataset (``gen-data``, format v2) whose steps are replayed beside the
+    """A teacher dataset (``gen-data``) whose steps are replayed beside the
     critic's own transitions (``game.training.demo_transitions``); None: none."""
     demo_fraction: float = 0.25
     """With ``demos``: the share of every batch drawn from them."""

@@ -221,6 +221,12 @@ def test_a_loaded_critic_knows_the_reward_and_discount_it_was_trained_on(tmp_pat
     D.save_dqn(D.QNetwork(TINY_MODEL), path, train={"reward": "lines"})
     with pytest.raises(UserError, match="unknown reward 'lines'"):
         D.load_critic(path)
+    from safetensors.torch import load_file, save_file
+
+    meta = read_metadata(path, "dqn") | {"train": "[1]"}  # valid JSON, not options
+    save_file(load_file(str(path)), str(path), metadata=meta)
+    with pytest.raises(UserError, match="unreadable training options"):
+        D.load_critic(path)
     shipped = D.load_critic(weights.resolve("dqn", "dqn"))
     assert (shipped.reward, shipped.gamma) == ("shaped", 0.9)
 

@@ -18,9 +18,9 @@ the plan: its points plus the value of the board it leaves, ``game.score``), ``h
 (El-Tetris per-placement and board terms at the leaf, the same death penalty),
 ``dqn`` (the critic's value of the leaf, the paper's rule), ``hybrid`` (heuristic plus
 alpha times the z-scored critic over the alive candidates) and ``mpc`` (the plan's
-discounted rewards, in the critic's own training reward -- ``env``, the game's points,
-for a points critic; ``shaped`` for the shipped one -- plus gamma^L times the critic's
-value of the leaf).
+discounted rewards, in the reward the critic was trained on -- ``points`` for the shipped
+points critic, ``shaped`` for the shipped one -- plus gamma^L times the critic's value of
+the leaf).
 
 What is recorded (DESIGN §10): ``rollout_scores`` is the leaf score the heuristic-family
 reranks rank by (the heuristic's expectation; El-Tetris' under ``eltetris``), -inf for
