@@ -49,6 +49,7 @@ def play_episode(
                            else np.asarray(d.dqn_values, dtype="<f4").tobytes()),
             "regret": float(d.regret), "latency_ms": float(d.latency_ms),
             "lines": int(result.lines), "points": int(result.points),
+            "plan": None if d.plan is None else d.plan.to_json(),
         })
         if on_decision is not None:
             on_decision()

@@ -11,6 +11,7 @@ The plan-model planners are ``maskgit.planner.DiffusionPlanner`` and
 from __future__ import annotations
 
 import copy
+import json
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, fields
@@ -20,7 +21,14 @@ import numpy as np
 
 from ..errors import OptionError, UserError
 from ..game import engine as T
-from ..game.expert import DEFAULT_EXPERT_EVAL, expert_scores
+from ..game.expert import (
+    DEFAULT_EXPERT_EVAL,
+    eltetris_board_terms,
+    expert_scores,
+    placement_terms,
+    tetris_params,
+)
+from ..game.score import expectimax_values
 from .timing import NO_TIMER
 
 CONSTRAINTS = ("mask", "none")
@@ -98,6 +106,58 @@ class PlanState:
         return np.array([int(rng.integers(T.N_PIECES)) for _ in range(n)], dtype=np.int64)
 
 
+@dataclass(frozen=True)
+class Plan:
+    """The chosen plan of a decision: what the planner expected to play.
+
+    ``actions[h]`` is the action it planned for piece ``pieces[h]`` (h = 0: the real
+    current piece, h = 1: the real next piece, then the pieces it imagined), so
+    ``actions[0]`` is the decision's played action. ``-1`` marks a position past the end
+    of the imagined game (it topped out, or the piece after had no feasible action).
+    Stored in the ``decisions.plan`` column as ``to_json()`` (docs/replay.md)."""
+
+    actions: tuple[int, ...]
+    pieces: tuple[int, ...]
+
+    def __post_init__(self):
+        if len(self.actions) != len(self.pieces) or not self.actions:
+            raise ValueError(f"a plan needs one piece per action (got {len(self.actions)} "
+                             f"actions, {len(self.pieces)} pieces)")
+
+    def to_json(self) -> str:
+        """The column's text: ``{"actions":[...],"pieces":[...]}`` (compact JSON)."""
+        return json.dumps({"actions": [int(a) for a in self.actions],
+                           "pieces": [int(p) for p in self.pieces]}, separators=(",", ":"))
+
+    @classmethod
+    def from_json(cls, text: str | bytes | None) -> Plan | None:
+        """The plan of a ``decisions.plan`` value; None for NULL (older runs) or a value
+        that is not a plan."""
+        if text is None:
+            return None
+        try:
+            obj = json.loads(text)
+            return cls(tuple(int(a) for a in obj["actions"]),
+                       tuple(int(p) for p in obj["pieces"]))
+        except (TypeError, ValueError, KeyError):
+            return None
+
+
+def replayed_plan(rows: np.ndarray, actions: np.ndarray, pieces: np.ndarray) -> Plan:
+    """The plan ``actions (H,)`` for ``pieces (H,)`` (a piece beyond them, if given, is
+    the one after the plan), with -1 after the imagined game's end: the plan is played
+    once on ``rows`` by the engine and the positions after its game ended are -1. An
+    infeasible action (``--constraint none``) is kept: the plan stops there."""
+    actions = np.asarray(actions, dtype=np.int64).reshape(1, -1)
+    pieces = np.asarray(pieces, dtype=np.int64).reshape(-1)
+    H = actions.shape[1]
+    rep = T.replay_plans(np.asarray(rows, dtype=np.int32).reshape(1, T.ROWS), actions, pieces)
+    out = actions[0].copy()
+    if rep.dead[0]:
+        out[int(rep.placements[0]):] = -1
+    return Plan(tuple(int(a) for a in out), tuple(int(p) for p in pieces[:H]))
+
+
 @dataclass
 class Decision:
     """One planning step, exactly what a ``decisions`` row records."""
@@ -110,6 +170,8 @@ class Decision:
     dqn_values: np.ndarray | None
     regret: float
     latency_ms: float
+    plan: Plan | None = None
+    """The chosen plan (``plan.actions[0] == action``); None where a planner has none."""
 
 
 def decision_regret(rollout_scores: np.ndarray, chosen: int) -> float:
@@ -159,7 +221,37 @@ class ExpertPlanner:
             action=choice.action, chosen=choice.action, n_usable=int(feasible.sum()),
             masked_fraction=float(1.0 - feasible.mean()), rollout_scores=scores,
             dqn_values=None, regret=decision_regret(scores, choice.action), latency_ms=latency,
+            plan=expert_plan(state.rows, state.piece, state.next_piece, choice.action,
+                             self.evaluation, self.death_penalty),
         )
+
+
+def expert_plan(rows: np.ndarray, piece: int, next_piece: int, action: int, evaluation: str,
+                death_penalty: float) -> Plan:
+    """The expert's plan behind first action ``action``: it, then the placement of the
+    next piece its two-piece search valued best after it (ties to the lowest id; ``-1``
+    where the first placement ends the game). Under ``tetris`` with the expectimax ply,
+    the second placements are ranked by the ply over the plans of ``action`` alone.
+    Recorded after the decision's latency is measured: it never changes a choice."""
+    rows = np.asarray(rows, dtype=np.int32).reshape(1, T.ROWS)
+    r1, l1, over1, t1 = placement_terms(rows, np.array([piece]), np.array([action]))
+    second = -1
+    seconds = (np.flatnonzero(T.valid_mask_rows(r1, np.array([next_piece]))[0])
+               if not over1[0] else np.zeros(0, dtype=np.int64))
+    if seconds.size:
+        n2 = seconds.size
+        r2, l2, over2, t2 = placement_terms(np.repeat(r1, n2, axis=0), np.full(n2, next_piece),
+                                            seconds)
+        if evaluation == "heuristic":
+            v = T.heuristic_score_rows(r2, l1[0] + l2, over2, death_penalty)
+        elif evaluation == "eltetris":
+            v = t1[0] + t2 + eltetris_board_terms(r2) - death_penalty * over2
+        else:  # tetris: the teacher's evaluation of the two-placement plans (and its ply)
+            prefix = np.stack([np.full(n2, action), seconds], axis=1)
+            v = expectimax_values(rows, prefix, np.array([piece, next_piece]), over2,
+                                  death_penalty, tetris_params().expectimax_plans)
+        second = int(seconds[int(np.argmax(v))])
+    return Plan((int(action), second), (int(piece), int(next_piece)))
 
 
 @dataclass(frozen=True)
@@ -190,7 +282,7 @@ class Architecture:
     save: Callable[..., None]
     """``save(model, path, train_meta, dataset_sha256)``: an atomic, canonical checkpoint."""
     build_planner: Callable[..., Any]
-    """``build_planner(model, shared, options, critic=None, oracle_pieces=False)``: the
+    """``build_planner(model, shared, options, critic=None, oracle_pieces=False[, value])``: the
     planner (``shared``: the ``PlannerOptions`` fields as a dict; ``options``: an instance
     of ``options``)."""
     train: Callable[..., Any]
@@ -199,3 +291,7 @@ class Architecture:
     check_data: Callable[[dict, dict, str], None]
     """``check_data(arrays, meta, path)``: refuse, before any run is registered, a dataset
     that lacks what ``train`` needs (``game.dataset.DatasetError``)."""
+    value_reranks: tuple[str, ...] = ()
+    """The reranks (of ``reranks``) whose leaf is the learned value of the future
+    (``planning.value``): a run with one needs ``--value``, and ``build_planner`` gets
+    the loaded model as ``value=``."""

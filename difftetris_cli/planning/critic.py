@@ -28,7 +28,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..game import engine as T
-from .base import Decision, PlanState, decision_regret
+from .base import Decision, Plan, PlanState, decision_regret
 from .checkpoints import (
     CheckpointError,
     check_format,
@@ -303,4 +303,5 @@ class DQNPlanner:
             action=action, chosen=action, n_usable=int(feasible.size),
             masked_fraction=float(1.0 - feasible.size / T.N_ACTIONS), rollout_scores=rollout,
             dqn_values=dqn_values, regret=decision_regret(rollout, action), latency_ms=latency,
+            plan=Plan((action,), (int(state.piece),)),  # one placement, valued with c and n
         )

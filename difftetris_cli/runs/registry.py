@@ -62,7 +62,7 @@ CREATE TABLE IF NOT EXISTS decisions (
     action INTEGER NOT NULL, chosen INTEGER NOT NULL, n_usable INTEGER NOT NULL,
     masked_fraction REAL NOT NULL, rollout_scores BLOB NOT NULL, dqn_values BLOB,
     regret REAL NOT NULL, latency_ms REAL NOT NULL, lines INTEGER NOT NULL,
-    points INTEGER NOT NULL, PRIMARY KEY (run_id, episode, step)
+    points INTEGER NOT NULL, plan TEXT, PRIMARY KEY (run_id, episode, step)
 );
 CREATE TABLE IF NOT EXISTS metrics (
     run_id TEXT NOT NULL, step INTEGER NOT NULL, key TEXT NOT NULL, value REAL
@@ -74,8 +74,13 @@ OUR_TABLES = {"difftetris_meta", "runs", "artifacts", "episodes", "decisions", "
 DECISION_COLUMNS = (
     "run_id", "episode", "step", "piece", "next_piece", "board", "action", "chosen",
     "n_usable", "masked_fraction", "rollout_scores", "dqn_values", "regret", "latency_ms",
-    "lines", "points",
+    "lines", "points", "plan",
 )
+ADDED_DECISION_COLUMNS = {"plan": "TEXT"}
+"""Nullable ``decisions`` columns added after the first schema: a registry made before
+one existed gets it (NULL in its old rows) when a writer opens it (``Registry(create=True)``);
+readers take a row without it as NULL. ``plan`` is the chosen plan as compact JSON,
+``{"actions":[a0,...],"pieces":[p0,...]}`` (``planning.base.Plan``; docs/replay.md)."""
 
 
 def utc_now() -> str:
@@ -204,12 +209,21 @@ class Registry:
                 self._write(lambda: self.db.execute(
                     "INSERT OR IGNORE INTO difftetris_meta (key, value) "
                     "VALUES ('schema_version', ?)", [SCHEMA_VERSION]))
+                self._write(self._add_decision_columns)
         except sqlite3.DatabaseError as exc:
             conn.close()
             raise UserError(f"--db {self.path} is not a readable SQLite database ({exc})") from None
         except BaseException:
             conn.close()
             raise
+
+    def _add_decision_columns(self) -> None:
+        """Add the ``ADDED_DECISION_COLUMNS`` an older registry lacks (in the caller's
+        transaction, so two writers opening one old file add each column once)."""
+        have = {row[1] for row in self.db.execute("PRAGMA table_info(decisions)")}
+        for name, kind in ADDED_DECISION_COLUMNS.items():
+            if name not in have:
+                self.db.execute(f"ALTER TABLE decisions ADD COLUMN {name} {kind}")
 
     def _check_ours(self, names: set[str], create: bool) -> None:
         foreign = sorted(n for n in names - OUR_TABLES if not n.startswith("sqlite_"))

@@ -46,6 +46,7 @@ from ..base import (
     PlanState,
     check_horizon,
     decision_regret,
+    replayed_plan,
     zscore,
 )
 from ..critic import DEFAULT_CRITIC_REWARD, NO_MOVE_VALUE
@@ -131,7 +132,10 @@ class PlannerV2:
             n_usable=int(plans.usable.sum()), masked_fraction=plans.masked_fraction,
             rollout_scores=scores,
             dqn_values=None if critic_value is None else critic_value.astype(np.float32),
-            regret=decision_regret(scores, chosen), latency_ms=latency)
+            regret=decision_regret(scores, chosen), latency_ms=latency,
+            # the prefix, then the tail under future 0, for c, n and that future's pieces
+            plan=replayed_plan(state.rows, np.r_[max(action, 0), plans.actions[chosen, 1:]],
+                               np.r_[state.piece, state.next_piece, futures[0]][: self.H + 1]))
 
     # ------------------------------------------------------------------ scoring
     def _score(self, state: PlanState, plans, futures: np.ndarray

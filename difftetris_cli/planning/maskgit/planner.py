@@ -37,7 +37,7 @@ import numpy as np
 from ...errors import OptionError
 from ...game import engine as T
 from ...game import seeds
-from ..base import Decision, PlanState, check_horizon, decision_regret, zscore
+from ..base import Decision, PlanState, check_horizon, decision_regret, replayed_plan, zscore
 from ..timing import NO_TIMER, NullTimer, StageTimer
 from .inference import DenoiserRunner
 from .model import PlanDenoiser
@@ -248,4 +248,5 @@ class DiffusionPlanner:
             rollout_scores=rollout.astype(np.float32),
             dqn_values=None if dqn is None else dqn.astype(np.float32),
             regret=decision_regret(rollout.astype(np.float32), chosen), latency_ms=latency,
+            plan=replayed_plan(state.rows, cands.actions[chosen], cands.pieces[:self.H + 1]),
         )
