@@ -64,6 +64,9 @@ def eval_cmd(
     denoiser: str = typer.Option(_E.denoiser, help="Denoiser checkpoint: a shipped name (v1, "
                                  "v2) or a path (default: the shipped default)."),
     dqn: str = typer.Option(_E.dqn, help="Critic checkpoint: a path (default: the shipped one)."),
+    value: str = typer.Option(_E.value, help="causal (v2) only, --rerank value: the learned "
+                              "value of the future (a checkpoint of `difftetris "
+                              "train-value`): the plan's real points plus V at its end."),
     precision: str = typer.Option(_E.precision, help=f"maskgit (v1) only: "
                                   f"denoiser arithmetic ({_one_of(PRECISIONS)}): fp32 is the "
                                   "reference; bf16 is faster where the CPU has bf16 units and "
@@ -113,7 +116,7 @@ def eval_cmd(
     cfg = EvalConfig(planner=planner, episodes=episodes, seed=seed, max_steps=max_steps, K=K,
                      H=H, S=S, tau=tau, constraint=constraint, rerank=rerank, alpha=alpha,
                      death_penalty=death_penalty, oracle_pieces=oracle_pieces,
-                     expert_eval=expert_eval, denoiser=denoiser, dqn=dqn,
+                     expert_eval=expert_eval, denoiser=denoiser, dqn=dqn, value=value,
                      precision=precision, compile=compile, futures=futures, gamma=gamma, tail=tail,
                      label=label,
                      workers=workers, threads=threads, backend=backend, address=address,

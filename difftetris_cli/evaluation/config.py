@@ -49,7 +49,7 @@ hash (``device``: cuda and mps may change float results, so records are comparab
 within one device; docs/device.md)."""
 FROM_COMMAND_LINE = ("workers", "threads", "backend", "address", "device")
 """Execution options a resume takes from its own command line, not from the stored run."""
-LOCATION_ONLY = ("denoiser", "dqn")
+LOCATION_ONLY = ("denoiser", "dqn", "value")
 """Where the checkpoints are (a name or a path): kept for information, left out of the
 hash, where their sha256 stands for them."""
 DERIVED = ("arch",)
@@ -61,7 +61,8 @@ LIMITS = {"episodes": 1_000_000, "max_steps": 10_000_000, "K": 65_536, "H": 64,
           "workers": 1024, "threads": 1024}
 """Upper bounds of the integer options (far above any sensible run; they keep a typo from
 allocating the machine away)."""
-RESUME_KEEPS = ("denoiser_sha256", "dqn_sha256", "dataset_sha256", "arch", "teacher_sha256")
+RESUME_KEEPS = ("denoiser_sha256", "dqn_sha256", "dataset_sha256", "arch", "teacher_sha256",
+                "value_sha256")
 """Config entries no command-line option sets (never reported as ignored on resume)."""
 
 
@@ -93,6 +94,9 @@ class EvalConfig(PlannerOptions, ArchitectureOptions):
     """The sha256 of the ``tetris`` evaluation's weights file where the run plays by it
     (``--expert-eval tetris``, ``--rerank score``): the weights change play as a checkpoint
     does."""
+    value: str | None = None
+    """``--rerank value``: the learned value of the future (a path; ``train-value``)."""
+    value_sha256: str | None = None
     label: str | None = None
     workers: int = 1
     threads: int = 1
@@ -109,8 +113,9 @@ class EvalConfig(PlannerOptions, ArchitectureOptions):
         d = self.to_dict()
         for k in EXECUTION_ONLY + LOCATION_ONLY + DERIVED:
             d.pop(k, None)
-        if d.get("teacher_sha256") is None:  # runs that use no tuned weights hash as before
-            d.pop("teacher_sha256", None)
+        for key in ("teacher_sha256", "value_sha256"):  # runs without one hash as before
+            if d.get(key) is None:
+                d.pop(key, None)
         return d
 
     @classmethod
@@ -181,8 +186,21 @@ def resolve_checkpoints(cfg: EvalConfig) -> None:
         cfg.arch = arch.name
         cfg.denoiser_sha256 = sha256_file(path)
         cfg.dataset_sha256 = meta.get("dataset_sha256") or None
+        needs_value = cfg.rerank in arch.value_reranks
     else:
         cfg.denoiser, cfg.denoiser_sha256, cfg.arch = None, None, None
+        needs_value = False
+    if needs_value:
+        if not cfg.value:
+            raise OptionError("value", f"is needed by --rerank {cfg.rerank}: pass a value "
+                                       "model (train one with `difftetris train-value`)")
+        path = checkpoint_path(cfg.value, "value")
+        read_metadata(path, "value")
+        cfg.value_sha256 = sha256_file(path)
+    elif cfg.value is not None:
+        raise OptionError("value", f"goes with --rerank value (got --rerank {cfg.rerank})")
+    else:
+        cfg.value_sha256 = None
     cfg.teacher_sha256 = teacher_weights_sha256(cfg)
     if needs_dqn:
         cfg.dqn = cfg.dqn or weights.DEFAULT_DQN
@@ -241,7 +259,7 @@ def _resume_checkpoint(run_id: str, kind: str, recorded: str, digest: str | None
              f"shipped {same} ({checkpoint_path(same, kind)}), which has the same sha256 "
              f"{short}")
         return same
-    flag = "--denoiser" if kind == "denoiser" else "--dqn"
+    flag = f"--{kind}"
     raise UserError(f"{what} checkpoint {recorded} used by run {run_id} no longer exists; "
                     f"pass {flag} PATH to a copy with sha256 {short}")
 
@@ -251,7 +269,7 @@ def _ignored_options(given: EvalConfig, stored: EvalConfig) -> list[str]:
     default = EvalConfig()
     out = []
     for f in fields(EvalConfig):
-        if f.name in (*FROM_COMMAND_LINE, "denoiser", "dqn") or f.name in RESUME_KEEPS:
+        if f.name in (*FROM_COMMAND_LINE, *LOCATION_ONLY) or f.name in RESUME_KEEPS:
             continue
         value = getattr(given, f.name)
         if value != getattr(default, f.name) and value != getattr(stored, f.name):
@@ -283,6 +301,9 @@ def resume_config(registry: Registry, run_id: str, given: EvalConfig) -> EvalCon
     if needs_dqn:
         stored.dqn = _resume_checkpoint(run_id, "dqn", stored.dqn or "", stored.dqn_sha256,
                                         given.dqn)
+    if stored.value_sha256 is not None:
+        stored.value = _resume_checkpoint(run_id, "value", stored.value or "",
+                                          stored.value_sha256, given.value)
     ignored = _ignored_options(given, stored)
     if ignored:
         warn(f"--resume continues run {run_id} with its recorded options; ignoring "
@@ -317,8 +338,13 @@ def build_planner(cfg: EvalConfig):
                         f"was recorded with a {cfg.arch} model")
     check_options(arch, cfg, cfg.denoiser)
     model = arch.load(path).to(device)
+    extra: dict[str, Any] = {}
+    if cfg.rerank in arch.value_reranks:  # the learned value of the future, at the leaf
+        from ..planning.value.model import load_value
+
+        extra["value"] = load_value(checkpoint_path(cfg.value, "value"), device)
     planner = arch.build_planner(model, cfg.planner_options(), options_for(arch, cfg),
-                                 critic=critic, oracle_pieces=cfg.oracle_pieces)
+                                 critic=critic, oracle_pieces=cfg.oracle_pieces, **extra)
     if not isinstance(planner, Planner):  # a new architecture's planner must fit the loop
         raise PlanningError(f"the {arch.name} architecture built a {type(planner).__name__}, "
                             "which lacks the Planner protocol (planning.base.Planner)")
@@ -354,6 +380,8 @@ def eval_command(cfg: EvalConfig) -> str:
         skip.add("expert_eval")
     if cfg.planner != "dqn" and not (diffusion and cfg.rerank in CRITIC_RERANKS):
         skip.add("dqn")
+    if cfg.value_sha256 is None and cfg.value is None:
+        skip.add("value")
     keep = set(COMMAND_ALWAYS) | (set(COMMAND_DIFFUSION) | own if diffusion else set())
     if cfg.planner == "expert":
         keep.add("expert_eval")

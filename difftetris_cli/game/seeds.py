@@ -34,11 +34,14 @@ DQN_TRAINING = 0xD0
 """``dqn_training.train_dqn``: exploration and replay sampling of the critic's training."""
 TEACHER_TUNING = 0xCE7
 """``benchmarks/tune_teacher.py``: the cross-entropy search over the expert's weights."""
+VALUE_SPLIT = 0x7A1
+"""``planning.value.training.split_games``: which recorded games are held out."""
 
 SALTS: dict[str, int] = {
     "PIECES": PIECES, "MASKGIT_PLANNER": MASKGIT_PLANNER, "CAUSAL_PLANNER": CAUSAL_PLANNER,
     "SEQUENTIAL_REFERENCE": SEQUENTIAL_REFERENCE, "REALISTIC_STATES": REALISTIC_STATES,
     "BENCH_TOKENS": BENCH_TOKENS, "DENOISER_SPLIT": DENOISER_SPLIT,
     "DQN_TRAINING": DQN_TRAINING, "TEACHER_TUNING": TEACHER_TUNING,
+    "VALUE_SPLIT": VALUE_SPLIT,
 }
 """Every salt by name (each distinct)."""

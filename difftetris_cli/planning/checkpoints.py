@@ -23,11 +23,13 @@ from torch import nn
 
 from .base import PlanningError
 
-KIND_TITLES = {"denoiser": "DiffTetris denoiser", "dqn": "DQN critic"}
+KIND_TITLES = {"denoiser": "DiffTetris denoiser", "dqn": "DQN critic",
+               "value": "DiffTetris value model"}
 """How a refusal names the kind of checkpoint that was expected."""
 HINTS = {"denoiser": "train one with `difftetris train-denoiser` or pass --denoiser PATH",
-         "dqn": "train one with `difftetris train-dqn` or pass --dqn PATH"}
-WHAT = {"denoiser": "denoiser", "dqn": "critic"}
+         "dqn": "train one with `difftetris train-dqn` or pass --dqn PATH",
+         "value": "train one with `difftetris train-value` or pass --value PATH"}
+WHAT = {"denoiser": "denoiser", "dqn": "critic", "value": "value model"}
 """How messages name a checkpoint of each kind."""
 
 C = TypeVar("C")

@@ -27,17 +27,20 @@ BENCH_DENOISER = "v1"
 """``bench``'s default: the paper's denoiser, whose speed grid docs/reproduction.md §5
 tracks (``--denoiser v2`` times v2)."""
 DEFAULT_DQN = "dqn"
+VALUES: dict[str, Path] = {}
+"""Shipped value models (``--value NAME``; ``--rerank value``), by name: none ships yet,
+a path is always accepted."""
 
 
 def _table(kind: str) -> dict[str, Path]:
-    return DENOISERS if kind == "denoiser" else CRITICS
+    return {"denoiser": DENOISERS, "value": VALUES}.get(kind, CRITICS)
 
 
 def resolve(name_or_path: str | None, kind: str) -> str:
     """The file of a shipped name (or the default when None), else the path itself."""
     table = _table(kind)
     if name_or_path is None:
-        name_or_path = DEFAULT_DENOISER if kind == "denoiser" else DEFAULT_DQN
+        name_or_path = {"denoiser": DEFAULT_DENOISER, "dqn": DEFAULT_DQN}.get(kind, "")
     if name_or_path in table:
         return str(table[name_or_path])
     return str(name_or_path)

@@ -14,7 +14,7 @@ from difftetris_cli.planning.maskgit.planner import DiffusionPlanner
 PINNED = {
     "PIECES": 0x7E7, "MASKGIT_PLANNER": 1, "CAUSAL_PLANNER": 2, "SEQUENTIAL_REFERENCE": 0x5E9,
     "REALISTIC_STATES": 0xBE7C, "BENCH_TOKENS": 0xF10, "DENOISER_SPLIT": 17,
-    "DQN_TRAINING": 0xD0, "TEACHER_TUNING": 0xCE7,
+    "DQN_TRAINING": 0xD0, "TEACHER_TUNING": 0xCE7, "VALUE_SPLIT": 0x7A1,
 }
 
 

@@ -23,6 +23,7 @@ from .spec import (
     MAX_FUTURES,
     RERANKS,
     TAILS,
+    VALUE_RERANKS,
 )
 
 
@@ -56,12 +57,12 @@ def _save(model: Any, path: str, train: dict[str, Any], dataset_sha256: str | No
 
 
 def _build(model: Any, shared: dict[str, Any], options: CausalOptions, critic: Any = None,
-           oracle_pieces: bool = False) -> Any:
+           oracle_pieces: bool = False, value: Any = None) -> Any:
     from .planner import PlannerV2
 
     return PlannerV2(model, oracle_pieces=oracle_pieces, critic=critic,
                      futures=options.futures, gamma=options.gamma, tail=options.tail,
-                     **shared)
+                     value=value, **shared)
 
 
 def _train(*args: Any, **kwargs: Any) -> Any:
@@ -88,4 +89,4 @@ CAUSAL = Architecture(
     shipped="v2", checkpoint_format=CHECKPOINT_FORMAT, model_config=_model_config,
     options=CausalOptions, reranks=RERANKS, capabilities=frozenset(),
     load=_load, save=_save, build_planner=_build, train=_train,
-    check_data=_check_data)
+    check_data=_check_data, value_reranks=VALUE_RERANKS)

@@ -60,6 +60,7 @@ from .spec import (
     DEFAULT_TAIL,
     RERANKS,
     TAILS,
+    VALUE_RERANKS,
 )
 
 V2_RERANKS = RERANKS
@@ -72,13 +73,17 @@ class PlannerV2:
                  constraint: str = "mask", rerank: str = "heuristic", alpha: float = 0.05,
                  death_penalty: float = T.DEFAULT_DEATH_PENALTY, oracle_pieces: bool = False,
                  critic=None, futures: int = DEFAULT_FUTURES, gamma: float = DEFAULT_GAMMA,
-                 critic_reward: str | None = None, tail: str = DEFAULT_TAIL):
+                 critic_reward: str | None = None, tail: str = DEFAULT_TAIL, value=None):
         check_horizon(H, model.cfg.horizon)
         if rerank not in V2_RERANKS:
             raise OptionError("rerank", f"must be one of {', '.join(V2_RERANKS)} "
                                         f"(got {rerank!r})")
         if rerank in CRITIC_RERANKS and critic is None:
             raise OptionError("rerank", f"{rerank} needs a critic checkpoint")
+        if rerank in VALUE_RERANKS and value is None:
+            raise OptionError("rerank", f"{rerank} needs a value model (--value)")
+        self.value = value if rerank in VALUE_RERANKS else None
+        """``--rerank value``: the learned value of the future (``planning.value``)."""
         self.model = model.eval()
         self.K, self.H, self.tau = K, H, tau
         self.constraint, self.rerank_mode, self.alpha = constraint, rerank, alpha
@@ -141,6 +146,8 @@ class PlannerV2:
     def _score(self, state: PlanState, plans, futures: np.ndarray
                ) -> tuple[np.ndarray, np.ndarray | None]:
         """``(rollout (K,), critic value (K,) or None)``, both -inf where unusable."""
+        if self.value is not None:
+            return self._score_value(state, plans, futures), None
         if self.tail == "leaf":
             return self._score_leaf(state, plans, futures)
         return self._score_survival(state, plans, futures)
@@ -228,6 +235,39 @@ class PlannerV2:
             per_c = v.reshape(K, M)
         return rollout, np.where(usable, per_c.mean(axis=1), -np.inf)
 
+    def _score_value(self, state: PlanState, plans, futures: np.ndarray) -> np.ndarray:
+        """``--rerank value``: the real points along the plan, then the learned value of
+        the future at its end, both in the game's points; -inf where unusable.
+
+        With no tail (H <= 2) the known prefix's points plus V at its board, in
+        expectation over the 7 pieces that may come next (each one enumerated, the one
+        after it too: V's mean over n; a piece with no feasible placement is the death).
+        With a tail, per imagined future: the points of the prefix and of the model's
+        tail under that future, plus V at the leaf with that future's two pieces after
+        the plan; the mean over the futures. A plan whose imagined game ends keeps the
+        points it made and pays the death penalty: death forfeits the rest."""
+        K, M = self.K, plans.leaf_rows.shape[1]
+        if self.H <= 2:
+            L = self.H
+            known = np.array([state.piece, state.next_piece][:L])
+            r = replay(state.rows, plans.actions[:, :L], known, 1.0, None)
+            pairs = self.value.pair_values(r.rows)  # (K, 7, 7): V(b, c, n)
+            blocked = ~np.stack([T.valid_mask_rows(r.rows, np.full(K, p)).any(axis=1)
+                                 for p in range(T.N_PIECES)], axis=1)  # (K, 7)
+            ahead = np.where(blocked, -self.death_penalty, pairs.mean(axis=2)).mean(axis=1)
+            dead = r.dead | plans.prefix_dead
+            value = r.points + np.where(dead, -self.death_penalty, ahead)
+            return np.where(plans.usable & r.usable, value, -np.inf)
+        seq = np.concatenate([np.full((M, 1), state.piece), np.full((M, 1), state.next_piece),
+                              futures], axis=1)  # (M, H + 2): the plan's pieces, two after
+        pieces = np.repeat(seq[None, :, : self.H + 1], K, axis=0).reshape(K * M, -1)
+        r = replay(state.rows, plans.future_actions.reshape(K * M, self.H), pieces, 1.0, None)
+        after = np.tile(seq[:, self.H:self.H + 2], (K, 1))  # (K*M, 2)
+        v = self.value.values(r.rows, after[:, 0], after[:, 1])
+        per = r.points + np.where(r.dead, -self.death_penalty, v)
+        per = np.where(r.usable, per, -np.inf).reshape(K, M)
+        return np.where(plans.usable, per.mean(axis=1), -np.inf)
+
     def _death_cost(self) -> float:
         """What an imagined death costs under ``score``: the teacher's, plus the penalty."""
         return tetris_params().death + self.death_penalty
@@ -235,7 +275,7 @@ class PlannerV2:
     def _choose(self, rollout: np.ndarray, critic: np.ndarray | None, plans) -> int:
         """k* = argmax of the rerank value over usable candidates, ties to the lowest index."""
         mode = self.rerank_mode
-        if mode in ("heuristic", "eltetris", "score"):
+        if mode in ("heuristic", "eltetris", "score", "value"):
             return int(np.argmax(rollout))
         alive = plans.usable & ~plans.leaf_dead.all(axis=1)
         if mode in ("dqn", "mpc"):

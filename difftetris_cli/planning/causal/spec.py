@@ -6,9 +6,13 @@ ARCH_NAME = "causal"
 """The architecture's name in the table (``planning.architectures``) and in its files."""
 CHECKPOINT_FORMAT = "difftetris-denoiser-v2"
 """The ``format`` entry of a causal checkpoint (the maskgit loader refuses it)."""
-RERANKS = ("heuristic", "dqn", "hybrid", "eltetris", "mpc", "score")
-"""Its reranks: DESIGN §6's three, El-Tetris' evaluation at the leaf, the MPC value, and
-the score-seeking teacher's evaluation of the plan (its points and the board it leaves)."""
+RERANKS = ("heuristic", "dqn", "hybrid", "eltetris", "mpc", "score", "value")
+"""Its reranks: DESIGN §6's three, El-Tetris' evaluation at the leaf, the MPC value, the
+score-seeking teacher's evaluation of the plan (its points and the board it leaves), and
+the plan's real points plus the learned value of the future at its end (``--value``)."""
+VALUE_RERANKS = ("value",)
+"""The reranks whose leaf is the learned value of the future (``planning.value``): they
+need ``--value``."""
 TAILS = ("survival", "leaf", "expectimax")
 """How the imagined tail enters a candidate's value. ``survival`` (the default): the value
 is the known prefix's leaf score minus the death penalty times the share of futures in
