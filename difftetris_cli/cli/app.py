@@ -40,12 +40,14 @@ DEVICE_HELP = (f"Torch device of the networks ({', '.join(DEVICES)}; auto: cuda,
 """``--device`` of eval, bench, train-denoiser and train-dqn (choices: ``DEVICES``)."""
 
 
-def _check_out_path(out: str) -> Path:
+def _check_out_path(out: str, option: str = "--out") -> Path:
+    """``out`` as a path to write, or a one-line error naming ``option`` (the flag the user
+    gave it with: ``--out``, ``--gif``, ``--html``) when it is a folder or lies in none."""
     p = Path(out)
     if p.is_dir():
-        raise UserError(f"--out {p} is a directory; give a file path")
+        raise UserError(f"{option} {p} is a directory; give a file path")
     if not p.parent.exists():
-        raise UserError(f"--out {p}: folder {p.parent} does not exist (create it first)")
+        raise UserError(f"{option} {p}: folder {p.parent} does not exist (create it first)")
     return p
 
 

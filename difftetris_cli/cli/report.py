@@ -302,9 +302,9 @@ def show_cmd(
         raise UserError(f"--top must be >= 0 (got {top})")
     if gif is not None and html is not None:
         raise UserError("give one of --gif and --html")
-    for out_path in (gif, html):
+    for option, out_path in (("--gif", gif), ("--html", html)):
         if out_path is not None:
-            _check_out_path(out_path)
+            _check_out_path(out_path, option)
     with _open(db) as registry:
         from ..analysis.table import episode_row as read_episode_row
 
