@@ -356,10 +356,23 @@ class Registry:
     # ------------------------------------------------------------------ artifacts / metrics
     def add_artifact(self, path: str | os.PathLike, kind: str, run_id: str | None,
                      meta: dict[str, Any] | None = None) -> str:
+        """Record the file at ``path`` as an artifact of ``run_id``; its sha256.
+
+        Idempotent per (run, path, sha256): recording the same bytes at the same place for
+        the same run again (a retried or repeated call) adds no second row. Another run that
+        writes the path (``make`` remaking a dataset) is another row, with its own bytes."""
         digest = sha256_file(path)
         row = {"path": str(Path(path).resolve()), "sha256": digest, "kind": kind,
                "run_id": run_id, "meta": canonical_json(meta or {}), "created_at": utc_now()}
-        self._write(lambda: self.db["artifacts"].insert(row))
+
+        def record() -> None:
+            seen = self.db.execute(
+                "SELECT 1 FROM artifacts WHERE run_id IS ? AND path = ? AND sha256 = ?",
+                [run_id, row["path"], digest]).fetchone()
+            if seen is None:
+                self.db["artifacts"].insert(row)
+
+        self._write(record)
         return digest
 
     def add_metrics(self, run_id: str, step: int, values: dict[str, float]) -> None:
