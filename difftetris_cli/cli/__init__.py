@@ -7,6 +7,7 @@ from . import (  # noqa: F401  (registers commands)
     compare,
     data,
     eval,
+    improve,
     report,
     train,
     train_dqn,

@@ -1,0 +1,46 @@
+"""``difftetris improve``: round 0 plays the base planner, round r fits V on the earlier
+rounds' games and plays ``--rerank value`` with it; every round is recorded."""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+
+from helpers import run_cli
+
+from difftetris_cli.weights import file_sha256
+
+
+def _improve(tmp_path, rounds: int):
+    return ["improve", "--rounds", rounds, "--denoiser", "tetris", "--K", "6", "--H", "3",
+            "--episodes", "2", "--max-steps", "25", "--seed", "5", "--steps", "5",
+            "--epochs", "1", "--hidden", "8", "--db", tmp_path / "r.db",
+            "--out-dir", tmp_path / "vals"]
+
+
+def test_two_rounds_record_their_runs_values_and_sources(tmp_path, capsys):
+    code, out, err = run_cli(_improve(tmp_path, 2), capsys)
+    assert code == 0, err
+    rounds = [json.loads(line) for line in out.strip().splitlines()]
+    assert [r["round"] for r in rounds] == [0, 1]
+    assert rounds[0]["value"] is None and rounds[1]["value"] is not None
+    conn = sqlite3.connect(tmp_path / "r.db")
+    labels = dict(conn.execute("SELECT label, config FROM runs WHERE command = 'eval'"))
+    c0, c1 = json.loads(labels["improve round 0"]), json.loads(labels["improve round 1"])
+    assert (c0["rerank"], c0["tail"], c0["H"]) == ("score", "expectimax", 2)
+    assert (c1["rerank"], c1["H"]) == ("value", 3)
+    assert c1["value_sha256"] == file_sha256(rounds[1]["value"])
+    # the value of round 1 learned from round 0's games, named by run id and digest
+    meta = json.loads((tmp_path / "vals" / "improve_value_r1.json").read_text())
+    assert [s["run_id"] for s in meta["sources"]] == [rounds[0]["run_id"]]
+    improve_runs = [json.loads(c) for (c,) in conn.execute(
+        "SELECT config FROM runs WHERE command = 'improve' ORDER BY started_at")]
+    assert [r["round"] for r in improve_runs] == [0, 1]
+    assert improve_runs[1]["value_sha256"] == c1["value_sha256"]
+    assert improve_runs[1]["train_run"] is not None
+    # a third call continues with round 2, trained on rounds 0 and 1
+    code, out, err = run_cli(_improve(tmp_path, 1), capsys)
+    assert code == 0, err
+    assert json.loads(out)["round"] == 2
+    meta = json.loads((tmp_path / "vals" / "improve_value_r2.json").read_text())
+    assert len(meta["sources"]) == 2
