@@ -8,19 +8,14 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Any
 
-import numpy as np
 import typer
 
 from ..analysis.figures import GIF_FPS, GIF_MAX_FRAMES
 from ..analysis.formats import FORMATS
+from ..analysis.show import SHOW_TOP
 from ..errors import UserError
-from ..game import engine as T
 from .app import DEFAULT_DB, _check_out_path, _choice, app
-
-SHOW_TOP = 5
-"""Candidates ``show`` lists (by rollout score) unless ``--top`` says otherwise."""
 
 READ_DB_HELP = "Run registry (SQLite) to read."
 FORMAT_HELP = "Output format: markdown, csv, latex or json."
@@ -103,11 +98,7 @@ def report_cmd(
             fig_dir = Path(figures)
             if fig_dir.exists() and not fig_dir.is_dir():
                 raise UserError(f"--figures {fig_dir} is a file; give a folder")
-            from ..analysis.score_figures import HORIZON_FIGURE, write_horizon_figure
-
-            written = write_figures(registry, runs, fig_dir)
-            horizon = write_horizon_figure(registry, runs, fig_dir / HORIZON_FIGURE)
-            for path in [*written, *([horizon] if horizon else [])]:
+            for path in write_figures(registry, runs, fig_dir):
                 typer.echo(f"wrote {path}", err=True)
     _emit(FM.format_table(rows, format, compare_paper=compare_paper), out)
 
@@ -158,122 +149,6 @@ def regret_cmd(
 
 
 # ============================================================================ show
-def load_episode(registry, run_id: str, episode: int) -> tuple[dict[str, Any], list[dict]]:
-    """The eval run's row and the episode's decision rows (step order), or a UserError."""
-    from ..analysis.table import decision_rows, get_eval_run, recorded_episodes
-
-    run = get_eval_run(registry, run_id)
-    decisions = decision_rows(registry, run_id, episode)
-    if not decisions:
-        recorded = recorded_episodes(registry, run_id)
-        span = f"{recorded[0]}..{recorded[-1]}" if recorded else "none"
-        raise UserError(f"episode {episode} is not recorded for run {run_id} "
-                        f"(recorded episodes: {span})")
-    return run, decisions
-
-
-def _piece_shape(piece: int) -> list[str]:
-    shape = T.ROTATIONS[piece][0]
-    return ["".join("██" if c else "  " for c in row) for row in shape]
-
-
-def render_decision(run: dict[str, Any], episode_row: dict[str, Any] | None,
-                    decisions: list[dict], index: int, top: int = SHOW_TOP):
-    """A Rich renderable of decision ``decisions[index]``."""
-    import json
-
-    from rich.console import Group
-    from rich.panel import Panel
-    from rich.table import Table
-    from rich.text import Text
-
-    from ..analysis.statistics import decode_scores
-    from ..game.engine import action_text, placement
-
-    d = decisions[index]
-    board = T.unpack_board_bytes(d["board"])
-    piece, nxt, action = int(d["piece"]), int(d["next_piece"]), int(d["action"])
-    sim = placement(board, piece, action)
-
-    grid = Text()
-    cleared = set(sim.get("cleared", []))
-    for y in range(T.ROWS):
-        grid.append("│", style="grey50")
-        for x in range(T.COLS):
-            if sim["feasible"] and sim["cells"][y, x]:
-                grid.append("▓▓", style="bold black on yellow")
-            elif board[y, x]:
-                grid.append("██", style="grey70")
-            else:
-                grid.append(" ·", style="grey35")
-        grid.append("│", style="grey50")
-        grid.append(" ◀" if y in cleared else "  ", style="bold green")
-        grid.append("\n")
-    grid.append("└" + "──" * T.COLS + "┘", style="grey50")
-
-    cfg = json.loads(run["config"] or "{}")
-    info = Table.grid(padding=(0, 1))
-    info.add_column(style="bold")
-    info.add_column()
-    info.add_row("run", run["run_id"])
-    info.add_row("label", run["label"] or "(none)")
-    info.add_row("decision", f"episode {d['episode']}, step {d['step']} "
-                 f"({index + 1}/{len(decisions)})")
-    if episode_row is not None:
-        info.add_row("episode", f"score {episode_row['score']}, {episode_row['steps']} steps, "
-                     f"{episode_row['termination']}")
-    info.add_row("piece", f"{T.PIECE_NAMES[piece]}    next {T.PIECE_NAMES[nxt]}")
-    shapes = Text()
-    cur_shape, next_shape = _piece_shape(piece), _piece_shape(nxt)
-    for i in range(max(len(cur_shape), len(next_shape))):
-        a = cur_shape[i] if i < len(cur_shape) else ""
-        b = next_shape[i] if i < len(next_shape) else ""
-        shapes.append(f"{a:<10}", style="yellow")
-        shapes.append(f"{b}\n", style="cyan")
-    info.add_row("", shapes)
-    if sim["feasible"]:
-        played = f"{action} ({action_text(action)}), highlighted ▓▓"
-        played += f"; {sim['lines']} line(s) (◀), {d['points']} points"
-    else:
-        played = f"{action} ({action_text(action)}): infeasible, the planner failed to act"
-    info.add_row("action", played)
-    k = len(d["rollout_scores"]) // 4
-    info.add_row("candidates", f"K={k}, usable {d['n_usable']}")
-    info.add_row("masked", f"{100 * d['masked_fraction']:.1f}% of logits per step")
-    info.add_row("latency", f"{d['latency_ms']:.1f} ms")
-    info.add_row("regret", f"{d['regret']:.4g}")
-
-    rollout = decode_scores([d["rollout_scores"]])[0]
-    critic = decode_scores([d["dqn_values"]])[0] if d["dqn_values"] is not None else None
-    chosen = int(d["chosen"])
-    finite = np.flatnonzero(np.isfinite(rollout))
-    ranked = list(finite[np.argsort(-rollout[finite], kind="stable")][:top])
-    if 0 <= chosen < k and chosen not in ranked:
-        ranked.append(chosen)
-    is_expert = cfg.get("planner") == "expert"
-    cands = Table(title=f"top {len(ranked)} candidates by rollout score", title_justify="left")
-    cands.add_column("k", justify="right")
-    if is_expert:
-        cands.add_column("action")
-    cands.add_column("rollout", justify="right")
-    cands.add_column("critic", justify="right")
-    cands.add_column("")
-    best = ranked[0] if ranked else None
-    for c in ranked:
-        mark = " ".join(m for m, on in (("chosen", c == chosen), ("best", c == best)) if on)
-        cells = [str(c)]
-        if is_expert:
-            cells.append(action_text(int(c)))
-        cells.append(f"{rollout[c]:.3f}")
-        cells.append("—" if critic is None or not np.isfinite(critic[c]) else f"{critic[c]:.3f}")
-        cells.append(mark)
-        cands.add_row(*cells, style="bold" if c == chosen else None)
-
-    layout = Table.grid(padding=(0, 3))
-    layout.add_row(grid, info)
-    return Panel(Group(layout, cands), title="difftetris show", expand=False)
-
-
 @app.command("show")
 def show_cmd(
     run_id: str = typer.Argument(..., help="Eval run id (see `difftetris report --all`)."),
@@ -305,19 +180,13 @@ def show_cmd(
     for option, out_path in (("--gif", gif), ("--html", html)):
         if out_path is not None:
             _check_out_path(out_path, option)
-    with _open(db) as registry:
-        from ..analysis.table import episode_row as read_episode_row
+    from ..analysis.show import load_episode, render_decision, step_index
+    from ..analysis.table import episode_row as read_episode_row
 
+    with _open(db) as registry:
         run, decisions = load_episode(registry, run_id, episode)
         episode_row = read_episode_row(registry, run_id, episode)
-    steps = [int(d["step"]) for d in decisions]
-    if step is None:
-        index = 0
-    elif step in steps:
-        index = steps.index(step)
-    else:
-        raise UserError(f"step {step} is not recorded for episode {episode} of run {run_id} "
-                        f"(recorded steps: {steps[0]}..{steps[-1]})")
+    index = step_index(decisions, step, run_id, episode)
     if html is not None:
         from ..analysis.replay import write_replay
 
@@ -326,13 +195,11 @@ def show_cmd(
                    f"episode {episode}; open it in a browser)", err=True)
         return
     if gif is not None:
-        from ..analysis.figures import episode_gif
+        from ..analysis.figures import write_episode_gif
 
-        start_score = sum(int(d["points"]) for d in decisions[:index])
-        frames = episode_gif(decisions[index:index + max_frames], gif, fps=fps,
-                             title=run["label"] or run_id, start_score=start_score)
-        typer.echo(f"wrote {gif} ({frames} frames, episode {episode}, "
-                   f"steps {steps[index]}..{steps[min(len(steps), index + max_frames) - 1]})",
+        frames, first, last = write_episode_gif(gif, run, decisions, start=index,
+                                                max_frames=max_frames, fps=fps)
+        typer.echo(f"wrote {gif} ({frames} frames, episode {episode}, steps {first}..{last})",
                    err=True)
         return
     from rich.console import Console

@@ -1,5 +1,5 @@
-"""Figures for planners that play for the score (DESIGN §11): does a longer horizon buy
-points, and how many of the lines come in tetrises?
+"""``score_horizon.png``, for planners that play for the score (DESIGN §11): does a longer
+horizon buy points, and how many of the lines come in tetrises?
 
 ``horizon_figure`` draws, for every series of diffusion runs that differ only in H (the
 same checkpoint, rerank, futures, tail, K, seed and cap, and the same critic and discount
@@ -16,8 +16,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from ..runs.registry import Registry
-from .figures import _blank_figure, _save, arch_name, figure_rows, run_arch, run_config
+from ...runs.registry import Registry
+from .common import ReportFigure, arch_name, blank_figure, figure_rows, run_arch, run_config, save
 
 HORIZON_FIGURE = "score_horizon.png"
 SERIES_KEYS = ("denoiser", "rerank", "futures", "tail", "K", "constraint", "seed", "max_steps",
@@ -34,10 +34,12 @@ def _series_name(cfg: dict[str, Any], arch: str | None) -> str:
             f" tail {cfg.get('tail')}, K={cfg.get('K')}{extra}")
 
 
-def horizon_series(registry: Registry, runs: Sequence[dict[str, Any]]
+def horizon_series(registry: Registry, runs: Sequence[dict[str, Any]],
+                   rows: Sequence[dict[str, Any]] | None = None
                    ) -> tuple[dict[str, list[dict[str, Any]]], list[dict[str, Any]]]:
-    """``(series name -> rows sorted by H, teacher rows)``; a series needs two horizons."""
-    rows = figure_rows(registry, runs)
+    """``(series name -> rows sorted by H, teacher rows)``; a series needs two horizons.
+    ``rows`` are the runs' ``figure_rows`` when the caller has them (copied, not changed)."""
+    rows = [dict(r) for r in rows] if rows is not None else figure_rows(registry, runs)
     groups: dict[tuple, list[dict[str, Any]]] = defaultdict(list)
     names: dict[tuple, str] = {}
     teachers = []
@@ -70,7 +72,7 @@ def horizon_series(registry: Registry, runs: Sequence[dict[str, Any]]
 
 def horizon_figure(series: dict[str, list[dict[str, Any]]], teachers: list[dict[str, Any]]):
     """The figure object (two panels: score with CI, tetris share; against H)."""
-    fig = _blank_figure(11.0, 4.4)
+    fig = blank_figure(11.0, 4.4)
     ax_s, ax_t = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
     colors = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b"]
     for i, (name, rows) in enumerate(sorted(series.items())):
@@ -110,9 +112,14 @@ def horizon_figure(series: dict[str, list[dict[str, Any]]], teachers: list[dict[
 
 
 def write_horizon_figure(registry: Registry, runs: Sequence[dict[str, Any]],
-                         path: str | Path) -> Path | None:
+                         path: str | Path, rows: Sequence[dict[str, Any]] | None = None
+                         ) -> Path | None:
     """Write the figure when some series has two horizons; None otherwise."""
-    series, teachers = horizon_series(registry, runs)
+    series, teachers = horizon_series(registry, runs, rows)
     if not series:
         return None
-    return _save(horizon_figure(series, teachers), path)
+    return save(horizon_figure(series, teachers), path)
+
+
+FIGURE = ReportFigure(HORIZON_FIGURE, lambda registry, runs, rows, path:
+                      write_horizon_figure(registry, runs, path, rows))
