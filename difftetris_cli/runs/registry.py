@@ -77,10 +77,12 @@ DECISION_COLUMNS = (
     "lines", "points", "plan",
 )
 ADDED_DECISION_COLUMNS = {"plan": "TEXT"}
-"""Nullable ``decisions`` columns added after the first schema: a registry made before
-one existed gets it (NULL in its old rows) when a writer opens it (``Registry(create=True)``);
-readers take a row without it as NULL. ``plan`` is the chosen plan as compact JSON,
-``{"actions":[a0,...],"pieces":[p0,...]}`` (``planning.base.Plan``; docs/replay.md)."""
+"""Nullable ``decisions`` columns added after the first schema. A registry made before
+one existed gets it (NULL in its old rows) from its first writer: on a ``create=True``
+open and in the transaction of every decisions write (a resumed run opens with
+``create=False``); readers never write and take a row without it as NULL. ``plan`` is the
+chosen plan as compact JSON, ``{"actions":[a0,...],"pieces":[p0,...]}``
+(``planning.base.Plan``; docs/replay.md)."""
 
 
 def utc_now() -> str:
@@ -399,9 +401,13 @@ class Registry:
         ``discard_partial`` removes them if the episode never finishes.
         """
         rows = list(decision_rows)
+
+        def write():
+            self._add_decision_columns()
+            self.db["decisions"].insert_all(rows, batch_size=500, replace=True)
+
         if rows:
-            self._write(lambda: self.db["decisions"].insert_all(rows, batch_size=500,
-                                                                replace=True))
+            self._write(write)
 
     def write_episode(self, episode_row: dict[str, Any], decision_rows: Iterable[dict],
                       already_written: int = 0) -> None:
@@ -416,6 +422,7 @@ class Registry:
         key = [episode_row["run_id"], episode_row["episode"]]
 
         def write():
+            self._add_decision_columns()
             start = 0
             if already_written:
                 have = self.db.execute(
