@@ -13,13 +13,14 @@ import pytest
 from difftetris_cli import weights as W
 from difftetris_cli.analysis import figures as F
 from difftetris_cli.analysis import table as TB
-from difftetris_cli.analysis.figures import _new_figure, place_labels
+from difftetris_cli.analysis.figures import frontier, new_figure, place_labels
+from difftetris_cli.errors import UserError
 from difftetris_cli.game import engine as T
 from difftetris_cli.runs.registry import Registry
 
 
 def test_crowded_labels_do_not_overlap():
-    fig, (ax,) = _new_figure(1, width=6.0, height=4.0)
+    fig, (ax,) = new_figure(1, width=6.0, height=4.0)
     xs = [20.0, 21.0, 22.0, 23.0, 60.0, 61.0, 300.0, 310.0]
     ys = [4.0, 4.1, 3.9, 4.0, 2.0, 2.05, 5.0, 5.0]
     ax.plot(xs, ys, "o")
@@ -133,7 +134,7 @@ def test_masking_figure_one_panel_per_architecture_picked_by_configuration(rows)
 
 
 def test_frontier_puts_tens_and_hundreds_on_one_readable_axis(rows):
-    usable = F._frontier_usable(list(rows.values()))
+    usable = frontier._frontier_usable(list(rows.values()))
     fig = F.frontier_figure(list(rows.values()))
     assert "?" in _suptitle(fig)
     ax_mean, ax_cap, ax_key = fig.axes
@@ -242,10 +243,10 @@ def test_registry_curves_and_a_run_that_trained_a_shipped_checkpoint(tmp_path):
 
 def test_registry_curves_refuse_what_is_not_a_training_run(reg, tmp_path):
     registry, ids = reg
-    with pytest.raises(F.UserError, match="not a training run"):
+    with pytest.raises(UserError, match="not a training run"):
         F.registry_curves(registry, [ids["v1_mask"]])
-    with pytest.raises(F.UserError, match="no training run with id"):
+    with pytest.raises(UserError, match="no training run with id"):
         F.registry_curves(registry, ["train-nope"])
-    with pytest.raises(F.UserError, match="no training run with metrics"):
+    with pytest.raises(UserError, match="no training run with metrics"):
         F.write_training_curves(tmp_path / "x.png", registry)
     assert TB.select_runs(registry)  # eval runs alone draw no curves, but still report

@@ -9,7 +9,7 @@ import pytest
 from helpers import run_cli
 
 from difftetris_cli.analysis import table as TB
-from difftetris_cli.analysis.score_figures import horizon_series, write_horizon_figure
+from difftetris_cli.analysis.figures.horizon import horizon_series, write_horizon_figure
 from difftetris_cli.runs.registry import Registry
 
 

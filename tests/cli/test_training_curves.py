@@ -1,5 +1,6 @@
 """``report --training-curves`` and ``report --figures`` with training runs: the CLI around
-``analysis.figures`` (the curves' data is checked in tests/analysis/test_figures.py)."""
+``analysis.figures.training`` (the curves' data is checked in
+tests/analysis/test_figures.py)."""
 
 from __future__ import annotations
 
