@@ -70,7 +70,8 @@ def run_episodes(cfg: EvalConfig, registry: Registry, run_id: str, episodes: Ite
 
 def execute_run(cfg: EvalConfig, registry: Registry, run_id: str, progress=None,
                 planner=None) -> dict[str, Any]:
-    """Play every unfinished episode of ``run_id`` inside the run lifecycle.
+    """Play every unfinished episode of ``run_id``, inside the run lifecycle that ``_play``
+    holds from the moment the run is registered (or claimed, on a resume).
 
     Ctrl-C and SIGTERM mark the run ``interrupted``, an exception ``failed``;
     finished episodes are already in the registry either way, and the decisions of
@@ -80,10 +81,9 @@ def execute_run(cfg: EvalConfig, registry: Registry, run_id: str, progress=None,
     done = registry.finished_episodes(run_id)
     todo = [ep for ep in range(cfg.episodes) if ep not in done]
     registry.set_status(run_id, "running")
-    with run_lifecycle(registry, run_id, on_stop=lambda: registry.discard_partial(run_id)):
-        if progress is not None:
-            progress.progress.update(progress.task, completed=len(done))
-        n = run_episodes(cfg, registry, run_id, todo, progress, planner)
+    if progress is not None:
+        progress.progress.update(progress.task, completed=len(done))
+    n = run_episodes(cfg, registry, run_id, todo, progress, planner)
     return {"run_id": run_id, "played": len(todo), "decisions": n}
 
 
@@ -128,25 +128,47 @@ def evaluate(cfg: EvalConfig, db: str, resume: str | None = None) -> dict[str, A
 
 def _play(cfg: EvalConfig, registry: Registry, planner: Any, db: str,
           resume: str | None) -> dict[str, Any]:
-    """Register a new run (``resume`` None) or claim run ``resume``, play it, summarize it."""
-    run_id = resume
-    if run_id is None:
-        run_id = registry.start_run("eval", cfg.to_dict(), cfg.label, cfg.hash_dict())
-    # a resume refuses here, before any write, if a live process still plays the run
-    elsewhere = registry.claim_run(run_id)
-    if elsewhere is not None:
-        warn(f"run {run_id} was last played by process {elsewhere.get('pid')} on host "
-             f"{elsewhere.get('host')}; make sure it has stopped")
-    _warn_oversubscribed(cfg)
-    print(f"eval run {run_id} ({'resumed' if resume else 'new'}) -> {db}", file=sys.stderr)
+    """Register a new run (``resume`` None) or claim run ``resume``, play it, summarize it.
+
+    The run lifecycle begins with the registration (or the claim): a Ctrl-C or SIGTERM
+    anywhere after the run's row exists marks it ``interrupted``, never leaves it
+    ``running``."""
+    run_id = None
+
+    def claim(run: str) -> None:
+        elsewhere = registry.claim_run(run)
+        if elsewhere is not None:
+            warn(f"run {run} was last played by process {elsewhere.get('pid')} on host "
+                 f"{elsewhere.get('host')}; make sure it has stopped")
+
+    def register() -> str:
+        nonlocal run_id
+        if resume is not None:
+            # refused here, before any write, if a live process still plays the run (a
+            # refusal marks nothing: the run is the other process's)
+            claim(resume)
+            run_id = resume
+        else:
+            run_id = registry.start_run("eval", cfg.to_dict(), cfg.label, cfg.hash_dict())
+        return run_id
+
     try:
-        with make_progress() as progress:
-            bar = EvalProgress(progress, cfg.episodes, cfg.max_steps,
-                               description=cfg.label or cfg.planner)
-            # with several workers, each builds its own planner
-            one = cfg.backend == "local" and resolve_workers(cfg.workers) == 1
-            execute_run(cfg, registry, run_id, bar, planner if one else None)
+        with run_lifecycle(registry, register,
+                           on_stop=lambda: registry.discard_partial(run_id)):
+            if resume is None:
+                claim(run_id)
+            _warn_oversubscribed(cfg)
+            print(f"eval run {run_id} ({'resumed' if resume else 'new'}) -> {db}",
+                  file=sys.stderr)
+            with make_progress() as progress:
+                bar = EvalProgress(progress, cfg.episodes, cfg.max_steps,
+                                   description=cfg.label or cfg.planner)
+                # with several workers, each builds its own planner
+                one = cfg.backend == "local" and resolve_workers(cfg.workers) == 1
+                execute_run(cfg, registry, run_id, bar, planner if one else None)
     except KeyboardInterrupt:  # Ctrl-C or SIGTERM (the lifecycle marked the run)
+        if run_id is None:  # before the run was registered: there is none to name
+            raise
         done = len(registry.finished_episodes(run_id))
         print(f"Error: interrupted; run {run_id}{_marked(registry, run_id)} has {done} of "
               f"{cfg.episodes} episodes recorded; continue with "
@@ -160,8 +182,9 @@ def _play(cfg: EvalConfig, registry: Registry, planner: Any, db: str,
                         f"{cfg.episodes} episodes recorded; continue with "
                         f"`{_resume_command(cfg, run_id, db)}`") from None
     finally:
-        with contextlib.suppress(Exception):  # a stale claim of a dead pid is harmless
-            registry.release_run(run_id)
+        if run_id is not None:
+            with contextlib.suppress(Exception):  # a stale claim of a dead pid is harmless
+                registry.release_run(run_id)
     return summarize_run(registry, run_id)
 
 

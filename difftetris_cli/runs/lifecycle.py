@@ -7,6 +7,11 @@ thread for the block's duration, so a ``kill`` is recorded like a Ctrl-C. While 
 final status is written, further SIGINT/SIGTERM are ignored, so a second signal cannot
 leave the run ``running``. Used by ``eval``, ``gen-data``, ``train-denoiser`` and
 ``train-dqn``.
+
+Given the call that registers the run instead of its id, the lifecycle begins before the
+run exists: a Ctrl-C or SIGTERM while the call writes is held until it returns, then
+raised inside the block, so no signal falls between the run's row and its lifecycle
+(``eval`` registers, claims and opens its progress bars there).
 """
 
 from __future__ import annotations
@@ -47,16 +52,43 @@ def shielded() -> Iterator[None]:
 
 
 @contextlib.contextmanager
-def run_lifecycle(registry: Registry, run_id: str,
-                  on_stop: Callable[[], None] | None = None) -> Iterator[None]:
-    """Keep ``run_id``'s status true around the block (see the module docstring).
+def held() -> Iterator[None]:
+    """Hold SIGINT and SIGTERM inside and raise the first one (``KeyboardInterrupt``,
+    ``Terminated``) when the block ends (the main thread only; elsewhere a no-op)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    got: list[int] = []
 
-    ``on_stop()`` runs (shielded, errors suppressed) before an ``interrupted`` or
-    ``failed`` status is written: the eval runner drops unfinished episodes there.
-    A ``KeyboardInterrupt`` (Ctrl-C or SIGTERM) is re-raised as ``KeyboardInterrupt``.
+    def hold(signum, frame):  # pragma: no cover - signal handler
+        got.append(signum)
+
+    previous = signal.signal(signal.SIGINT, hold)
+    term = signal.signal(signal.SIGTERM, hold)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        signal.signal(signal.SIGTERM, term)
+    if got:
+        raise Terminated() if got[0] == signal.SIGTERM else KeyboardInterrupt()
+
+
+@contextlib.contextmanager
+def run_lifecycle(registry: Registry, run: str | Callable[[], str],
+                  on_stop: Callable[[], None] | None = None) -> Iterator[str]:
+    """Keep the run's status true around the block (see the module docstring); yields
+    its id.
+
+    ``run`` is the run's id, or the call that registers it and returns its id (signals
+    held while it runs; if it raises, nothing was registered to mark). ``on_stop()`` runs
+    (shielded, errors suppressed) before an ``interrupted`` or ``failed`` status is
+    written: the eval runner drops unfinished episodes there. A ``KeyboardInterrupt``
+    (Ctrl-C or SIGTERM) is re-raised as ``KeyboardInterrupt``.
     """
     main = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _raise_terminated) if main else None
+    run_id: str | None = None
 
     def close(status: str, error: str | None = None) -> None:
         with shielded():
@@ -66,12 +98,21 @@ def run_lifecycle(registry: Registry, run_id: str,
             registry.set_status(run_id, status, error=error)
 
     try:
-        yield
+        if callable(run):
+            with held():
+                run_id = run()
+        else:
+            run_id = run
+        yield run_id
     except KeyboardInterrupt:
+        if run_id is None:  # stopped before the run was registered
+            raise
         close("interrupted")
         MARKED_INTERRUPTED.append((run_id, str(registry.path)))
         raise KeyboardInterrupt from None
     except BaseException as exc:
+        if run_id is None:
+            raise
         close("failed", f"{type(exc).__name__}: {exc}")
         raise
     finally:
