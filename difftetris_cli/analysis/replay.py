@@ -11,7 +11,10 @@ registry does and does not hold decides what the page can draw (docs/replay.md):
 * a candidate's *first placement* only where the candidates are the 40 action ids (the
   ``expert`` and ``dqn`` planners: candidate ``k`` is action ``k``). The diffusion planners
   (v1, v2) record the K candidates' scores but not their plans, so of their candidates only
-  the chosen one's placement (the executed action) is known and drawn.
+  the chosen one's placement (the executed action) is known and drawn;
+* the chosen plan (``decisions.plan``, where the run recorded it): its H placements,
+  replayed here on the board with the pieces it was planned for, drawn beside what was
+  really played at the next H decisions, and the first step where the two part.
 
 Everything the page draws is computed here with the game engine, so the page's script only
 decodes and displays: piece cells are precomputed cell indices, the ranking of candidates
@@ -34,6 +37,7 @@ import numpy as np
 
 from ..errors import UserError
 from ..game import engine as T
+from ..planning.base import Plan
 from .statistics import decode_scores
 
 REPLAY_TOP = 5
@@ -85,6 +89,69 @@ def placement_cells(board: np.ndarray, piece: int, action: int) -> list[int]:
 
 def _cells_row(cells: Sequence[int]) -> list[int]:
     return list(cells)[:4] + [NO_CELL] * (4 - min(4, len(cells)))
+
+
+def plan_payload(decisions: Sequence[dict[str, Any]]) -> dict[str, Any] | None:
+    """The chosen plans' part of the page's data; None when no decision has a plan.
+
+    L is the longest recorded plan. Per decision ``i`` and plan step ``h < L`` (base64,
+    ``-1`` / ``NO_CELL`` padded): ``plan_actions`` and ``plan_pieces`` int8; ``plan_boards``
+    25 bytes, the packed board the plan expected before its step h (step 0: the real board),
+    replayed with the engine from the decision's board; ``plan_cells`` 4 uint8 cells of
+    step h's placement there (none where it is infeasible or past the imagined game's end).
+    ``plan_part[i]``: the first step h at which the imagined future and the real one part
+    (the plan's piece or action is not the one played at decision ``i + h``, or the record
+    has no decision ``i + h``); the plan's length where it was played to its end; -1 where
+    decision ``i`` has no plan.
+    """
+    plans = [Plan.from_json(d.get("plan")) for d in decisions]
+    if not any(p is not None for p in plans):
+        return None
+    n = len(decisions)
+    L = max(len(p.actions) for p in plans if p is not None)
+    actions = np.full((n, L), -1, dtype=np.int8)
+    pieces = np.full((n, L), -1, dtype=np.int8)
+    boards = np.zeros((n, L, 25), dtype=np.uint8)
+    cells = np.full((n, L, 4), NO_CELL, dtype=np.uint8)
+    part = np.full(n, -1, dtype=np.int16)
+    real_piece = [int(d["piece"]) for d in decisions]
+    real_action = [int(d["action"]) for d in decisions]
+    for i, plan in enumerate(plans):
+        if plan is None:
+            continue
+        h_len = len(plan.actions)
+        actions[i, :h_len] = plan.actions
+        pieces[i, :h_len] = [p if 0 <= p < T.N_PIECES else -1 for p in plan.pieces]
+        part[i] = next((h for h in range(h_len)
+                        if i + h >= n or plan.pieces[h] != real_piece[i + h]
+                        or plan.actions[h] != real_action[i + h]), h_len)
+    # the plans replayed side by side, one step at a time, from the recorded boards
+    rows = T.pack_rows(np.stack([T.unpack_board_bytes(bytes(d["board"])) for d in decisions]))
+    live = part >= 0
+    for h in range(L):
+        idx = np.flatnonzero(live & (pieces[:, h] >= 0))
+        if idx.size == 0:
+            break
+        boards[idx, h] = np.packbits(T.unpack_rows(rows[idx]).reshape(idx.size, -1), axis=1)
+        p, a = pieces[idx, h].astype(np.int64), actions[idx, h].astype(np.int64)
+        ok = a >= 0
+        ok[ok] = T.valid_mask_rows(rows[idx[ok]], p[ok])[np.arange(ok.sum()), a[ok]]
+        live[idx[~ok]] = False  # past the imagined game's end, or an infeasible action
+        idx, p, a = idx[ok], p[ok], a[ok]
+        if idx.size == 0:
+            continue
+        top = T.landing_rows(rows[idx], p, a)
+        piece_rows = np.zeros((idx.size, T.ROWS), dtype=np.int32)
+        for j in range(4):  # the piece's row masks where it locks (none below its height)
+            masks = T.PIECE_ROWS[p, a, j]
+            at = np.minimum(top + j, T.ROWS - 1)
+            piece_rows[np.arange(idx.size), at] |= np.where(top + j < T.ROWS, masks, 0)
+        cells[idx, h] = np.nonzero(T.unpack_rows(piece_rows).reshape(idx.size, -1))[1] \
+            .reshape(idx.size, 4)
+        rows[idx] = T.place_rows(rows[idx], p, a)[0]
+    return {"plan_len": int(L), "plan_actions": _b64(actions), "plan_pieces": _b64(pieces),
+            "plan_boards": _b64(boards), "plan_cells": _b64(cells),
+            "plan_part": [int(p) for p in part]}
 
 
 def replay_payload(run: dict[str, Any], episode_row: dict[str, Any] | None,
@@ -173,6 +240,7 @@ def replay_payload(run: dict[str, Any], episode_row: dict[str, Any] | None,
         "ghosts": _b64(ghosts) if actions_as_candidates else None,
         "rollout": _b64(rollout.astype("<f4")),
         "critic": None if critic is None else _b64(critic.astype("<f4")),
+        "plans": plan_payload(decisions),
     }
 
 
