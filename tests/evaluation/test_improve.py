@@ -44,3 +44,20 @@ def test_two_rounds_record_their_runs_values_and_sources(tmp_path, capsys):
     assert json.loads(out)["round"] == 2
     meta = json.loads((tmp_path / "vals" / "improve_value_r2.json").read_text())
     assert len(meta["sources"]) == 2
+    # the per-round figure reads the rounds back: each round's mean is its episodes' mean
+    from difftetris_cli.analysis.figures.rounds import ROUNDS_FIGURE, round_rows
+    from difftetris_cli.runs.registry import Registry
+
+    with Registry(tmp_path / "r.db") as registry:
+        series, _ = round_rows(registry, registry.runs("eval"))
+    got = {r["round"]: r["mean"] for r in series["improve"]}
+    for r in (0, 1, 2):
+        (run_id,) = conn.execute("SELECT run_id FROM runs WHERE label = ?",
+                                 (f"improve round {r}",)).fetchone()
+        (mean,) = conn.execute("SELECT AVG(score) FROM episodes WHERE run_id = ?",
+                               (run_id,)).fetchone()
+        assert got[r] == mean
+    code, _, err = run_cli(["report", "--db", tmp_path / "r.db", "--all", "--figures",
+                            tmp_path / "figs"], capsys)
+    assert code == 0, err
+    assert (tmp_path / "figs" / ROUNDS_FIGURE).stat().st_size > 10_000

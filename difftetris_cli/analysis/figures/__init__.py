@@ -10,6 +10,8 @@ module per figure, each with its question in its docstring and title.
 * ``training.py``: ``training_curves.png`` (also ``report --training-curves``), did
   training converge?
 * ``horizon.py``: ``score_horizon.png``, does looking further ahead buy points?
+* ``rounds.py``: ``improve_rounds.png``, does each round of ``difftetris improve`` play
+  better (score and tetris share per round, with CIs)?
 * ``gif.py``: ``show RUN --gif``, an episode as an animated GIF.
 * ``common.py``: what they share (canvas, figure rows, names, colours, log axes,
   ``ReportFigure``).
@@ -25,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from ...runs.registry import Registry
-from . import frontier, horizon, kscaling, masking, training
+from . import frontier, horizon, kscaling, masking, rounds, training
 from .common import (
     ARCH_NAMES,
     ARCH_ORDER,
@@ -77,7 +79,7 @@ from .training import (
 )
 
 REPORT_FIGURES: tuple[ReportFigure, ...] = (masking.FIGURE, frontier.FIGURE, kscaling.FIGURE,
-                                            training.FIGURE, horizon.FIGURE)
+                                            training.FIGURE, horizon.FIGURE, rounds.FIGURE)
 """What ``report --figures`` writes, in this order (a figure with nothing to draw is left
 out, except the paper's three, which say so in the picture)."""
 FIGURE_NAMES = (MASKING_FIGURE, FRONTIER_FIGURE, K_SCALING_FIGURE)

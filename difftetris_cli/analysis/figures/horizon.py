@@ -21,8 +21,9 @@ from .common import ReportFigure, arch_name, blank_figure, figure_rows, run_arch
 
 HORIZON_FIGURE = "score_horizon.png"
 SERIES_KEYS = ("denoiser", "rerank", "futures", "tail", "K", "constraint", "seed", "max_steps",
-               "dqn_sha256", "gamma")
-"""What a series of runs shares (everything but H): a critic rerank's critic included."""
+               "dqn_sha256", "gamma", "value_sha256")
+"""What a series of runs shares (everything but H): a critic rerank's critic and a value
+rerank's value model included."""
 
 
 def _series_name(cfg: dict[str, Any], arch: str | None) -> str:
@@ -30,6 +31,8 @@ def _series_name(cfg: dict[str, Any], arch: str | None) -> str:
     extra = f", M={futures}" if futures and futures != 1 else ""
     if cfg.get("dqn_sha256"):  # a critic took part: name it
         extra += f", critic {cfg.get('dqn')}"
+    if cfg.get("value_sha256"):  # a learned value took part: name it by file and digest
+        extra += f", V {Path(str(cfg.get('value'))).stem} ({cfg['value_sha256'][:8]})"
     return (f"{cfg.get('denoiser')} ({arch or arch_name(arch)}), {cfg.get('rerank')},"
             f" tail {cfg.get('tail')}, K={cfg.get('K')}{extra}")
 

@@ -1,0 +1,109 @@
+"""``improve_rounds.png``: does each round of policy improvement (``difftetris improve``)
+play better than the one before?
+
+For every prefix of improve rounds in the registry (eval runs labelled ``PREFIX round
+r``), the mean episode score of each round with its 95% bootstrap CI, and beside it the
+share of lines cleared by tetrises with the bootstrap CI of its per-episode mean. Rounds
+are found by their labels, which ``improve`` writes (the one figure that reads labels:
+the round is not part of a run's config). Expert runs are drawn as reference lines.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ...runs.registry import Registry
+from .. import statistics as ST
+from .. import table as TB
+from .common import ReportFigure, blank_figure, run_config, save
+
+ROUNDS_FIGURE = "improve_rounds.png"
+
+
+def round_rows(registry: Registry, runs: Sequence[dict[str, Any]]
+               ) -> tuple[dict[str, list[dict[str, Any]]], list[dict[str, Any]]]:
+    """``(prefix -> per-round rows sorted by round, teacher rows)``; a row holds the round,
+    the mean score and its CI, the pooled tetris share and the CI of the per-episode
+    share, the episodes and the share at the cap."""
+    by_prefix: dict[str, dict[int, dict[str, Any]]] = defaultdict(dict)
+    teachers = []
+    for run in runs:
+        label = run.get("label") or ""
+        head, sep, tail = label.rpartition(" round ")
+        cfg = run_config(run)
+        if cfg.get("planner") == "expert":
+            eps = TB.episode_metrics_frame(registry, run["run_id"])
+            if len(eps):
+                teachers.append({"name": f"expert ({cfg.get('expert_eval')})",
+                                 "mean": float(eps["score"].mean()),
+                                 "tetris_share": TB.score_metrics(eps)["tetris_share"]})
+            continue
+        if not sep or not tail.isdigit():
+            continue
+        eps = TB.episode_metrics_frame(registry, run["run_id"])
+        if not len(eps):
+            continue
+        scores = eps["score"].to_numpy(np.float64)
+        share = 100.0 * eps["tetris_share"].to_numpy(np.float64)
+        lo, hi = ST.bootstrap_ci(scores)
+        slo, shi = ST.bootstrap_ci(share)
+        by_prefix[head][int(tail)] = {
+            "round": int(tail), "mean": float(scores.mean()), "ci_low": lo, "ci_high": hi,
+            "tetris_share": 100.0 * TB.score_metrics(eps)["tetris_share"],
+            "share_low": slo, "share_high": shi, "episodes": len(eps),
+            "pct_cap": 100.0 * float((eps["termination"] == "max_steps").mean())}
+    return ({p: [r[k] for k in sorted(r)] for p, r in by_prefix.items()}, teachers)
+
+
+def rounds_figure(series: dict[str, list[dict[str, Any]]], teachers: list[dict[str, Any]]):
+    fig = blank_figure(11.0, 4.6)
+    ax_s, ax_t = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
+    colors = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd"]
+    for i, (prefix, rows) in enumerate(sorted(series.items())):
+        c = colors[i % len(colors)]
+        x = [r["round"] for r in rows]
+        ax_s.errorbar(x, [r["mean"] for r in rows],
+                      yerr=[[r["mean"] - r["ci_low"] for r in rows],
+                            [r["ci_high"] - r["mean"] for r in rows]],
+                      color=c, marker="o", capsize=4, label=f"{prefix} (n per round: "
+                      f"{', '.join(str(r['episodes']) for r in rows)})")
+        ax_t.errorbar(x, [r["tetris_share"] for r in rows],
+                      yerr=[[max(0.0, r["tetris_share"] - r["share_low"]) for r in rows],
+                            [max(0.0, r["share_high"] - r["tetris_share"]) for r in rows]],
+                      color=c, marker="o", capsize=4, label=prefix)
+    for j, t in enumerate(teachers):
+        style = dict(color="0.35", linestyle=["--", ":", "-."][j % 3], linewidth=1.2)
+        ax_s.axhline(t["mean"], label=f"{t['name']}: {t['mean']:.0f}", **style)
+        ax_t.axhline(100.0 * t["tetris_share"], **style)
+    rounds = sorted({r["round"] for rows in series.values() for r in rows})
+    for ax in (ax_s, ax_t):
+        ax.set_xlabel("round (0: the base planner's games; r: V fitted on rounds < r)")
+        ax.set_xticks(rounds)
+        ax.grid(alpha=0.3)
+    ax_s.set_ylabel("mean episode score (95% bootstrap CI)")
+    ax_t.set_ylabel("lines cleared by tetrises (%, CI of the per-game share)")
+    ax_t.set_ylim(0, 100)
+    ax_s.set_title("score per round")
+    ax_t.set_title("tetris share per round")
+    ax_s.legend(fontsize=8, loc="lower right")
+    fig.suptitle("Does each round of policy improvement play better?", fontsize=12)
+    fig.tight_layout()
+    return fig
+
+
+def write_rounds_figure(registry: Registry, runs: Sequence[dict[str, Any]],
+                        path: str | Path) -> Path | None:
+    """Write the figure when the registry holds improve rounds; None otherwise."""
+    series, teachers = round_rows(registry, runs)
+    if not series:
+        return None
+    return save(rounds_figure(series, teachers), path)
+
+
+FIGURE = ReportFigure(ROUNDS_FIGURE, lambda registry, runs, rows, path:
+                      write_rounds_figure(registry, runs, path))
