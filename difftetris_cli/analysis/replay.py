@@ -165,7 +165,8 @@ def replay_payload(run: dict[str, Any], episode_row: dict[str, Any] | None,
     indices (``NO_CANDIDATE`` padded); ``ghosts`` ``(top + 1) * 4`` uint8 cells of those
     candidates' first placements (only when ``candidates == "actions"``); ``rollout`` and
     ``critic`` K float32 scores (``-inf`` unusable; ``critic`` NaN where not recorded,
-    None when no decision has one).
+    None when no decision has one); ``plans`` the chosen plans (``plan_payload``; None
+    when the run recorded none).
     """
     if not decisions:
         raise UserError("the episode has no recorded decisions")
