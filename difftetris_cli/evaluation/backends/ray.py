@@ -23,8 +23,10 @@ local pool writes it: its decisions and its ``episodes`` row in one transaction.
   waiting, possibly forever, for a CPU elsewhere. Its episode goes back to the queue
   and the workers that are left play it; a worker that cannot be reached for a while
   (a node going down, before the cluster knows) gets its episode taken away the same
-  way and is pinged until it answers or is known lost. With no worker left the run
-  fails with ``WorkerDied`` (resumable).
+  way and is pinged until it answers or is known lost. A lost worker is replaced by a
+  new one on a node that is left and has a free slot (never the node it was lost on;
+  at most ``MAX_RESTARTS`` times per worker). With no worker left the run fails with
+  ``WorkerDied`` (resumable).
 * **Ctrl-C / SIGTERM**: the outstanding episodes are cancelled and the actors killed,
   then the ``KeyboardInterrupt`` goes on to the run lifecycle (status ``interrupted``).
 * **Connecting** happens before the run row is written (``connect``): a missing extra,
@@ -410,8 +412,8 @@ def run_episodes_ray(cfg: EvalConfig, registry: Registry, run_id: str, todo: lis
     at once instead of waiting for a CPU elsewhere, and its episode goes back to the
     queue for the workers that are left. A worker that cannot be reached for a moment
     gets its episode taken away and is asked (``ping``) until it answers or is known
-    lost (at most ``PROBES`` times). The run fails with ``WorkerDied`` when no worker is
-    left.
+    lost (at most ``PROBES`` times). A lost worker is replaced on a node that is left
+    where a slot is free. The run fails with ``WorkerDied`` when no worker is left.
     """
     if not todo:
         return 0
@@ -432,6 +434,8 @@ def run_episodes_ray(cfg: EvalConfig, registry: Registry, run_id: str, todo: lis
     running: dict = {}  # ObjectRef -> (worker, its episode, or None for a ping)
     idle: list[int] = []  # workers with nothing to do (the queue was empty)
     probes = [0] * len(nodes)  # unanswered pings of each worker in a row
+    replaced = [0] * len(nodes)  # new workers started in each worker's place
+    lost_on: set[str] = set()  # nodes a worker was lost on: no new worker goes there
     total = 0
 
     def submit(worker: int) -> None:
@@ -441,17 +445,38 @@ def run_episodes_ray(cfg: EvalConfig, registry: Registry, run_id: str, todo: lis
     def node_alive(worker: int) -> bool:
         return any(n["NodeID"] == nodes[worker] and n.get("Alive") for n in ray.nodes())
 
+    def start(node: str):
+        return actor_cls.options(**options, scheduling_strategy=NodeAffinitySchedulingStrategy(
+            node, soft=False)).remote(cfg_dict, cfg.threads)
+
+    def free_node() -> str | None:
+        """A live node, not one a worker was lost on, with a slot no live worker holds
+        (the one with the most such slots)."""
+        free = {node: n - sum(a is not None and nodes[w] == node
+                              for w, a in enumerate(actors))
+                for node, n in _node_slots(ray, cfg.threads).items() if node not in lost_on}
+        best = max(free, key=free.get, default=None)
+        return best if best is not None and free[best] > 0 else None
+
     def lose(worker: int, why: str) -> None:
         with contextlib.suppress(Exception):
             ray.kill(actors[worker], no_restart=True)
         actors[worker] = None
+        lost_on.add(nodes[worker])
+        node = free_node() if replaced[worker] < MAX_RESTARTS else None
+        if node is not None:  # a new worker in its place, on a node that is left
+            replaced[worker] += 1
+            nodes[worker], probes[worker] = node, 0
+            actors[worker] = start(node)
+            idle.append(worker)
+            warn(f"a Ray worker was lost ({why}); a new one starts on node {node[:12]}")
+            return
         left = sum(a is not None for a in actors)
         if left:  # (none left: the run fails with one line)
             warn(f"a Ray worker was lost ({why}); {left} of {len(nodes)} workers go on")
 
     try:
-        actors = [actor_cls.options(**options, scheduling_strategy=NodeAffinitySchedulingStrategy(
-            node, soft=False)).remote(cfg_dict, cfg.threads) for node in nodes]
+        actors = [start(node) for node in nodes]
         idle = list(range(len(actors)))
         while queue or any(ep is not None for _, ep in running.values()):
             while queue and idle:

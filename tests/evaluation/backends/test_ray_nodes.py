@@ -182,3 +182,39 @@ def test_losing_every_worker_fails_in_one_line_and_resumes_identically(cluster, 
     assert code == 0, err
     assert status(db, run_id) == "complete"
     assert records(db, run_id) == reference
+
+
+def test_a_lost_worker_is_replaced_on_a_node_that_is_left(cluster, ckpt, reference,
+                                                          tmp_path, capsys, monkeypatch):
+    """One worker of 2 threads, on the only node that holds one; once its first episode
+    came back, a second such node joins and the first is stopped: a new worker starts
+    on the node that is left and plays the rest (without it the run failed with every
+    worker lost)."""
+    first = add_node(cluster, cpus=2)
+    cluster.slow.write_text(first.node_id)  # surely mid-episode when it goes
+    real_wait, seen, swapped = ray.wait, [], []
+
+    def wait_then_swap_the_nodes(refs, **kwargs):
+        if seen and not swapped:
+            swapped.append(add_node(cluster, cpus=2))
+            cluster.cluster.remove_node(first, allow_graceful=True)
+        done, rest = real_wait(refs, **kwargs)
+        seen.extend(done)
+        return done, rest
+
+    monkeypatch.setattr(ray, "wait", wait_then_swap_the_nodes)
+    try:
+        db = tmp_path / "ray.db"
+        code, out, err = run_cli(eval_args(ckpt, db, "--backend", "ray", "--threads", "2",
+                                           "--workers", "1"), capsys)
+        monkeypatch.undo()
+    finally:
+        cluster.slow.unlink()
+        for node in swapped:
+            cluster.cluster.remove_node(node)
+    assert swapped, "the nodes were not swapped"
+    assert code == 0, err
+    assert f"a new one starts on node {swapped[0].node_id[:12]}" in err
+    (run_id,) = run_ids(db)
+    assert status(db, run_id) == "complete"
+    assert records(db, run_id) == reference
