@@ -364,3 +364,35 @@ def test_eval_with_a_value_model_records_it_and_replays(tmp_path, capsys):
 
     assert cfg.value_sha256 == file_sha256(vpath)
     assert f"--value {vpath}" in eval_command(cfg)
+
+
+def test_value_tail_picks_the_best_of_the_models_top_proposals_by_points_plus_v():
+    vm = _value_model(2)
+    planner = PlannerV2(_tiny_v2(), K=4, H=4, rerank="value", tail="value", value=vm)
+    rng = np.random.default_rng(0)
+    boards = [random_play_board(s, 8 + 2 * s) for s in range(6)]
+    rows = T.pack_rows(np.stack(boards)).astype(np.int32)
+    pieces = rng.integers(7, size=(6, 3))
+    feas = T.valid_mask_rows(rows, pieces[:, 0])
+    logits = rng.normal(size=(6, 40)).astype(np.float32)
+    greedy = np.where(feas, logits, -np.inf).argmax(axis=1)
+    got = planner._value_tail(rows, pieces, feas, logits, greedy)
+    for i, b in enumerate(boards):
+        ids = sorted((a for a in range(40) if feas[i, a]), key=lambda a: (-logits[i, a], a))[:4]
+        best, best_v = None, -np.inf
+        for a in ids:
+            after, lines, over = place(to_lists(b), int(pieces[i, 0]), a)
+            pts = {0: 0, 1: 2, 2: 5, 3: 15, 4: 60}[lines]
+            if over or not any(valid_actions(after, int(pieces[i, 1]))):
+                v = pts - planner.death_penalty
+            else:
+                r = T.pack_rows(np.array(after, bool)[None])
+                v = pts + vm.values(r, [pieces[i, 1]], [pieces[i, 2]])[0]
+            if v > best_v + 1e-6:
+                best, best_v = a, v
+        assert got[i] == best
+
+
+def test_tail_value_goes_with_rerank_value_only():
+    with pytest.raises(Exception, match="value goes with --rerank value"):
+        PlannerV2(_tiny_v2(), K=4, H=4, rerank="score", tail="value")

@@ -61,6 +61,7 @@ from .spec import (
     RERANKS,
     TAILS,
     VALUE_RERANKS,
+    VALUE_TAIL_TOP,
 )
 
 V2_RERANKS = RERANKS
@@ -96,6 +97,8 @@ class PlannerV2:
         self.critic_reward = critic_reward or getattr(self.critic, "reward", DEFAULT_CRITIC_REWARD)
         if tail not in TAILS:
             raise OptionError("tail", f"must be one of {', '.join(TAILS)} (got {tail!r})")
+        if tail == "value" and rerank not in VALUE_RERANKS:
+            raise OptionError("tail", f"value goes with --rerank value (got {rerank})")
         if tail == "expectimax" and rerank != "score":
             raise OptionError("tail", f"expectimax goes with --rerank score (got {rerank})")
         if tail == "expectimax" and H < 2:
@@ -125,7 +128,9 @@ class PlannerV2:
             plans = sample_plans_v2(self.model, state.rows, state.piece, state.next_piece,
                                     self.K, self.H, self.tau, self.rng, futures,
                                     masked=self.constraint == "mask",
-                                    eltetris=self.rerank_mode == "eltetris")
+                                    eltetris=self.rerank_mode == "eltetris",
+                                    tail_choice=self._value_tail if self.tail == "value"
+                                    else None)
         with timer.stage("scoring"):
             rollout, critic_value = self._score(state, plans, futures)
             chosen = self._choose(rollout, critic_value, plans)
@@ -267,6 +272,28 @@ class PlannerV2:
         per = r.points + np.where(r.dead, -self.death_penalty, v)
         per = np.where(r.usable, per, -np.inf).reshape(K, M)
         return np.where(plans.usable, per.mean(axis=1), -np.inf)
+
+    def _value_tail(self, rows: np.ndarray, pieces: np.ndarray, feasible: np.ndarray,
+                    logits: np.ndarray, greedy: np.ndarray) -> np.ndarray:
+        """``--tail value``: for R tail rows, the best of the model's ``VALUE_TAIL_TOP``
+        most likely feasible placements by its points plus V of the board it leaves with
+        the two pieces after it (a placement that ends the imagined game: its points
+        minus the death penalty); ties to the more likely proposal."""
+        R, top_n = rows.shape[0], VALUE_TAIL_TOP
+        z = np.where(feasible, logits, -np.inf)
+        top = np.argsort(-z, axis=1, kind="stable")[:, :top_n]  # (R, top_n)
+        ok = np.take_along_axis(feasible, top, axis=1).reshape(-1)
+        row = np.repeat(np.arange(R), top_n)[ok]
+        after, lines, over = T.place_rows(rows[row], pieces[row, 0], top.reshape(-1)[ok])
+        nxt, then = pieces[row, 1], pieces[row, 2]
+        stuck = ~T.valid_mask_rows(after, np.maximum(nxt, 0)).any(axis=1) & (nxt >= 0)
+        v = np.where(then >= 0, self.value.values(after, np.maximum(nxt, 0),
+                                                  np.maximum(then, 0)),
+                     self.value.given_current(after, np.maximum(nxt, 0)))
+        score = np.full(R * top_n, -np.inf)
+        score[ok] = T.POINTS[lines] + np.where(over | stuck, -self.death_penalty, v)
+        best = np.argmax(score.reshape(R, top_n), axis=1)
+        return np.where(ok.reshape(R, top_n).any(axis=1), top[np.arange(R), best], greedy)
 
     def _death_cost(self) -> float:
         """What an imagined death costs under ``score``: the teacher's, plus the penalty."""

@@ -130,7 +130,7 @@ def _check(model: PlanModelV2, rows: np.ndarray, piece: int, next_piece: int, K:
 def sample_plans_v2(model: PlanModelV2, rows: np.ndarray, piece: int, next_piece: int, K: int,
                     H: int, tau: float, rng: np.random.Generator, futures: np.ndarray,
                     masked: bool = True, keep_logits: bool = False,
-                    eltetris: bool = False) -> PlansV2:
+                    eltetris: bool = False, tail_choice=None) -> PlansV2:
     """K distinct candidate plans of length H for board ``rows (1,20)``, pieces c, n.
 
     ``futures (M, F)`` int, ``F >= max(H-2, 0)``: the imagined pieces. Future m's piece
@@ -164,6 +164,10 @@ def sample_plans_v2(model: PlanModelV2, rows: np.ndarray, piece: int, next_piece
     ``game.expert.placement_terms`` and return in ``leaf_terms`` the sum of every
     placement's El-Tetris terms (landing height, eroded cells), so an El-Tetris rerank
     needs no second simulation.
+    ``tail_choice(rows (R, 20), pieces (R, 3), feasible (R, 40), logits (R, 40), greedy
+    (R,)) -> (R,)``: where given, it picks each tail placement instead of the greedy
+    argmax (``pieces``: the piece placed, then the two after it, -1 past the futures);
+    masked, it must pick feasible actions.
     """
     place = placement_terms if eltetris else None  # the engine's place_rows, or with terms
     rows = np.asarray(rows, dtype=np.int32).reshape(-1, T.ROWS)
@@ -317,6 +321,8 @@ def sample_plans_v2(model: PlanModelV2, rows: np.ndarray, piece: int, next_piece
             a = np.where(feas, lg, -np.inf).argmax(axis=1)
         else:
             a = lg.argmax(axis=1)
+        if tail_choice is not None:  # e.g. the best of the model's top proposals by a value
+            a = tail_choice(tail.rows[live], seq[m_of[live], L + j:L + j + 3], feas, lg, a)
         t_acts[live, j] = a
         ok = tail.play(live, a, checked=masked)  # masked: chosen among the feasible
         prev[live[ok]] = a[ok]

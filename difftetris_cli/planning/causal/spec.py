@@ -13,13 +13,19 @@ the plan's real points plus the learned value of the future at its end (``--valu
 VALUE_RERANKS = ("value",)
 """The reranks whose leaf is the learned value of the future (``planning.value``): they
 need ``--value``."""
-TAILS = ("survival", "leaf", "expectimax")
+TAILS = ("survival", "leaf", "expectimax", "value")
 """How the imagined tail enters a candidate's value. ``survival`` (the default): the value
 is the known prefix's leaf score minus the death penalty times the share of futures in
 which the greedy tail dies; ``leaf``: the score of the board at the end of the tail;
 ``expectimax`` (``--rerank score`` only): the known prefix's value in expectation over the
 7 possible third pieces, each placed at its best (the teacher's ply), minus the death
-cost times the share of futures in which the greedy tail dies."""
+cost times the share of futures in which the greedy tail dies; ``value`` (``--rerank
+value`` only): each tail placement chosen among the model's top ``VALUE_TAIL_TOP``
+proposals by its points plus the learned value of the board it leaves, not only the
+model's greedy guess."""
+VALUE_TAIL_TOP = 4
+"""``--tail value``: each tail placement is the best, by its points plus the learned value
+of the board it leaves, of the model's this many most likely feasible proposals."""
 DEFAULT_FUTURES = 1
 """One imagined future: the speed target at K=64, H=8 holds with it (docs/reproduction.md)."""
 DEFAULT_TAIL = "survival"
