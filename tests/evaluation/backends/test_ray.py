@@ -344,6 +344,24 @@ def registry_db(tmp_path, capsys) -> Path:
     return db
 
 
+@pytest.fixture(params=["fresh", "connected"])
+def ray_state(request, monkeypatch) -> str:
+    """The Ray connection a test runs in, whatever ran before it (the module's cluster
+    may or may not be up yet): ``fresh``, a process that has not joined a cluster (and
+    whose ``ray.init`` must not be reached: an address is refused before it), or
+    ``connected``, one already on the module's cluster (``cluster``)."""
+    if request.param == "connected":
+        request.getfixturevalue("cluster")
+        assert ray.is_initialized()
+    else:
+        def init(*args, **kwargs):
+            raise AssertionError("ray.init was reached")
+
+        monkeypatch.setattr(ray, "is_initialized", lambda: False)
+        monkeypatch.setattr(ray, "init", init)
+    return request.param
+
+
 def one_line_error(code: int, out: str, err: str, *words: str) -> None:
     assert code == 2, err
     lines = err.strip().splitlines()
@@ -360,7 +378,7 @@ def one_line_error(code: int, out: str, err: str, *words: str) -> None:
     (["--address", "127.0.0.1:6379"], ("--address", "needs --backend ray")),
 ], ids=["unknown-backend", "unreachable-address", "bad-address", "address-without-ray"])
 def test_bad_backend_input_one_line_exit_2_registry_unchanged(extra, words, ckpt, registry_db,
-                                                              tmp_path, capsys):
+                                                              tmp_path, capsys, ray_state):
     before = snapshot(tmp_path)
     one_line_error(*run_cli(eval_args(ckpt, registry_db, *extra), capsys), *words)
     assert snapshot(tmp_path) == before  # not one byte of the registry changed
@@ -369,7 +387,7 @@ def test_bad_backend_input_one_line_exit_2_registry_unchanged(extra, words, ckpt
     assert not fresh.exists()  # and no registry was created
 
 
-def test_resume_onto_an_unreachable_cluster_changes_nothing(ckpt, tmp_path, capsys):
+def test_resume_onto_an_unreachable_cluster_changes_nothing(ckpt, tmp_path, capsys, ray_state):
     db = tmp_path / "runs.db"
     assert run_cli(eval_args(ckpt, db), capsys)[0] == 0
     (run_id,) = run_ids(db)
