@@ -78,14 +78,15 @@ def calibration_figure(pred: np.ndarray, realised: np.ndarray, stack: np.ndarray
         x = np.arange(len(names))
         ax.bar(x - 0.2, [stats[key][k]["rmse"] for k in names], 0.4, label="RMSE")
         ax.bar(x + 0.2, [stats[key][k]["bias"] for k in names], 0.4, label="bias (pred - real)")
-        for i, k in enumerate(names):
-            ax.annotate(f"n={stats[key][k]['n']}", (i, 0), xytext=(0, -26),
-                        textcoords="offset points", ha="center", fontsize=7, color="0.35")
+        for i, k in enumerate(names):  # the counts along the top, inside the panel
+            ax.text(i, 0.97, f"n={stats[key][k]['n']}", transform=ax.get_xaxis_transform(),
+                    ha="center", va="top", fontsize=7, color="0.35")
         ax.axhline(0, color="k", lw=0.8)
         ax.set_xticks(x, names, rotation=20 if key == "by_left" else 0, fontsize=8)
-        ax.set_xlabel(xlabel, labelpad=16)
+        ax.set_xlabel(xlabel)
+        ax.margins(y=0.15)
         ax.set_ylabel("points")
-        ax.legend(fontsize=8)
+        ax.legend(fontsize=8, loc="center right")
     axes[1].set_title("error by stack height")
     axes[2].set_title("error by placements left before a death")
     fig.suptitle(title, fontsize=11)

@@ -33,6 +33,9 @@ def improve_cmd(
     base_rerank: str = typer.Option(_I.base_rerank, help="Round 0's rerank."),
     base_tail: str = typer.Option(_I.base_tail, help="Round 0's tail."),
     base_H: int = typer.Option(_I.base_H, "--base-H", help="Round 0's horizon."),
+    base_run: str = typer.Option(None, help="An eval run of --db to stand as round 0 (its "
+                                 "finished games are the first data) instead of playing "
+                                 "the base planner."),
     episodes: int = typer.Option(20, help="Games per round."),
     max_steps: int = typer.Option(_E.max_steps, help="Placement cap of a game."),
     seed: int = typer.Option(_E.seed, help="Seed of every round (rounds compare paired)."),
@@ -53,6 +56,6 @@ def improve_cmd(
                       backend=backend, address=address)
     vcfg = ValueTrainConfig(steps=steps, epochs=epochs, hidden=_widths(hidden))
     cfg = ImproveConfig(rounds=rounds, prefix=prefix, out_dir=out_dir, base_rerank=base_rerank,
-                        base_tail=base_tail, base_H=base_H, value=vcfg)
+                        base_tail=base_tail, base_H=base_H, base_run=base_run, value=vcfg)
     for summary in improve(cfg, base, db):
         typer.echo(json.dumps(summary))

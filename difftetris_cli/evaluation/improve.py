@@ -44,6 +44,10 @@ class ImproveConfig:
     base_rerank: str = "score"
     base_tail: str = "expectimax"
     base_H: int = 2
+    base_run: str | None = None
+    """An eval run already in the registry to stand as round 0 (its finished games are the
+    first data) instead of playing the base planner; it is relabelled nothing: the
+    ``improve`` run of round 0 names it."""
     value: ValueTrainConfig | None = None
 
     def validate(self) -> None:
@@ -53,8 +57,16 @@ class ImproveConfig:
 
 
 def round_runs(registry: Registry, prefix: str) -> dict[int, dict[str, Any]]:
-    """The eval runs of every round of ``prefix`` in the registry, by round."""
+    """The eval runs of every round of ``prefix`` in the registry, by round: the runs
+    labelled ``PREFIX round r``, and an adopted round 0 (``--base-run``) named by the
+    ``improve`` run of round 0."""
     out = {}
+    for row in registry.runs("improve"):
+        cfg = json.loads(row["config"])
+        if cfg.get("round") == 0 and cfg.get("prefix") == prefix and cfg.get("adopted"):
+            run = registry.get_run(cfg["eval_run"])
+            if run is not None:
+                out[0] = run | {"status": "complete"}  # its finished games are the data
     for row in registry.runs("eval"):
         label = row["label"] or ""
         head = f"{prefix} round "
@@ -88,9 +100,33 @@ def improve(cfg: ImproveConfig, base: EvalConfig, db: str) -> list[dict[str, Any
     return summaries
 
 
+def _adopt(cfg: ImproveConfig, db: str) -> dict[str, Any]:
+    """Round 0 from an eval run already played (``--base-run``)."""
+    from .runner import summarize_run
+
+    with Registry(db, create=False) as registry:
+        run = registry.get_run(cfg.base_run)
+        if run is None or run["command"] != "eval":
+            raise UserError(f"--base-run {cfg.base_run}: no eval run with that id in {db}")
+        summary = summarize_run(registry, cfg.base_run)
+        if not summary["episodes"]:
+            raise UserError(f"--base-run {cfg.base_run} has no finished episode")
+        record = {"round": 0, "prefix": cfg.prefix, "adopted": True,
+                  "eval_run": cfg.base_run, "label": run["label"], "value": None,
+                  "value_sha256": None, "train_run": None, "value_options": None}
+    with Registry(db) as registry:
+        run_id = registry.start_run("improve", record, label=f"{cfg.prefix} round 0")
+        registry.set_status(run_id, "complete")
+    return {"round": 0, "improve_run": run_id, **{k: summary[k] for k in (
+        "run_id", "episodes", "mean_score", "pct_at_cap", "ms_per_decision")},
+        "value": None, "value_sha256": None, "val_rmse": None}
+
+
 def _one_round(cfg: ImproveConfig, vcfg: ValueTrainConfig, base: EvalConfig, db: str, r: int,
                rounds: dict[int, dict[str, Any]], complete: list[int]) -> dict[str, Any]:
     value_path, train = None, None
+    if r == 0 and cfg.base_run is not None:
+        return _adopt(cfg, db)
     if r in rounds:  # an interrupted round: continue its games with its own value
         stored = EvalConfig.from_dict(json.loads(rounds[r]["config"]))
         summary = evaluate(replace(base, label=stored.label), db, resume=rounds[r]["run_id"])
@@ -105,7 +141,8 @@ def _one_round(cfg: ImproveConfig, vcfg: ValueTrainConfig, base: EvalConfig, db:
                                                  ".safetensors")
             train, _, _ = run_train_value(vcfg, sources, value_path, db)
         summary = evaluate(_round_eval(cfg, base, r, value_path), db)
-    record = {"round": r, "eval_run": summary["run_id"], "label": ROUND_LABEL.format(
+    record = {"round": r, "prefix": cfg.prefix, "eval_run": summary["run_id"],
+              "label": ROUND_LABEL.format(
         prefix=cfg.prefix, round=r), "value": value_path,
         "value_sha256": sha256_file(value_path) if value_path else None,
         "train_run": train["run_id"] if train else None,

@@ -61,3 +61,23 @@ def test_two_rounds_record_their_runs_values_and_sources(tmp_path, capsys):
                             tmp_path / "figs"], capsys)
     assert code == 0, err
     assert (tmp_path / "figs" / ROUNDS_FIGURE).stat().st_size > 10_000
+
+
+def test_an_eval_run_already_played_can_stand_as_round_0(tmp_path, capsys):
+    db = tmp_path / "r.db"
+    code, out, err = run_cli(["eval", "--planner", "expert", "--episodes", "2", "--max-steps",
+                              "25", "--seed", "5", "--db", db, "--format", "json"], capsys)
+    assert code == 0, err
+    base = json.loads(out)["run_id"]
+    argv = _improve(tmp_path, 2) + ["--base-run", base]
+    code, out, err = run_cli(argv, capsys)
+    assert code == 0, err
+    rounds = [json.loads(line) for line in out.strip().splitlines()]
+    assert [r["round"] for r in rounds] == [0, 1] and rounds[0]["run_id"] == base
+    meta = json.loads((tmp_path / "vals" / "improve_value_r1.json").read_text())
+    assert [s["run_id"] for s in meta["sources"]] == [base]
+    code, _, err = run_cli(_improve(tmp_path, 1) + ["--base-run", "nope"], capsys)
+    assert code == 0, err  # round 0 is recorded: the option is not needed again
+    code, _, err = run_cli(["improve", "--base-run", "nope", "--db", tmp_path / "o.db",
+                            "--out-dir", tmp_path / "v2"], capsys)
+    assert code == 2 and "no eval run with that id" in err

@@ -2,7 +2,8 @@
 play better than the one before?
 
 For every prefix of improve rounds in the registry (eval runs labelled ``PREFIX round
-r``), the mean episode score of each round with its 95% bootstrap CI, and beside it the
+r``, or named by the round's ``improve`` run), the mean episode score of each round with
+its 95% bootstrap CI, and beside it the
 share of lines cleared by tetrises with the bootstrap CI of its per-episode mean. Rounds
 are found by their labels, which ``improve`` writes (the one figure that reads labels:
 the round is not part of a run's config). Expert runs are drawn as reference lines.
@@ -32,9 +33,16 @@ def round_rows(registry: Registry, runs: Sequence[dict[str, Any]]
     share, the episodes and the share at the cap."""
     by_prefix: dict[str, dict[int, dict[str, Any]]] = defaultdict(dict)
     teachers = []
+    adopted = {}  # eval run -> (prefix, round) of the improve runs that name it
+    for row in registry.runs("improve"):
+        rec = run_config(row)
+        if rec.get("eval_run") and rec.get("prefix") is not None:
+            adopted[rec["eval_run"]] = (str(rec["prefix"]), str(rec.get("round")))
     for run in runs:
         label = run.get("label") or ""
         head, sep, tail = label.rpartition(" round ")
+        if run["run_id"] in adopted:
+            (head, tail), sep = adopted[run["run_id"]], " round "
         cfg = run_config(run)
         if cfg.get("planner") == "expert":
             eps = TB.episode_metrics_frame(registry, run["run_id"])
