@@ -6,7 +6,10 @@ architecture's format tag), ``config`` (the architecture dataclass as JSON) and 
 (the training options). ``load_*`` rebuild the network from the file alone.
 
 Writes are atomic (a temporary file, then ``os.replace``) and canonical (the header's
-keys sorted), so the same weights and options always give the same bytes and sha256.
+keys sorted), and ``train`` holds only what made the weights (``reproducible_train``): no
+timings, run ids or output path, and input paths relative to the working directory or
+as the file's sha256. So one training run writes one sha256 wherever and however fast it
+ran; the timings and the paths as typed are the registry's and the sidecar's.
 Reads refuse, with one line, a missing or corrupt file, a file of another kind or
 format, a config with keys the dataclass does not know, and weights that do not fit.
 """
@@ -16,7 +19,7 @@ from __future__ import annotations
 import json
 import os
 from dataclasses import fields
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Any, TypeVar
 
 from torch import nn
@@ -49,15 +52,87 @@ def canonical_header(blob: bytes) -> bytes:
     return len(text).to_bytes(8, "little") + text + blob[8 + n:]
 
 
+DROPPED_KEYS = ("out", "run_id")
+"""``train`` entries a checkpoint never holds: where it was written and the registry's run
+id (random per run); the sidecar and the registry keep them."""
+PATH_KEYS = ("data", "init", "demos")
+"""``train`` entries that name input files (``portable_path`` rewrites them)."""
+
+
+def is_timing(key: str) -> bool:
+    """A wall-clock entry (``seconds``, ``*_seconds``): the registry's, not the checkpoint's."""
+    return key == "seconds" or key.endswith("_seconds")
+
+
+def portable_path(value: Any) -> Any:
+    """An input path as a checkpoint holds it: relative to the working directory (POSIX,
+    normalised) when the file lies inside it, else ``sha256:<hex>`` of the file (a path
+    outside names a machine, not the data). A shipped name (``v2``) is a relative path that
+    stays as it is; anything not a string (None) is returned unchanged."""
+    if not isinstance(value, str) or not value:
+        return value
+    here = Path.cwd().resolve()
+    full = Path(os.path.abspath(value))
+    try:
+        return PurePosixPath(full.relative_to(here)).as_posix()
+    except ValueError:
+        pass
+    if full.is_file():
+        from ..weights import file_sha256
+
+        return f"sha256:{file_sha256(full)}"
+    return PurePosixPath(full.name).as_posix()  # neither inside nor readable: its name
+
+
+def reproducible_train(train: dict[str, Any]) -> dict[str, Any]:
+    """``train`` without what varies between two runs of one command on one machine: the
+    timings (at any depth, e.g. each epoch's ``seconds``), ``DROPPED_KEYS``; the
+    ``PATH_KEYS`` through ``portable_path``."""
+    def clean(value: Any) -> Any:
+        if isinstance(value, dict):
+            return {k: clean(v) for k, v in value.items() if not is_timing(str(k))}
+        if isinstance(value, list | tuple):
+            return [clean(v) for v in value]
+        return value
+
+    out = {k: v for k, v in clean(dict(train)).items() if k not in DROPPED_KEYS}
+    for key in PATH_KEYS:
+        if key in out:
+            out[key] = portable_path(out[key])
+    return out
+
+
+def tensors_sha256(path: str | os.PathLike) -> str:
+    """The sha256 of a safetensors file's tensors alone (each name, dtype, shape and bytes,
+    in name order), whatever its metadata: two checkpoints with the same weights and
+    different headers (a shipped file written before ``reproducible_train``, a retraining)
+    have the same tensors digest."""
+    import hashlib
+
+    blob = Path(path).read_bytes()
+    n = int.from_bytes(blob[:8], "little")
+    header = json.loads(blob[8:8 + n])
+    data = memoryview(blob)[8 + n:]
+    h = hashlib.sha256()
+    for name in sorted(k for k in header if k != "__metadata__"):
+        entry = header[name]
+        begin, end = entry["data_offsets"]
+        h.update(json.dumps([name, entry["dtype"], entry["shape"]]).encode())
+        h.update(data[begin:end])
+    return h.hexdigest()
+
+
 def save_checkpoint(module: nn.Module, path: str | os.PathLike, kind: str, fmt: str,
                     config: dict[str, Any], train: dict[str, Any] | None = None,
                     extra: dict[str, str] | None = None) -> None:
-    """Write ``module``'s weights with their description, atomically and canonically."""
+    """Write ``module``'s weights with their description, atomically and canonically;
+    ``train`` as ``reproducible_train`` leaves it."""
     from safetensors.torch import save
 
     path = Path(path)
     meta = {"kind": kind, "format": fmt, "config": json.dumps(config, sort_keys=True),
-            "train": json.dumps(train or {}, sort_keys=True, default=str)} | (extra or {})
+            "train": json.dumps(reproducible_train(train or {}), sort_keys=True,
+                                default=str)} | (extra or {})
     tensors = {k: v.detach().contiguous().cpu() for k, v in module.state_dict().items()}
     blob = canonical_header(save(tensors, metadata=meta))
     tmp = path.with_name(path.name + ".tmp")

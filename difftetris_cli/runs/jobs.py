@@ -2,12 +2,17 @@
 
 Each validates its config, registers a run, works inside the one run lifecycle
 (``lifecycle.run_lifecycle``: complete / failed / interrupted on Ctrl-C or SIGTERM),
-writes its artifact, and records the artifact's sha256.
+writes its artifact, and records the artifact's sha256. A checkpoint's bytes hold only what
+made its weights (``checkpoints.reproducible_train``); the timings go to the registry
+(``metrics`` rows, the artifact's meta) and, with the machine (``machine_record``), to the
+JSON sidecar.
 """
 
 from __future__ import annotations
 
 import json
+import os
+import platform
 import time
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -16,6 +21,7 @@ from typing import Any
 from ..errors import OptionError, UserError
 from ..game.dataset import GenDataConfig, assemble, play_teacher_episode, save_dataset
 from ..planning.architectures import Architecture, architecture, of_file
+from ..planning.checkpoints import tensors_sha256
 from ..planning.denoiser_training import DenoiserTrainConfig, TrainHooks
 from ..planning.device import resolve_device
 from ..weights import resolve as checkpoint_path
@@ -30,6 +36,33 @@ def hash_config(config: dict[str, Any]) -> dict[str, Any]:
     (kept in the config, out of the hash as in eval; a cpu run hashes as it did before
     the option existed)."""
     return {k: v for k, v in config.items() if k != "device"}
+
+
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``'s first ``model name``), else what
+    ``platform`` says."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine() or "unknown"
+
+
+def machine_record() -> dict[str, Any]:
+    """Where a training ran, for its sidecar (docs/reproduction.md, "Retraining"): the CPU,
+    torch's thread count as the training left it, the vector ISA torch's kernels use, and
+    the torch and numpy versions. The same command on another CPU may round differently."""
+    import numpy
+    import torch
+
+    return {"cpu": cpu_model(), "cpu_count": os.cpu_count(), "machine": platform.machine(),
+            "torch_threads": torch.get_num_threads(),
+            "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "torch": torch.__version__, "numpy": numpy.__version__,
+            "python": platform.python_version()}
 
 
 def run_gen_data(cfg: GenDataConfig, db: str) -> dict[str, Any]:
@@ -97,8 +130,10 @@ def _init_model(cfg: DenoiserTrainConfig, arch: Architecture, horizon: int) -> A
 
 def run_train_denoiser(cfg: DenoiserTrainConfig, db: str) -> dict[str, Any]:
     """Train the architecture ``cfg.arch`` names (its record's ``train``) as a registered
-    run, with a held-out split by episode; save and register the checkpoint, write its
-    JSON sidecar (options, run id, per-epoch history)."""
+    run, with a held-out split by episode; save and register the checkpoint (its ``train``
+    metadata without the timings, run id and paths: ``checkpoints.reproducible_train``),
+    write its JSON sidecar (options as typed, run id, per-epoch history with its seconds,
+    the machine, the file's and the tensors' sha256)."""
     from ..game.dataset import load_dataset
 
     cfg.validate()
@@ -136,8 +171,9 @@ def run_train_denoiser(cfg: DenoiserTrainConfig, db: str) -> dict[str, Any]:
                 "dataset_sha256": data_sha, "horizon": horizon, "params": model.n_params(),
                 "arch": arch.name, "final": final})
             sidecar = Path(cfg.out).with_suffix(".json")
-            sidecar.write_text(json.dumps(train_meta | {"sha256": digest}, indent=2,
-                                          default=str) + "\n")
+            sidecar.write_text(json.dumps(train_meta | {
+                "sha256": digest, "tensors_sha256": tensors_sha256(cfg.out),
+                "machine": machine_record()}, indent=2, default=str) + "\n")
         return {"run_id": run_id, "out": cfg.out, "sha256": digest, "params": model.n_params(),
                 "seconds": train_meta["seconds"], "final": final}
 
@@ -145,7 +181,8 @@ def run_train_denoiser(cfg: DenoiserTrainConfig, db: str) -> dict[str, Any]:
 # ============================================================================ train-dqn
 def run_train_dqn(cfg, db: str) -> dict[str, Any]:
     """Train the critic (``planning.dqn_training.train_dqn``) as a registered run; write the
-    checkpoint and its JSON sidecar (options, run id, final metrics)."""
+    checkpoint and its JSON sidecar (options as typed, run id, final metrics with the
+    seconds, the machine, the file's and the tensors' sha256)."""
     from ..planning.dqn_training import train_dqn
 
     cfg.validate()
@@ -179,8 +216,10 @@ def run_train_dqn(cfg, db: str) -> dict[str, Any]:
             meta = {"run_id": run_id, "config": cfg.model.to_dict(), "metrics": metrics}
             digest = registry.add_artifact(out_path, "dqn", run_id, meta)
             sidecar.write_text(json.dumps({"kind": "dqn", "run_id": run_id, "sha256": digest,
+                                           "tensors_sha256": tensors_sha256(out_path),
                                            "checkpoint": out_path.name, "config": config,
-                                           "metrics": metrics}, indent=2, sort_keys=True) + "\n")
+                                           "metrics": metrics, "machine": machine_record()},
+                                          indent=2, sort_keys=True) + "\n")
         return {"run_id": run_id, "out": cfg.out, "sidecar": str(sidecar), "sha256": digest,
                 "transitions": metrics["transitions"], "updates": metrics["updates"],
                 "episodes": metrics["episodes"], "recent_score": metrics["recent_score"],
