@@ -33,7 +33,8 @@ def improve_cmd(
     base_rerank: str = typer.Option(_I.base_rerank, help="Round 0's rerank."),
     base_tail: str = typer.Option(_I.base_tail, help="Round 0's tail."),
     base_H: int = typer.Option(_I.base_H, "--base-H", help="Round 0's horizon."),
-    base_run: str = typer.Option(None, help="An eval run of --db to stand as round 0 (its "
+    base_run: str = typer.Option(None, help="An eval run of --db (its id, or a label: its "
+                                 "latest run) to stand as round 0 (its "
                                  "finished games are the first data) instead of playing "
                                  "the base planner."),
     episodes: int = typer.Option(20, help="Games per round."),

@@ -106,13 +106,17 @@ def _adopt(cfg: ImproveConfig, db: str) -> dict[str, Any]:
 
     with Registry(db, create=False) as registry:
         run = registry.get_run(cfg.base_run)
+        if run is None:  # a label names its latest eval run
+            labelled = [r for r in registry.runs("eval") if r["label"] == cfg.base_run]
+            run = labelled[-1] if labelled else None
         if run is None or run["command"] != "eval":
-            raise UserError(f"--base-run {cfg.base_run}: no eval run with that id in {db}")
-        summary = summarize_run(registry, cfg.base_run)
+            raise UserError(f"--base-run {cfg.base_run}: no eval run with that id or label "
+                            f"in {db}")
+        summary = summarize_run(registry, run["run_id"])
         if not summary["episodes"]:
             raise UserError(f"--base-run {cfg.base_run} has no finished episode")
         record = {"round": 0, "prefix": cfg.prefix, "adopted": True,
-                  "eval_run": cfg.base_run, "label": run["label"], "value": None,
+                  "eval_run": run["run_id"], "label": run["label"], "value": None,
                   "value_sha256": None, "train_run": None, "value_options": None}
     with Registry(db) as registry:
         run_id = registry.start_run("improve", record, label=f"{cfg.prefix} round 0")

@@ -80,4 +80,4 @@ def test_an_eval_run_already_played_can_stand_as_round_0(tmp_path, capsys):
     assert code == 0, err  # round 0 is recorded: the option is not needed again
     code, _, err = run_cli(["improve", "--base-run", "nope", "--db", tmp_path / "o.db",
                             "--out-dir", tmp_path / "v2"], capsys)
-    assert code == 2 and "no eval run with that id" in err
+    assert code == 2 and "no eval run with that id or label" in err

@@ -396,3 +396,25 @@ def test_value_tail_picks_the_best_of_the_models_top_proposals_by_points_plus_v(
 def test_tail_value_goes_with_rerank_value_only():
     with pytest.raises(Exception, match="value goes with --rerank value"):
         PlannerV2(_tiny_v2(), K=4, H=4, rerank="score", tail="value")
+
+
+def test_value_rerank_h1_values_the_board_with_the_known_next_piece():
+    from difftetris_cli.planning.causal.sampler import sample_plans_v2
+
+    vm = _value_model(3)
+    planner = PlannerV2(_tiny_v2(), K=6, H=1, rerank="value", value=vm)
+    board = random_play_board(4, 14)
+    state = PlanState(T.pack_rows(board[None]).astype(np.int32), 1, 4)
+    fut = planner._futures(state)
+    p = sample_plans_v2(planner.model, state.rows, 1, 4, 6, 1, 1.0, np.random.default_rng(0),
+                        fut, masked=True)
+    got = planner._score_value(state, p, fut)
+    for k in np.flatnonzero(p.usable):
+        after, lines, over = place(to_lists(board), 1, int(p.actions[k, 0]))
+        pts = {0: 0, 1: 2, 2: 5, 3: 15, 4: 60}[lines]
+        if over or not any(valid_actions(after, 4)):
+            want = pts - planner.death_penalty
+        else:
+            rows = T.pack_rows(np.array(after, bool)[None])
+            want = pts + np.mean([vm.values(rows, [4], [n])[0] for n in range(7)])
+        assert got[k] == pytest.approx(want, rel=1e-5)

@@ -246,7 +246,8 @@ class PlannerV2:
 
         With no tail (H <= 2) the known prefix's points plus V at its board, in
         expectation over the 7 pieces that may come next (each one enumerated, the one
-        after it too: V's mean over n; a piece with no feasible placement is the death).
+        after it too: V's mean over n; a piece with no feasible placement is the death);
+        at H = 1 the next piece is n itself (the prefix's death rule checked it).
         With a tail, per imagined future: the points of the prefix and of the model's
         tail under that future, plus V at the leaf with that future's two pieces after
         the plan; the mean over the futures. A plan whose imagined game ends keeps the
@@ -257,9 +258,13 @@ class PlannerV2:
             known = np.array([state.piece, state.next_piece][:L])
             r = replay(state.rows, plans.actions[:, :L], known, 1.0, None)
             pairs = self.value.pair_values(r.rows)  # (K, 7, 7): V(b, c, n)
-            blocked = ~np.stack([T.valid_mask_rows(r.rows, np.full(K, p)).any(axis=1)
-                                 for p in range(T.N_PIECES)], axis=1)  # (K, 7)
-            ahead = np.where(blocked, -self.death_penalty, pairs.mean(axis=2)).mean(axis=1)
+            if L == 1:  # n is known: V(b, n, .) over the 7 pieces after it
+                ahead = pairs[:, state.next_piece].mean(axis=1)
+            else:
+                blocked = ~np.stack([T.valid_mask_rows(r.rows, np.full(K, p)).any(axis=1)
+                                     for p in range(T.N_PIECES)], axis=1)  # (K, 7)
+                ahead = np.where(blocked, -self.death_penalty,
+                                 pairs.mean(axis=2)).mean(axis=1)
             dead = r.dead | plans.prefix_dead
             value = r.points + np.where(dead, -self.death_penalty, ahead)
             return np.where(plans.usable & r.usable, value, -np.inf)
