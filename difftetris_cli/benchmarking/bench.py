@@ -38,6 +38,20 @@ and ``fp32_agreement`` is the share of states whose chosen action equals the fp3
 eager planner's (an untimed extra run): their ``decisions_digest`` differs from the
 fp32 one by design, and this says by how much.
 
+The causal architecture has no sequential reference and no separate forward pass: its
+``breakdown`` is the planner's own parts (``PLANNER_PARTS``: model decode, the prefix's
+engine calls and feasibility, the tail's plan replay, scoring, the expectimax ply and
+``other``, the rest), self-timed so that they add up to the instrumented decision;
+``breakdown_gap`` is their sum against the plain decisions' mean, ``decode_steps_ms`` the
+decode per horizon position and ``rows_per_step`` the token rows run there.
+
+Every record has the floor of its passes (``benchmarking.floor``): ``gflop_per_decision``
+from the checkpoint's shapes and the tokens actually run, the rate this CPU sustains on
+those shapes in fp32 and bf16 measured in the same run (``floor_shapes``: GFLOP/s per
+token bucket), ``fp32_floor_ms``, ``bf16_floor_ms``, ``floor_ms`` (the planner's own
+precision) and ``ms_per_floor = batched_ms / floor_ms``. ``batched_cpu_ms`` (causal) is the
+same decisions' CPU time: on a machine whose other core is busy, wall time runs ahead of it.
+
 ``--device cuda|mps`` runs the networks there (``device`` in the record): the
 ``decisions_digest`` is then the GPU's, which need not equal the CPU's (docs/device.md).
 """
@@ -85,12 +99,18 @@ from ..planning.maskgit.model import ROT_MASK, X_MASK
 from ..planning.timing import NO_TIMER, StageTimer
 from ..weights import BENCH_DENOISER
 from ..weights import resolve as checkpoint_path
+from . import floor as F
 from .sequential import SequentialReference
 
 PAPER_GRID: tuple[tuple[int, int], ...] = tuple((k, h) for h in (8, 4) for k in (16, 32, 64))
 """The paper's K x H grid: K 16/32/64 at H 8 and 4."""
 BREAKDOWN_KEYS = ("forward", "masks", "simulation", "scoring", "bookkeeping")
-"""The planner's timed stages (``planning.timing``) and the rest of ``batched_ms``."""
+"""The maskgit planner's timed stages (``planning.timing``) and the rest of ``batched_ms``."""
+PLANNER_PARTS = ("decode", "engine", "tail", "scoring", "expectimax", "other")
+"""The causal planner's parts (``planning.timing``'s self-timed spans: the model's decode
+steps, the prefix's feasibility and placements, the tail's plan replay, the rerank, the
+expectimax ply) and ``other``: the rest of the decision (the beam search's arithmetic,
+the futures' draw, the leaves' assembly, the Decision)."""
 FLOOR_STATES = 8
 """Token batches drawn for the forward floor (reused cyclically over the states)."""
 
@@ -329,9 +349,17 @@ def _measure_planner(cfg: BenchConfig, arch: Architecture, model: Any, critic: A
                      states: list[PlanState], source: str | None, critic_source: str | None,
                      progress: Callable[[str], None] | None) -> dict[str, Any]:
     """``planner.plan`` timed on every state (after ``warmup`` untimed calls), with the
-    breakdown from its stage timers (for the causal planner ``forward`` is the sampler:
-    the model and engine steps inside it; ``scoring``: leaf scores, critic, rerank). No
-    one-candidate-at-a-time reference and no separate forward floor."""
+    breakdown from its parts (``PLANNER_PARTS``: the sampler's model decode, engine and
+    tail replay, the rerank's scoring and expectimax ply, and ``other``, the rest of the
+    decision) and the floor of its passes (``floor``). No one-candidate-at-a-time
+    reference and no separate forward pass.
+
+    Each state is planned twice, in turn (the order alternates): plain (``batched_ms``)
+    and instrumented (``planner.timer = StageTimer()``), whose parts are the planner's
+    own self-timed spans, so they add up to that decision's whole time by construction
+    (``other`` is what no part covers). ``breakdown`` holds their means over the
+    decisions, ``breakdown_ms`` their sum and ``breakdown_gap`` how far that sum is from
+    the plain decisions' mean (``batched_mean_ms``): the timers' own cost and noise."""
     planner = _build(cfg, arch, model, critic)
     planner.prepare()
     n = len(states)
@@ -339,33 +367,63 @@ def _measure_planner(cfg: BenchConfig, arch: Architecture, model: Any, critic: A
         planner.start_episode(cfg.seed, i)
         planner.plan(states[i])
     batched: list[float] = []
+    cpu: list[float] = []  # the same decisions' CPU time (less than wall on a busy machine)
     chosen: dict[int, tuple[int, int]] = {}
-    parts = {k: 0.0 for k in BREAKDOWN_KEYS}
-    for i in range(n):
+    parts = {k: 0.0 for k in PLANNER_PARTS}
+    decode_steps: dict[int, float] = {}
+    rows: dict[int, float] = {}
+    instrumented = 0.0
+
+    def plain(i: int) -> None:
         planner.start_episode(cfg.seed, i)
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         d = planner.plan(states[i])
         batched.append((time.perf_counter() - t0) * 1e3)
+        cpu.append((time.process_time() - c0) * 1e3)
         chosen[i] = (d.action, d.chosen)
+
+    def timed(i: int) -> None:
+        nonlocal instrumented
         timer = StageTimer()
         planner.timer = timer
         planner.start_episode(cfg.seed, i)
-        t0 = time.perf_counter()
-        planner.plan(states[i])
-        total = time.perf_counter() - t0
-        planner.timer = NO_TIMER
-        for k in BREAKDOWN_KEYS[:-1]:
-            parts[k] += timer.stages.get(k, 0.0) * 1e3
-        parts["bookkeeping"] += (total - sum(timer.stages.values())) * 1e3
+        try:
+            t0 = time.perf_counter()
+            planner.plan(states[i])
+            total = (time.perf_counter() - t0) * 1e3
+        finally:
+            planner.timer = NO_TIMER
+        instrumented += total
+        own = {k: timer.stages.get(k, 0.0) * 1e3 for k in PLANNER_PARTS[:-1]}
+        for k, v in own.items():
+            parts[k] += v
+        parts["other"] += total - sum(own.values())
+        for name, v in timer.details.items():
+            if name.startswith("decode_"):
+                h = int(name.split("_")[1])
+                decode_steps[h] = decode_steps.get(h, 0.0) + v * 1e3
+        for name, v in timer.counts.items():
+            if name.startswith("rows_"):
+                t = int(name.split("_")[1])
+                rows[t] = rows.get(t, 0.0) + v
+
+    for i in range(n):
+        for fn in (plain, timed) if i % 2 == 0 else (timed, plain):
+            fn(i)
     batched_ms = _median(batched)
-    total_parts = sum(parts.values())
-    scale = batched_ms / total_parts if total_parts > 0 else 0.0
+    mean_ms = float(np.mean(batched)) if batched else None
+    breakdown_ms = instrumented / n if n else None
     own = asdict(options_for(arch, cfg))
     result = {
         "K": cfg.K, "H": cfg.H, "constraint": cfg.constraint, "rerank": cfg.rerank, **own,
         "batched_ms": _round(batched_ms), "sequential_ms": None, "forward_ms": None,
         "speedup": None, "overhead": None,
-        "breakdown": {k: _round(v * scale) for k, v in parts.items()},
+        "breakdown": {k: _round(v / max(n, 1)) for k, v in parts.items()},
+        "batched_cpu_ms": _round(_median(cpu)),
+        "breakdown_ms": _round(breakdown_ms), "batched_mean_ms": _round(mean_ms),
+        "breakdown_gap": _round(breakdown_ms / mean_ms - 1 if mean_ms else None, 4),
+        "decode_steps_ms": {str(h): _round(v / n) for h, v in sorted(decode_steps.items())},
+        "rows_per_step": {str(t): _round(v / n, 1) for t, v in sorted(rows.items())},
         "decisions": n, "sequential_decisions": 0,
         "decisions_digest": hashlib.sha256(
             json.dumps([chosen[i] for i in range(n)]).encode()).hexdigest()[:16],
@@ -374,10 +432,55 @@ def _measure_planner(cfg: BenchConfig, arch: Architecture, model: Any, critic: A
         "threads": cfg.threads, "torch": torch.__version__, "cpu_count": os.cpu_count(),
         "cpu": cpu_name(), "denoiser": source, "critic": critic_source,
     }
+    mean_rows = {t: v / max(n, 1) for t, v in rows.items()}
+    result |= causal_floor(model, mean_rows, getattr(cfg, "precision", "fp32"), batched_ms)
     if progress is not None:
         progress(f"bench {arch.name} K={cfg.K} H={cfg.H} {cfg.constraint}/{cfg.rerank}: "
-                 f"{result['batched_ms']} ms per decision")
+                 f"{result['batched_ms']} ms per decision, floor {result['floor_ms']} ms")
     return result
+
+
+def causal_floor(model: Any, rows: Mapping[int, float], precision: str,
+                 batched_ms: float | None) -> dict[str, Any]:
+    """The floor record of a causal decision whose passes ran ``rows[t]`` token rows at
+    position t (means over the decisions): positions 0 and 1 are one pass (the condition
+    and the first placement), every later position one pass of its rows."""
+    shapes = F.Shapes(model)
+    first = {t: v for t, v in rows.items() if t <= 1}
+    passes = [(sum(first.values()), shapes.causal_flops(first))] if first else []
+    passes += [(v, shapes.causal_flops({t: v}, boards=0.0)) for t, v in rows.items() if t > 1]
+    return _floor_record(shapes, passes, precision, batched_ms)
+
+
+def maskgit_floor(model: Any, rows_per_pass: float, passes: float, horizon: int,
+                  precision: str, batched_ms: float | None) -> dict[str, Any]:
+    """The floor record of a maskgit decision: ``passes`` passes of ``rows_per_pass``
+    unique sequence rows of ``horizon + 1`` tokens (means), the condition once."""
+    shapes = F.Shapes(model)
+    tokens = rows_per_pass * (horizon + 1)
+    one = shapes.maskgit_flops(rows_per_pass, horizon, boards=0.0)
+    whole = [(tokens, one)] * max(int(round(passes)), 1)
+    whole[0] = (tokens, one + shapes.per_board)
+    return _floor_record(shapes, whole, precision, batched_ms)
+
+
+def _floor_record(shapes: F.Shapes, passes: list[tuple[float, float]], precision: str,
+                  batched_ms: float | None) -> dict[str, Any]:
+    """``floor_ms`` (in the planner's precision), both precisions' floors and rates, and
+    ``ms_per_floor``; the rates measured now, on this CPU, at the passes' shapes."""
+    flops = sum(f for _, f in passes)
+    rate = F.rates(shapes, [t for t, _ in passes])
+    out: dict[str, Any] = {"gflop_per_decision": _round(flops / 1e9, 4)}
+    for name, r in rate.items():
+        ms = F.floor_ms(passes, r)
+        out[f"{name}_floor_ms"] = _round(ms)
+        out[f"{name}_gflops"] = _round(flops / ms / 1e6 if ms else None, 1)
+    floor = out.get(f"{precision}_floor_ms")
+    out["floor_ms"] = floor
+    out["ms_per_floor"] = _round(batched_ms / floor if batched_ms and floor else None, 2)
+    out["floor_shapes"] = {name: {str(t): _round(v / 1e9, 1) for t, v in r.items()}
+                           for name, r in rate.items()}  # GFLOP/s per token bucket
+    return out
 
 
 def cpu_name() -> str | None:
@@ -527,6 +630,9 @@ def _measure(cfg: BenchConfig, arch: Architecture, model: Any, critic: Any,
         "cpu_count": os.cpu_count(), "cpu": cpu_name(), "denoiser": source,
         "critic": critic_source,
     }
+    if passes:
+        result |= maskgit_floor(model, unique_rows / passes, passes / max(n, 1), cfg.H,
+                                cfg.precision, batched_ms)
     if progress is not None:
         progress(f"bench {label}: batched {result['batched_ms']} ms, forward "
                  f"{result['forward_ms']} ms, sequential {result['sequential_ms']} ms")
@@ -574,24 +680,41 @@ def estimate_table_hours(ms_per_decision_by_row: Mapping[str, float] | Sequence[
 
 
 def render_table(results: Sequence[dict[str, Any]]):
-    """A Rich table of bench records (one row per configuration)."""
+    """A Rich table of bench records (one row per configuration): the maskgit columns
+    (sequential reference, forward floor, its breakdown), or, when every record is a
+    causal planner's, its parts (``PLANNER_PARTS``) and their sum against the decision."""
     from rich.table import Table
 
     def f(v: Any, nd: int = 1) -> str:
         return "-" if v is None else f"{v:.{nd}f}"
 
-    table = Table(title="difftetris bench (median ms per decision)")
-    for col in ("config", "batched", "sequential", "forward", "speedup", "overhead",
-                "fwd", "masks", "sim", "score", "book", "row h"):
+    causal = bool(results) and all("breakdown_ms" in r for r in results if not r.get("skipped"))
+    table = Table(title="difftetris bench (median ms per decision; parts: mean ms)")
+    if causal:
+        cols = ("config", "ms", "p90", "floor", "x floor", *PLANNER_PARTS, "sum", "sum/mean",
+                "row h")
+    else:
+        cols = ("config", "batched", "sequential", "forward", "speedup", "overhead", "floor",
+                "x floor", "fwd", "masks", "sim", "score", "book", "row h")
+    for col in cols:
         table.add_column(col, justify="left" if col == "config" else "right")
     for r in results:
         name = f"K={r['K']} H={r['H']} {r['constraint']}/{r['rerank']}"
+        if r.get("tail") not in (None, "survival") and causal:
+            name += f" {r['tail']}"
         if r.get("skipped"):
-            table.add_row(name, *["-"] * 10, "skipped")
+            table.add_row(name, *["-"] * (len(cols) - 2), "skipped")
             continue
         b = r["breakdown"]
+        floor = (f(r.get("floor_ms"), 2), f(r.get("ms_per_floor"), 2))
+        if causal:
+            gap = r.get("breakdown_gap")
+            table.add_row(name, f(r["batched_ms"], 2), f(r.get("batched_p90_ms"), 2), *floor,
+                          *(f(b[k], 2) for k in PLANNER_PARTS), f(r["breakdown_ms"], 2),
+                          "-" if gap is None else f"{1 + gap:.3f}", f(r.get("row_hours"), 2))
+            continue
         table.add_row(name, f(r["batched_ms"]), f(r["sequential_ms"]), f(r["forward_ms"]),
-                      f(r["speedup"]), f(r["overhead"], 2),
+                      f(r["speedup"]), f(r["overhead"], 2), *floor,
                       *(f(b[k]) for k in BREAKDOWN_KEYS), f(r.get("row_hours"), 2))
     return table
 

@@ -50,26 +50,59 @@ _ROW_TRANSITIONS = np.array(
 """Filled/empty changes along a row with both walls counted as filled."""
 
 
+_PACKED_SHAPES = np.bitwise_or.reduce(
+    T.PIECE_ROWS.astype(np.int64) << (10 * np.arange(4, dtype=np.int64)), axis=-1)
+"""``(7, 40)`` int64: the piece's four row masks side by side, 10 bits each."""
+_FLOOR4 = np.full((1, 4), T.FULL_ROW, dtype=np.int64)
+
+
+def _landing(rows: np.ndarray, packed: np.ndarray) -> np.ndarray:
+    """``engine.landing_rows`` for pieces given as packed row masks ``(B,)``: every
+    4-row window of the board (padded with a full floor) packed the same way, so one
+    AND per offset finds the collisions (the same first collision, the same row)."""
+    b = rows.shape[0]
+    padded = np.concatenate([rows.astype(np.int64), np.broadcast_to(_FLOOR4, (b, 4))], axis=1)
+    windows = (padded[:, 0:T.ROWS + 1] | (padded[:, 1:T.ROWS + 2] << 10)
+               | (padded[:, 2:T.ROWS + 3] << 20) | (padded[:, 3:T.ROWS + 4] << 30))
+    collide = (windows & packed[:, None]) != 0  # (B, 21)
+    collide[:, T.ROWS] = True  # the floor always stops the piece
+    return np.argmax(collide[:, 1:], axis=1)
+
+
 def placement_parts(
     rows: np.ndarray, pieces: np.ndarray, actions: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Place and return ``(rows_after, lines, game_over, landing_height, eroded_cells)``."""
-    y = T.landing_rows(rows, pieces, actions)
+    """Place and return ``(rows_after, lines, game_over, landing_height, eroded_cells)``.
+
+    The drop, lock and clear of ``engine.place_rows`` (the same boards, lines and game
+    overs), with the landing row found once for the placement and the eroded cells."""
+    pieces = np.asarray(pieces, dtype=np.int64)
+    actions = np.asarray(actions, dtype=np.int64)
+    b = rows.shape[0]
+    y = _landing(rows, _PACKED_SHAPES[pieces, actions])
     shapes = T.PIECE_ROWS[pieces, actions]
     h = T.PIECE_HEIGHTS[pieces, actions]
-    after, lines, over = T.place_rows(rows, pieces, actions)
+    padded = np.concatenate([rows, np.full((b, 4), T.FULL_ROW, dtype=rows.dtype)], axis=1)
+    ar = np.arange(b)
     # eroded cells: (lines cleared) x (piece cells in the cleared rows)
-    locked = rows.copy()
-    ar = np.arange(rows.shape[0])
-    piece_cells_in_full = np.zeros(rows.shape[0], dtype=np.int64)
+    piece_cells_in_full = np.zeros(b, dtype=np.int64)
     for i in range(4):
         r = np.minimum(y + i, T.ROWS - 1)
         valid = shapes[:, i] != 0
-        merged = locked[ar, r] | shapes[:, i]
+        merged = rows[ar, r] | shapes[:, i]
         piece_cells_in_full += np.where(valid & (merged == T.FULL_ROW),
                                         T._POPCOUNT[shapes[:, i]], 0)
+        padded[ar, y + i] |= shapes[:, i]
+    after = padded[:, :T.ROWS]
+    full = after == T.FULL_ROW
+    lines = full.sum(axis=1)
+    if lines.any():
+        order = np.argsort(~full, axis=1, kind="stable")  # full rows first, order kept
+        after = np.take_along_axis(after, order, axis=1)
+        after[np.arange(T.ROWS)[None, :] < lines[:, None]] = 0
+    lines = lines.astype(np.int64)
     landing_height = T.ROWS - y - (h - 1) / 2.0
-    return after, lines, over, landing_height, lines * piece_cells_in_full
+    return after, lines, after[:, 0] != 0, landing_height, lines * piece_cells_in_full
 
 
 def placement_terms(

@@ -79,7 +79,11 @@ def expectimax_values(rows: np.ndarray, prefix: np.ndarray, pieces: np.ndarray,
     those expectations. ``top`` <= 0: the two-placement values.
     """
     p = tetris_params() if params is None else params
-    two = plan_values(rows, prefix, pieces, dead, death_penalty, p)
+    # the two-placement values (``plan_values``), from one replay that the ply reuses
+    replayed = _replayed(rows, prefix, pieces)
+    replayed.over = np.asarray(dead, dtype=bool)
+    weights, low, death = _params_arrays(rows, p, death_penalty)
+    two = replayed.values(weights, low, p.well_column, death)
     n = two.shape[0]
     if top <= 0 or n == 0:
         return two
@@ -88,12 +92,11 @@ def expectimax_values(rows: np.ndarray, prefix: np.ndarray, pieces: np.ndarray,
     keep = keep[np.isfinite(two[keep]) & ~np.asarray(dead, bool)[keep]]
     if keep.size == 0:
         return two
-    plans = _replayed(rows, prefix[keep], pieces)
+    plans = replayed.take(keep)  # each plan's replay is its own: the same as replaying these
     plans.over = np.zeros(keep.size, dtype=bool)
     each = np.repeat(np.arange(keep.size), T.N_PIECES)
     third = np.tile(np.arange(T.N_PIECES), keep.size)
     i3, p3 = plans.take(each).children(third)
-    weights, low, death = _params_arrays(rows, p, death_penalty)
     v3 = p3.values(weights, low, p.well_column, death)
     best = _group_max(i3, v3, each.size)
     blocked = ~np.isfinite(best)

@@ -49,6 +49,7 @@ def test_only_the_architectures_own_options_are_written():
     v1 = eval_command(EvalConfig(denoiser="v1", arch="maskgit"))
     v2 = eval_command(EvalConfig(denoiser="v2", arch="causal"))
     assert "--S" in v1 and "--futures" not in v1 and "--tail" not in v1
-    assert "--S" not in v2 and "--precision" not in v2 and "--futures" in v2
+    assert "--S" not in v2 and "--compile" not in v2 and "--futures" in v2
+    assert "--precision fp32" in v2  # the causal decode has its own precision (fp32, bf16)
     expert = eval_command(EvalConfig(planner="expert"))
     assert "--denoiser" not in expert and "--K" not in expert and "--expert-eval" in expert

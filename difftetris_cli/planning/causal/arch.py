@@ -26,6 +26,9 @@ from .spec import (
     VALUE_RERANKS,
 )
 
+PRECISIONS = ("fp32", "bf16")
+"""The causal model's decode precisions (``--precision``)."""
+
 
 @dataclass
 class CausalOptions:
@@ -37,11 +40,15 @@ class CausalOptions:
     """``--rerank mpc``: the discount of the plan's rewards and the leaf value."""
     tail: str = DEFAULT_TAIL
     """How the imagined tail enters a candidate's value (``TAILS``)."""
+    precision: str = "fp32"
+    """Arithmetic of the model's decode steps (``PRECISIONS``): fp32, the reference, or bf16
+    (the parameters and the KV cache in bfloat16; its decisions differ from fp32's)."""
 
     def validate(self) -> None:
         check_int("futures", self.futures, 1, MAX_FUTURES)
         check_float("gamma", self.gamma, 0.0, 1.0)
         check_choice("tail", self.tail, TAILS)
+        check_choice("precision", self.precision, PRECISIONS)
 
 
 def _load(path: str) -> Any:
@@ -58,8 +65,10 @@ def _save(model: Any, path: str, train: dict[str, Any], dataset_sha256: str | No
 
 def _build(model: Any, shared: dict[str, Any], options: CausalOptions, critic: Any = None,
            oracle_pieces: bool = False, value: Any = None) -> Any:
+    from .model import inference_copy
     from .planner import PlannerV2
 
+    model = inference_copy(model, options.precision)
     return PlannerV2(model, oracle_pieces=oracle_pieces, critic=critic,
                      futures=options.futures, gamma=options.gamma, tail=options.tail,
                      value=value, **shared)

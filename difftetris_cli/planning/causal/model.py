@@ -296,10 +296,10 @@ class PlanModelV2(nn.Module):
     def _begin(self, board, piece, next_piece, capacity):
         """Inputs of ``start`` as tensors on the parameters' device, the cache's weights
         and its empty storage (there too)."""
-        dev = self.pos_emb.device
+        dev, dtype = self.pos_emb.device, self.pos_emb.dtype
         if isinstance(board, np.ndarray) and board.ndim == 2:
             board = torch.from_numpy(T.unpack_rows(board).astype(np.float32))
-        board = torch.as_tensor(board, dtype=torch.float32, device=dev)
+        board = torch.as_tensor(board, dtype=dtype, device=dev)
         b = board.shape[0]
         pieces = torch.as_tensor(piece, dtype=torch.long, device=dev).reshape(-1).expand(b)
         nexts = torch.as_tensor(next_piece, dtype=torch.long, device=dev).reshape(-1).expand(b)
@@ -311,7 +311,8 @@ class PlanModelV2(nn.Module):
                    self.piece_emb.weight, self.prev_emb.weight, self.pos_emb,
                    self.ln_f.weight, self.ln_f.bias, self.ln_f.eps, self.head.weight.t(),
                    self.head.bias)
-        rows = torch.empty((cap, len(self.blocks), b, 2 * self.cfg.d_model), device=dev)
+        rows = torch.empty((cap, len(self.blocks), b, 2 * self.cfg.d_model), device=dev,
+                           dtype=dtype)
         return board, pieces, nexts, cap, weights, rows
 
     @torch.inference_mode()
@@ -385,6 +386,19 @@ class PlanModelV2(nn.Module):
         cache.length = t + 1
         x = torch.layer_norm(x, (x.shape[1],), lnw, lnb, lne)
         return torch.addmm(head_b, x, head_w).float().cpu()
+
+
+def inference_copy(model: PlanModelV2, precision: str) -> PlanModelV2:
+    """The model a planner decodes with: ``model`` itself for fp32 (the reference), else an
+    eval-mode copy whose parameters (and so its KV cache and every step's arithmetic) are
+    in ``precision`` (``bf16``); the logits come back as float32 either way."""
+    if precision == "fp32":
+        return model
+    if precision != "bf16":
+        raise ValueError(f"unknown precision {precision!r} (fp32, bf16)")
+    import copy
+
+    return copy.deepcopy(model).to(torch.bfloat16).eval()
 
 
 # ---------------------------------------------------------------------------- training

@@ -124,14 +124,12 @@ class PlannerV2:
         t0 = time.perf_counter()
         timer = self.timer
         futures = self._futures(state)
-        with timer.stage("forward"):
-            plans = sample_plans_v2(self.model, state.rows, state.piece, state.next_piece,
-                                    self.K, self.H, self.tau, self.rng, futures,
-                                    masked=self.constraint == "mask",
-                                    eltetris=self.rerank_mode == "eltetris",
-                                    tail_choice=self._value_tail if self.tail == "value"
-                                    else None)
-        with timer.stage("scoring"):
+        plans = sample_plans_v2(self.model, state.rows, state.piece, state.next_piece,
+                                self.K, self.H, self.tau, self.rng, futures,
+                                masked=self.constraint == "mask",
+                                eltetris=self.rerank_mode == "eltetris", timer=timer,
+                                tail_choice=self._value_tail if self.tail == "value" else None)
+        with timer.part("scoring"):  # the sampler times its own parts (decode, engine, tail)
             rollout, critic_value = self._score(state, plans, futures)
             chosen = self._choose(rollout, critic_value, plans)
         action = int(plans.actions[chosen, 0])
@@ -170,9 +168,10 @@ class PlannerV2:
             tail_death = (plans.leaf_dead & ~plans.prefix_dead[:, None]).mean(axis=1)
             known = np.array([state.piece, state.next_piece][:L])
             if self.tail == "expectimax":
-                base = expectimax_values(state.rows, plans.actions[:, :L], known,
-                                         plans.prefix_dead, self.death_penalty,
-                                         tetris_params().expectimax_plans)
+                with self.timer.part("expectimax"):
+                    base = expectimax_values(state.rows, plans.actions[:, :L], known,
+                                             plans.prefix_dead, self.death_penalty,
+                                             tetris_params().expectimax_plans)
             else:
                 base = plan_values(state.rows, plans.actions[:, :L], known,
                                    plans.prefix_dead, self.death_penalty)

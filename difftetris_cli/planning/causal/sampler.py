@@ -25,6 +25,7 @@ import torch
 
 from ...game import engine as T
 from ...game.expert import placement_terms
+from ..timing import NO_TIMER
 from .model import KVCache, PlanModelV2
 
 
@@ -130,7 +131,7 @@ def _check(model: PlanModelV2, rows: np.ndarray, piece: int, next_piece: int, K:
 def sample_plans_v2(model: PlanModelV2, rows: np.ndarray, piece: int, next_piece: int, K: int,
                     H: int, tau: float, rng: np.random.Generator, futures: np.ndarray,
                     masked: bool = True, keep_logits: bool = False,
-                    eltetris: bool = False, tail_choice=None) -> PlansV2:
+                    eltetris: bool = False, timer=NO_TIMER, tail_choice=None) -> PlansV2:
     """K distinct candidate plans of length H for board ``rows (1,20)``, pieces c, n.
 
     ``futures (M, F)`` int, ``F >= max(H-2, 0)``: the imagined pieces. Future m's piece
@@ -163,11 +164,14 @@ def sample_plans_v2(model: PlanModelV2, rows: np.ndarray, piece: int, next_piece
     every position run (for tests). ``eltetris``: place through
     ``game.expert.placement_terms`` and return in ``leaf_terms`` the sum of every
     placement's El-Tetris terms (landing height, eroded cells), so an El-Tetris rerank
-    needs no second simulation.
-    ``tail_choice(rows (R, 20), pieces (R, 3), feasible (R, 40), logits (R, 40), greedy
-    (R,)) -> (R,)``: where given, it picks each tail placement instead of the greedy
-    argmax (``pieces``: the piece placed, then the two after it, -1 past the futures);
-    masked, it must pick feasible actions.
+    needs no second simulation. ``timer`` (``planning.timing``): the model's steps are
+    timed as the part ``decode`` (and each position h as the detail ``decode_h``, its
+    token rows counted as ``rows_h``), the prefix's feasibility and placements as
+    ``engine``, the tail's plan replay as ``tail``; the beam search's arithmetic and the
+    leaves' assembly are the rest. ``tail_choice(rows (R, 20), pieces (R, 3), feasible
+    (R, 40), logits (R, 40), greedy (R,)) -> (R,)``: where given, it picks each tail
+    placement instead of the greedy argmax (``pieces``: the piece placed, then the two
+    after it, -1 past the futures); masked, it must pick feasible actions.
     """
     place = placement_terms if eltetris else None  # the engine's place_rows, or with terms
     rows = np.asarray(rows, dtype=np.int32).reshape(-1, T.ROWS)
@@ -199,11 +203,15 @@ def sample_plans_v2(model: PlanModelV2, rows: np.ndarray, piece: int, next_piece
     calls, n_rows = 1, 2  # start_first: the condition and the first token, one row
 
     # ---- step 1: the root (one row) -> the top K first placements
-    feas1 = T.valid_mask_rows(rows, np.array([piece]))  # (1, 40)
+    with timer.part("engine"):
+        feas1 = T.valid_mask_rows(rows, np.array([piece]))  # (1, 40)
     if masked and not feas1.any():  # the game is already over: no plan exists
         return _empty(actions, exists, usable, p_rows, M, H, leaf_pieces, logits_out)
-    cache, l1 = model.start_first(rows, piece, next_piece, capacity=H + 1)
-    l1 = l1.numpy()
+    with timer.part("decode"), timer.detail("decode_1"):
+        cache, l1 = model.start_first(rows, piece, next_piece, capacity=H + 1)
+        l1 = l1.numpy()
+    timer.count("rows_0", 1)
+    timer.count("rows_1", 1)
     if masked:
         masked_sum, masked_n = int((~feas1).sum()), A
     logp1 = log_probs(l1, feas1 if masked else None, tau)[0]
@@ -212,8 +220,10 @@ def sample_plans_v2(model: PlanModelV2, rows: np.ndarray, piece: int, next_piece
     b1 = a1.size
     phi1, gb1 = logp1[a1], g1[a1]
     # the first placement (n is known: no feasible action for it ends the game)
-    s1 = T.play_step(np.repeat(rows, b1, axis=0), np.full(b1, piece), a1, np.full(b1, next_piece),
-                     mask=np.repeat(feas1, b1, axis=0), place=place)
+    with timer.part("engine"):
+        s1 = T.play_step(np.repeat(rows, b1, axis=0), np.full(b1, piece), a1,
+                         np.full(b1, next_piece), mask=np.repeat(feas1, b1, axis=0),
+                         place=place)
     ok1, rows1, lines1, dead1 = s1.feasible, s1.rows, s1.lines, s1.game_over
     feas_n = s1.next_mask  # (B1, 40) n's mask after the beam's placement
     terms1 = np.zeros(b1, dtype=np.float64) if s1.terms is None else s1.terms
@@ -241,9 +251,11 @@ def sample_plans_v2(model: PlanModelV2, rows: np.ndarray, piece: int, next_piece
         cache2 = cache
         l2 = None
         if e:
-            cache2 = cache.expand(e)
-            l2 = model.step(cache2, torch.full((e,), next_piece),
-                            torch.from_numpy(a1[expand])).numpy()
+            with timer.part("decode"), timer.detail("decode_2"):
+                cache2 = cache.expand(e)
+                l2 = model.step(cache2, torch.full((e,), next_piece),
+                                torch.from_numpy(a1[expand])).numpy()
+            timer.count("rows_2", e)
             calls, n_rows = calls + 1, n_rows + e
             f2 = feas_n[expand]
             if masked:
@@ -267,8 +279,9 @@ def sample_plans_v2(model: PlanModelV2, rows: np.ndarray, piece: int, next_piece
         # place the second piece for the children (the pieces after n are imagined, so only
         # the row-0 rule ends a game here; the tail checks each future's next piece)
         ch = np.flatnonzero(child)
-        s2 = T.play_step(rows1[parent[ch]], np.full(ch.size, next_piece), act[ch],
-                         mask=feas_n[parent[ch]], place=place)
+        with timer.part("engine"):
+            s2 = T.play_step(rows1[parent[ch]], np.full(ch.size, next_piece), act[ch],
+                             mask=feas_n[parent[ch]], place=place)
         usable[ch[~s2.feasible]] = False
         c_i = ch[s2.feasible]
         p_rows[c_i] = s2.rows[s2.feasible]
@@ -293,24 +306,29 @@ def sample_plans_v2(model: PlanModelV2, rows: np.ndarray, piece: int, next_piece
     r = tail_k.size * M
     k_of = np.repeat(tail_k, M)
     m_of = np.tile(np.arange(M), tail_k.size)
-    tail = T.PlanReplay(p_rows[k_of], seq[m_of, L:], lines=p_lines[k_of],
-                        terms=p_terms[k_of], place=place)
+    with timer.part("tail"):
+        tail = T.PlanReplay(p_rows[k_of], seq[m_of, L:], lines=p_lines[k_of],
+                            terms=p_terms[k_of], place=place)
     t_acts = np.full((r, H - L), -1, dtype=np.int64)
     prev = actions[k_of, L - 1].copy()
     cached = np.arange(r)  # rows of the tail that ``cache`` holds, in order (live ones and
     # some stopped ones: their outputs are ignored, and their inputs are valid ids)
     if r and H > L:
-        cache = tail_cache.select(torch.from_numpy(np.repeat(tail_cache_rows, M)))
+        with timer.part("decode"), timer.detail(f"decode_{L + 1}"):
+            cache = tail_cache.select(torch.from_numpy(np.repeat(tail_cache_rows, M)))
     for j in range(H - L):
         pcs = seq[m_of, L + j]
-        live = tail.live()
-        if live.size == 0:
-            break
-        feas = tail.mask[live]
-        if live.size < COMPACT * cached.size:  # drop the stopped rows from the batch
-            cache = cache.select(torch.from_numpy(np.searchsorted(cached, live)))
-            cached = live
-        lg = _step(model, cache, pcs[cached], prev[cached])
+        with timer.part("tail"):
+            live = tail.live()
+            if live.size == 0:
+                break
+            feas = tail.mask[live]
+        with timer.part("decode"), timer.detail(f"decode_{L + 1 + j}"):
+            if live.size < COMPACT * cached.size:  # drop the stopped rows from the batch
+                cache = cache.select(torch.from_numpy(np.searchsorted(cached, live)))
+                cached = live
+            lg = _step(model, cache, pcs[cached], prev[cached])
+        timer.count(f"rows_{L + 1 + j}", cached.size)
         calls, n_rows = calls + 1, n_rows + cached.size
         if cached.size != live.size:
             lg = lg[np.searchsorted(cached, live)]
@@ -324,7 +342,8 @@ def sample_plans_v2(model: PlanModelV2, rows: np.ndarray, piece: int, next_piece
         if tail_choice is not None:  # e.g. the best of the model's top proposals by a value
             a = tail_choice(tail.rows[live], seq[m_of[live], L + j:L + j + 3], feas, lg, a)
         t_acts[live, j] = a
-        ok = tail.play(live, a, checked=masked)  # masked: chosen among the feasible
+        with timer.part("tail"):
+            ok = tail.play(live, a, checked=masked)  # masked: chosen among the feasible
         prev[live[ok]] = a[ok]
     t_rows, t_lines, t_dead, t_usable = tail.rows, tail.lines, tail.dead, tail.usable
     t_terms = p_terms[k_of] if tail.terms is None else tail.terms

@@ -1,0 +1,107 @@
+"""Time causal planners side by side in one process: this tree, an older snapshot of the
+package (``--base DIR``, e.g. ``git archive`` of the parent commit) and this tree in bf16.
+
+Every bench state is planned by each planner in turn (the order rotates, so load drift
+hits all alike); the medians of wall and CPU time (``time.process_time``) and their
+ratios to the first planner are printed as one JSON line. One torch thread.
+
+    .venv/bin/python benchmarks/causal_ab.py --base /tmp/dt_base --denoiser v2 --K 64 --H 8
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import numpy as np
+import torch
+
+
+def _package(path: str | None):
+    """``(bench module, package root)`` of the package at ``path`` (None: this tree), each
+    imported under its own module names so that both can live in one process."""
+    for k in [k for k in sys.modules if k.startswith("difftetris_cli")]:
+        sys.modules[f"_ab_pre_{k}"] = sys.modules.pop(k)
+    if path is not None:
+        sys.path.insert(0, path)
+    import difftetris_cli.benchmarking.bench as bench
+
+    if path is not None:
+        assert bench.__file__.startswith(path), bench.__file__
+        sys.path.remove(path)
+    mods = {k: sys.modules.pop(k) for k in [k for k in sys.modules
+                                            if k.startswith("difftetris_cli")]}
+    for k, m in mods.items():
+        sys.modules[f"_ab_{path}_{k}"] = m
+    return bench
+
+
+def build(bench, a, precision: str):
+    cfg = bench.BenchConfig(K=a.K, H=a.H, rerank=a.rerank, tail=a.tail, denoiser=a.denoiser,
+                            dqn=a.dqn, futures=a.futures)
+    if precision != "fp32":
+        cfg.precision = precision
+    model, _, arch = bench.load_bench_denoiser(a.denoiser)
+    critic = bench.load_bench_critic(a.dqn)[0] if a.rerank in ("dqn", "hybrid", "mpc") else None
+    return bench._build(cfg, arch, model, critic), bench.realistic_states(a.states)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--base", default=None)
+    ap.add_argument("--bf16", action="store_true")
+    ap.add_argument("--denoiser", default="v2")
+    ap.add_argument("--K", type=int, default=64)
+    ap.add_argument("--H", type=int, default=8)
+    ap.add_argument("--rerank", default="heuristic")
+    ap.add_argument("--tail", default="survival")
+    ap.add_argument("--dqn", default=None)
+    ap.add_argument("--futures", type=int, default=1)
+    ap.add_argument("--states", type=int, default=30)
+    ap.add_argument("--reps", type=int, default=1)
+    a = ap.parse_args()
+    torch.set_num_threads(1)
+    planners = {}
+    if a.base:
+        planners["base"] = build(_package(a.base), a, "fp32")
+    mine = _package(None)
+    planners["this"] = build(mine, a, "fp32")
+    if a.bf16:
+        planners["this_bf16"] = build(mine, a, "bf16")
+    wall = {k: [] for k in planners}
+    cpu = {k: [] for k in planners}
+    actions = {k: [] for k in planners}
+    names = list(planners)
+    for name in names:  # warm-up
+        p, states = planners[name]
+        for i in range(2):
+            p.start_episode(0, i)
+            p.plan(states[i])
+    for r in range(a.reps):
+        for i in range(a.states):
+            order = names[(i + r) % len(names):] + names[:(i + r) % len(names)]
+            for name in order:
+                p, states = planners[name]
+                p.start_episode(0, i)
+                c0, t0 = time.process_time(), time.perf_counter()
+                d = p.plan(states[i])
+                wall[name].append((time.perf_counter() - t0) * 1e3)
+                cpu[name].append((time.process_time() - c0) * 1e3)
+                if r == 0:
+                    actions[name].append((d.action, d.chosen))
+    first = names[0]
+    out = {"config": vars(a), "cpu": open("/proc/cpuinfo").read().split("model name")[1]
+           .split(":")[1].split("\n")[0].strip()}
+    for name in names:
+        out[name] = {"wall_ms": round(float(np.median(wall[name])), 3),
+                     "cpu_ms": round(float(np.median(cpu[name])), 3),
+                     "wall_ratio": round(float(np.median(wall[name]) / np.median(wall[first])), 3),
+                     "cpu_ratio": round(float(np.median(cpu[name]) / np.median(cpu[first])), 3),
+                     "same_decisions_as_first": actions[name] == actions[first]}
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
