@@ -30,8 +30,27 @@ $(VENV)/.installed: $(BIN)/python pyproject.toml
 
 install: $(VENV)/.installed
 
+# The whole suite. The replay page's browser tests need chromium and Playwright: `make test`
+# installs what is missing first (make browser-deps: chromium from apt where we are root),
+# and where it cannot, those tests skip and one line after pytest's summary says which and
+# why (DIFFTETRIS_REQUIRE_BROWSER=1, as in .ci/run, makes them fail instead).
+PYTEST        ?= $(BIN)/pytest -q
+BROWSER_LOG   ?= scratch/browser-deps.log
+BROWSER_TESTS := $(sort $(wildcard tests/*/*_browser.py))
 test: install
-	$(BIN)/pytest -q
+	@if [ ! -x $(CHROMIUM) ] || ! $(BIN)/python -c "import playwright.sync_api" 2>/dev/null; then \
+		mkdir -p $(dir $(BROWSER_LOG)); \
+		echo "make test: installing the replay page's browser (make browser-deps; log: $(BROWSER_LOG))"; \
+		$(MAKE) --no-print-directory browser-deps >$(BROWSER_LOG) 2>&1 || true; \
+	fi
+	@export DIFFTETRIS_CHROMIUM=$${DIFFTETRIS_CHROMIUM:-$(CHROMIUM)}; $(PYTEST); rc=$$?; \
+	why=$$($(BIN)/python -c "import sys; sys.path[:0] = ['tests']; \
+		from analysis.test_replay_browser import missing_browser; print(missing_browser() or '')"); \
+	if [ -n "$$why" ] && [ "$$DIFFTETRIS_REQUIRE_BROWSER" != 1 ]; then \
+		echo "make test: skipped the replay page's browser tests ($(BROWSER_TESTS)): $$why;" \
+			"$$(tail -n 1 $(BROWSER_LOG) 2>/dev/null)"; \
+	fi; \
+	exit $$rc
 
 lint: install
 	$(BIN)/ruff check .
