@@ -256,10 +256,67 @@ row-score-v2-h8: install
 table-score: $(ROWS_SCORE)
 	$(DT) report --db $(DB) --format markdown --all
 
+# ---------------------------------------------------------------- the value of the future
+# docs/horizon.md. `make value-data` plays the shipped score planner on seed 100 (never an
+# evaluation seed) into data/value.db; `make value` fits V (the points of the next 40
+# placements) on those games and ships it with its calibration figure; `make improve
+# ROUNDS=N` plays N rounds of policy improvement on top of them (round 0 is value-data's
+# run; round r fits V on rounds < r and plays --rerank value with it; every round's eval,
+# train-value and improve runs land in data/value.db); `make table-value` plays the value
+# planner's horizon grid and its references on SEED (20 episodes at the cap by default).
+VALUE_DB       ?= data/value.db
+VALUE_EPISODES ?= 14
+VALUE_LABEL    := round0 score H2 seed100
+VALUE_CKPT     := $(WEIGHTS)/value.safetensors
+ROUNDS         ?= 1
+ROUND_EPISODES ?= 8
+ROUND_H        ?= 4
+
+value-data: | $(VENV)/.installed
+	mkdir -p $(dir $(VALUE_DB))
+	$(DT) eval --denoiser tetris --K 64 --H 2 --rerank score --tail expectimax \
+		--episodes $(VALUE_EPISODES) --max-steps 2000 --seed 100 --workers $(WORKERS) \
+		--db $(VALUE_DB) --label "$(VALUE_LABEL)"
+
+value: $(VALUE_CKPT)
+$(VALUE_CKPT): | $(VENV)/.installed
+	$(DT) train-value --from-db $(VALUE_DB) --label "$(VALUE_LABEL)" --db $(PIPEDB) --out $@ \
+		--figure docs/figures/value_calibration.png
+
+improve: install
+	$(DT) improve --rounds $(ROUNDS) --base-run "$(VALUE_LABEL)" --episodes $(ROUND_EPISODES) \
+		--H $(ROUND_H) --seed 100 --max-steps 2000 --workers $(WORKERS) --backend $(BACKEND) \
+		$(if $(RAY_ADDRESS),--address $(RAY_ADDRESS)) --db $(VALUE_DB)
+	$(DT) report --db $(VALUE_DB) --all --figures docs/figures
+
+ROW_VALUE = $(ROW_SCORE) --denoiser tetris --K 64 --rerank value --value $(VALUE_CKPT)
+row-value-h1: install
+	$(ROW_VALUE) --H 1 --label "Value (H=1)"
+row-value-h2: install
+	$(ROW_VALUE) --H 2 --label "Value (H=2)"
+row-value-h4: install
+	$(ROW_VALUE) --H 4 --label "Value (H=4)"
+row-value-h8: install
+	$(ROW_VALUE) --H 8 --label "Value (H=8)"
+row-value-h4-tail: install
+	$(ROW_VALUE) --H 4 --tail value --label "Value (H=4, value tail)"
+row-value-h8-tail: install
+	$(ROW_VALUE) --H 8 --tail value --label "Value (H=8, value tail)"
+row-value-h4-m4: install
+	$(ROW_VALUE) --H 4 --futures 4 --label "Value (H=4, M=4)"
+row-value-h4-tail-m4: install
+	$(ROW_VALUE) --H 4 --tail value --futures 4 --label "Value (H=4, value tail, M=4)"
+ROWS_VALUE := row-value-h1 row-value-h2 row-value-h4 row-value-h8 row-value-h4-tail \
+	row-value-h8-tail row-value-h4-m4 row-value-h4-tail-m4
+
+.PHONY: value-data value improve table-value $(ROWS_VALUE)
+table-value: $(ROWS_VALUE) row-score-teacher row-score-h2-expectimax row-score-eltetris
+	$(DT) report --db $(DB) --format markdown --all
+
 figures: install
 	$(DT) report --db $(DB) --figures docs/figures
 
-# CI: every row (the paper's, v2's and the score-seeking ones) at 2 episodes x 30
+# CI: every row (the paper's, v2's, the score-seeking and the value ones) at 2 episodes x 30
 # placements, then the report.
 SMOKE_DB ?= scratch/smoke.db
 smoke: install
@@ -267,6 +324,7 @@ smoke: install
 	rm -f $(SMOKE_DB) $(SMOKE_DB)-wal $(SMOKE_DB)-shm
 	$(MAKE) $(ROWS) $(ROWS_V2) EPISODES=2 MAX_STEPS=30 WORKERS=1 DB=$(SMOKE_DB)
 	$(MAKE) $(ROWS_SCORE) SCORE_EPISODES=2 MAX_STEPS=30 WORKERS=1 DB=$(SMOKE_DB)
+	$(MAKE) $(ROWS_VALUE) SCORE_EPISODES=2 MAX_STEPS=30 WORKERS=1 DB=$(SMOKE_DB)
 	$(DT) report --db $(SMOKE_DB) --format markdown --all
 
 docs-table: install

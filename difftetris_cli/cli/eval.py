@@ -65,8 +65,8 @@ def eval_cmd(
                                  "v2) or a path (default: the shipped default)."),
     dqn: str = typer.Option(_E.dqn, help="Critic checkpoint: a path (default: the shipped one)."),
     value: str = typer.Option(_E.value, help="causal (v2) only, --rerank value: the learned "
-                              "value of the future (a checkpoint of `difftetris "
-                              "train-value`): the plan's real points plus V at its end."),
+                              "value of the future, a shipped name (value) or a checkpoint "
+                              "of `difftetris train-value` (default: the shipped one)."),
     precision: str = typer.Option(_E.precision, help=f"maskgit (v1) only: "
                                   f"denoiser arithmetic ({_one_of(PRECISIONS)}): fp32 is the "
                                   "reference; bf16 is faster where the CPU has bf16 units and "

@@ -191,9 +191,7 @@ def resolve_checkpoints(cfg: EvalConfig) -> None:
         cfg.denoiser, cfg.denoiser_sha256, cfg.arch = None, None, None
         needs_value = False
     if needs_value:
-        if not cfg.value:
-            raise OptionError("value", f"is needed by --rerank {cfg.rerank}: pass a value "
-                                       "model (train one with `difftetris train-value`)")
+        cfg.value = cfg.value or weights.DEFAULT_VALUE
         path = checkpoint_path(cfg.value, "value")
         read_metadata(path, "value")
         cfg.value_sha256 = sha256_file(path)

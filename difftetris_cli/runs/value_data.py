@@ -154,6 +154,7 @@ def run_train_value(cfg: ValueTrainConfig, sources: list[tuple[str, str]], out: 
             task = progress.add_task("train-value", total=cfg.epochs, info="")
             fitted = fit_value(
                 cfg, games.rows, games.piece, games.next_piece, games.target, games.game,
+                strata=(games.left >= 0).astype(np.int64),  # games that died, and the rest
                 progress=lambda done, total, info: progress.update(task, completed=done,
                                                                    info=info),
                 metrics=lambda epoch, row: registry.add_metrics(run_id, epoch, row))

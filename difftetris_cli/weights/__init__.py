@@ -5,7 +5,8 @@ PlanDenoiser (``denoiser.safetensors``), ``v2`` the piece-aware causal planner m
 (``denoiser_v2.safetensors``), ``tetris`` the causal model fine-tuned on the score-seeking
 teacher (``denoiser_tetris.safetensors``), ``dqn`` the critic, ``points`` a critic of the
 game's points that learned beside the score-seeking teacher's steps
-(``dqn_points.safetensors``). Every file has a JSON sidecar (same stem) with its training
+(``dqn_points.safetensors``), ``value`` the learned value of the future
+(``value.safetensors``, ``--rerank value``). Every file has a JSON sidecar (same stem) with its training
 options, run id and dataset sha256.
 """
 
@@ -27,9 +28,10 @@ BENCH_DENOISER = "v1"
 """``bench``'s default: the paper's denoiser, whose speed grid docs/reproduction.md §5
 tracks (``--denoiser v2`` times v2)."""
 DEFAULT_DQN = "dqn"
-VALUES: dict[str, Path] = {}
-"""Shipped value models (``--value NAME``; ``--rerank value``), by name: none ships yet,
-a path is always accepted."""
+VALUES: dict[str, Path] = {"value": HERE / "value.safetensors"}
+"""Shipped value models (``--value NAME``; ``--rerank value``), by name: ``value`` is V
+fitted on the score planner's games (``make value-data value``; docs/horizon.md)."""
+DEFAULT_VALUE = "value"
 
 
 def _table(kind: str) -> dict[str, Path]:
@@ -40,7 +42,8 @@ def resolve(name_or_path: str | None, kind: str) -> str:
     """The file of a shipped name (or the default when None), else the path itself."""
     table = _table(kind)
     if name_or_path is None:
-        name_or_path = {"denoiser": DEFAULT_DENOISER, "dqn": DEFAULT_DQN}.get(kind, "")
+        name_or_path = {"denoiser": DEFAULT_DENOISER, "dqn": DEFAULT_DQN,
+                        "value": DEFAULT_VALUE}[kind]
     if name_or_path in table:
         return str(table[name_or_path])
     return str(name_or_path)

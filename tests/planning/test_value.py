@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from helpers import run_cli
+from helpers import connect, run_cli
 from reference import (
     column_heights,
     cumulative_wells,
@@ -107,6 +107,9 @@ def test_split_games_keeps_each_game_on_one_side():
     tr, va = split_games(game, 0.3, 0)
     assert set(game[tr]).isdisjoint(set(game[va]))
     assert len(set(game[va])) == 3 and len(tr) + len(va) == len(game)
+    died = (game >= 7).astype(int)  # games 7-9 died: one of them is held out, as 2 of 0-6
+    tr, va = split_games(game, 0.3, 0, died)
+    assert len(set(game[va]) & {7, 8, 9}) == 1 and len(set(game[va]) - {7, 8, 9}) == 2
 
 
 # ---------------------------------------------------------------------------- registry data
@@ -318,12 +321,18 @@ def test_value_rerank_needs_a_value_model():
 
 
 # ---------------------------------------------------------------------------- the CLI
-def test_eval_refuses_value_without_rerank_value_and_rerank_value_without_value(
+def test_eval_refuses_value_without_rerank_value_and_uses_the_shipped_one_by_default(
         tmp_path, capsys):
     db = tmp_path / "r.db"
-    code, _, err = run_cli(["eval", "--denoiser", "tetris", "--rerank", "value", "--H", "2",
-                            "--episodes", "1", "--max-steps", "3", "--db", db], capsys)
-    assert code == 2 and err.startswith("Error: --value is needed by --rerank value")
+    code, out, err = run_cli(["eval", "--denoiser", "tetris", "--rerank", "value", "--H", "2",
+                              "--episodes", "1", "--max-steps", "3", "--db", db, "--format",
+                              "json"], capsys)
+    assert code == 0, err  # the shipped value model by default
+    from difftetris_cli import weights
+
+    cfg = json.loads(connect(db).execute("SELECT config FROM runs").fetchone()[0])
+    assert cfg["value"] == "value"
+    assert cfg["value_sha256"] == weights.file_sha256(weights.VALUES["value"])
     code, _, err = run_cli(["eval", "--denoiser", "tetris", "--rerank", "score", "--value",
                             tmp_path / "v.safetensors", "--H", "2", "--episodes", "1",
                             "--max-steps", "3", "--db", db], capsys)

@@ -67,16 +67,26 @@ def returns(points: np.ndarray, steps: int) -> np.ndarray:
     return c[end] - c[:-1]
 
 
-def split_games(game: np.ndarray, val_fraction: float, seed: int) -> tuple[np.ndarray,
-                                                                          np.ndarray]:
-    """Example indices (train, held-out), by game: a game's examples fall on one side."""
-    games = np.unique(game)
+def split_games(game: np.ndarray, val_fraction: float, seed: int,
+                strata: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Example indices (train, held-out), by game: a game's examples fall on one side.
+
+    ``strata`` (per example, constant within a game; e.g. whether the game ended before
+    the cap): the share is held out of each stratum apart (at least one game of a
+    stratum with two or more), so the held-out games hold deaths as the training games
+    do."""
     rng = np.random.default_rng([seed, seeds.VALUE_SPLIT])
-    n_val = int(round(len(games) * val_fraction))
-    if val_fraction > 0 and len(games) > 1:
-        n_val = max(1, min(n_val, len(games) - 1))
-    held = rng.permutation(games)[:n_val]
-    is_val = np.isin(game, held)
+    game = np.asarray(game)
+    if strata is None:
+        strata = np.zeros(game.shape[0], dtype=np.int64)
+    held: list[np.ndarray] = []
+    for s in np.unique(strata):
+        games = np.unique(game[strata == s])
+        n_val = int(round(len(games) * val_fraction))
+        if val_fraction > 0 and len(games) > 1:
+            n_val = max(1, min(n_val, len(games) - 1))
+        held.append(rng.permutation(games)[:n_val])
+    is_val = np.isin(game, np.concatenate(held))
     return np.flatnonzero(~is_val), np.flatnonzero(is_val)
 
 
@@ -91,11 +101,12 @@ class FittedValue:
 
 def fit_value(cfg: ValueTrainConfig, rows: np.ndarray, pieces: np.ndarray,
               next_pieces: np.ndarray, target: np.ndarray, game: np.ndarray,
+              strata: np.ndarray | None = None,
               progress: Callable[[int, int, str], None] | None = None,
               metrics: Callable[[int, dict[str, float]], None] | None = None) -> FittedValue:
     """Fit a ``ValueNet`` to ``target`` (the examples' returns); the held-out split by
-    ``game`` (any per-game key). Returns the net, per-epoch train/held-out RMSE and V at
-    every example."""
+    ``game`` (any per-game key), within each of ``strata`` (``split_games``). Returns the
+    net, per-epoch train/held-out RMSE and V at every example."""
     import torch
 
     cfg.validate()
@@ -105,7 +116,7 @@ def fit_value(cfg: ValueTrainConfig, rows: np.ndarray, pieces: np.ndarray,
     pair = torch.from_numpy(np.asarray(pieces, np.int64) * T.N_PIECES
                              + np.asarray(next_pieces, np.int64))
     y = torch.from_numpy(np.asarray(target, dtype=np.float32))
-    tr, va = split_games(np.asarray(game), cfg.val_fraction, cfg.seed)
+    tr, va = split_games(np.asarray(game), cfg.val_fraction, cfg.seed, strata)
     net = ValueNet(ValueConfig(steps=cfg.steps, hidden=tuple(cfg.hidden)))
     ftr = feats[tr]
     net.mean.copy_(ftr.mean(0))
