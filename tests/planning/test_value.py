@@ -427,3 +427,15 @@ def test_value_rerank_h1_values_the_board_with_the_known_next_piece():
             rows = T.pack_rows(np.array(after, bool)[None])
             want = pts + np.mean([vm.values(rows, [4], [n])[0] for n in range(7)])
         assert got[k] == pytest.approx(want, rel=1e-5)
+
+
+def test_boards_beyond_the_training_range_are_valued_as_its_edge():
+    torch.manual_seed(0)
+    net = ValueNet(ValueConfig(steps=5, hidden=(8,)))
+    feats = torch.from_numpy(value_features(T.pack_rows(_boards(12))))
+    net.low.copy_(feats.min(0).values)
+    net.high.copy_(feats.max(0).values)
+    far = feats[:1] * 10 + 100  # every feature far above anything seen
+    edge = feats.max(0).values[None]
+    with torch.no_grad():
+        assert torch.equal(net(far), net(edge))

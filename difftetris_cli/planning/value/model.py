@@ -8,8 +8,8 @@ own points (DESIGN §1), not a discounted one: its every target is exact from re
 games (no bootstrap), it reads as "points in the next N placements", and it stays in the
 currency of the points counted along a plan (docs/horizon.md says why N).
 
-The network: the board's ``game.value_features`` (standardised by the training set's
-mean and spread, stored as buffers) through an MLP whose 49 outputs are V for every
+The network: the board's ``game.value_features`` (clamped to the training set's range and
+standardised by its mean and spread, all stored as buffers) through an MLP whose 49 outputs are V for every
 (c, n) pair, so one forward pass values a leaf for every piece pair; ``afterstate``
 averages the 49 (the value of a leaf whose next two pieces are not known yet, i.e. the 7
 pieces enumerated for each unknown piece). ``ValueModel`` is the batched numpy wrapper
@@ -89,6 +89,8 @@ class ValueNet(nn.Module):
         self.config = cfg
         self.register_buffer("mean", torch.zeros(cfg.n_features))
         self.register_buffer("scale", torch.ones(cfg.n_features))
+        self.register_buffer("low", torch.full((cfg.n_features,), -float(1 << 20)))
+        self.register_buffer("high", torch.full((cfg.n_features,), float(1 << 20)))
         self.register_buffer("target_scale", torch.ones(()))
         layers: list[nn.Module] = []
         width = cfg.n_features
@@ -99,7 +101,10 @@ class ValueNet(nn.Module):
         self.mlp = nn.Sequential(*layers)
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
-        z = (features - self.mean) / self.scale
+        # a board beyond what the games showed (more holes, a taller stack) is valued as
+        # the nearest board they showed: the MLP never extrapolates, which a search over
+        # candidates would otherwise seek out (a 52-hole board valued at 750 points)
+        z = (torch.clamp(features, self.low, self.high) - self.mean) / self.scale
         return self.mlp(z) * self.target_scale
 
 

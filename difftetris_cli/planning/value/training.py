@@ -121,6 +121,8 @@ def fit_value(cfg: ValueTrainConfig, rows: np.ndarray, pieces: np.ndarray,
     ftr = feats[tr]
     net.mean.copy_(ftr.mean(0))
     net.scale.copy_(ftr.std(0).clamp_min(1e-3))
+    net.low.copy_(ftr.min(0).values)
+    net.high.copy_(ftr.max(0).values)
     net.target_scale.fill_(float(max(y[tr].std().item(), 1e-3)))
     opt = torch.optim.AdamW(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     n = len(tr)
