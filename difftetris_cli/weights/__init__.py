@@ -6,8 +6,10 @@ PlanDenoiser (``denoiser.safetensors``), ``v2`` the piece-aware causal planner m
 teacher (``denoiser_tetris.safetensors``), ``dqn`` the critic, ``points`` a critic of the
 game's points that learned beside the score-seeking teacher's steps
 (``dqn_points.safetensors``), ``value`` the learned value of the future
-(``value.safetensors``, ``--rerank value``). Every file has a JSON sidecar (same stem) with its training
-options, run id and dataset sha256.
+(``value.safetensors``, ``--rerank value``). Every file has a JSON sidecar (same stem) with
+its training options, run id and dataset sha256; the sidecars written since issue 24 also
+hold the tensors' sha256 and the machine (docs/reproduction.md §9). The shipped files keep
+the bytes every stored run names them by (docs/design.md, "Checkpoint bytes").
 """
 
 from __future__ import annotations
