@@ -120,8 +120,11 @@ def fit(cfg: DenoiserTrainConfig, model, train: list, hooks: TrainHooks, t0: flo
         gen, has_val: bool) -> list[dict[str, float]]:
     """The denoisers' shared loop: AdamW, linear warm-up then cosine decay, shuffled
     batches from ``gen``, gradient clipping, per-epoch metrics (``validate()`` when there
-    is a held-out split) to ``hooks``; ``max_minutes`` stops after a whole epoch.
-    ``loss(batch)`` is the architecture's objective. Returns the history."""
+    is a held-out split) to ``hooks``; ``max_minutes`` stops after a whole epoch (so a
+    run it stops depends on the machine's speed). ``loss(batch)`` is the architecture's
+    objective. Returns the history; each row's ``seconds`` (since ``t0``) goes to the
+    registry's metrics and the sidecar, never into the checkpoint
+    (``checkpoints.reproducible_train``)."""
     import torch
 
     device = next(model.parameters()).device

@@ -407,7 +407,9 @@ def _train_meta(cfg: DQNTrainConfig) -> dict[str, Any]:
     """The options stored in the checkpoint. The output path is left out (same run, same
     bytes wherever it is written), and so is the device: a CPU run writes the very bytes
     it wrote before the option existed (the shipped file's sha256); the run's config in
-    the registry and the sidecar record the device."""
+    the registry and the sidecar record the device. ``save_checkpoint`` stores ``demos``
+    relative to the working directory (the Makefile's form) or as its sha256
+    (``checkpoints.reproducible_train``)."""
     d = cfg.to_dict()
     d.pop("out", None)
     d.pop("device", None)
