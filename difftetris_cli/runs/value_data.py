@@ -26,6 +26,7 @@ from ..errors import UserError
 from ..game import engine as T
 from ..game.expert import stack_height
 from ..planning.value.training import ValueTrainConfig, fit_value, returns
+from .jobs import machine_record
 from .lifecycle import run_lifecycle
 from .progress import make_progress
 from .registry import Registry, check_db_path, sha256_file
@@ -175,7 +176,8 @@ def run_train_value(cfg: ValueTrainConfig, sources: list[tuple[str, str]], out: 
             sidecar.write_text(json.dumps(train_meta | {
                 "kind": "value", "run_id": run_id, "sha256": digest, "checkpoint": out_path.name,
                 "history": fitted.history, "seconds": seconds,
-                "runs": games.runs}, indent=2, sort_keys=True, default=str) + "\n")
+                "runs": games.runs, "machine": machine_record()}, indent=2, sort_keys=True,
+                default=str) + "\n")
     summary = {"run_id": run_id, "out": out, "sha256": digest, "examples": len(games.target),
                "games": int(len(np.unique(games.game))), "val_rmse": final["val_rmse"],
                "train_rmse": final["train_rmse"], "seconds": seconds,
