@@ -52,7 +52,7 @@ def bench_cmd(
                                  "the docs track)."),
     dqn: str = typer.Option(_B.dqn, help="Critic checkpoint for --rerank dqn/hybrid (default: "
                             "the shipped one)."),
-    precision: str = typer.Option(_B.precision, help=f"maskgit (v1) only: "
+    precision: str = typer.Option(_B.precision, help=f"The plan model's "
                                   f"denoiser arithmetic ({', '.join(PRECISIONS)}): fp32 "
                                   "(the reference, "
                                   "decisions unchanged) or bf16 (faster on bf16 CPUs; changes "

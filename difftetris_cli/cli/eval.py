@@ -67,7 +67,7 @@ def eval_cmd(
     value: str = typer.Option(_E.value, help="causal (v2) only, --rerank value: the learned "
                               "value of the future, a shipped name (value) or a checkpoint "
                               "of `difftetris train-value` (default: the shipped one)."),
-    precision: str = typer.Option(_E.precision, help=f"maskgit (v1) only: "
+    precision: str = typer.Option(_E.precision, help=f"The plan model's "
                                   f"denoiser arithmetic ({_one_of(PRECISIONS)}): fp32 is the "
                                   "reference; bf16 is faster where the CPU has bf16 units and "
                                   "changes play."),
