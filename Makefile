@@ -258,19 +258,21 @@ table-score: $(ROWS_SCORE)
 
 # ---------------------------------------------------------------- the value of the future
 # docs/horizon.md. `make value-data` plays the shipped score planner on seed 100 (never an
-# evaluation seed) into data/value.db; `make value` fits V (the points of the next 40
-# placements) on those games and ships it with its calibration figure; `make improve
-# ROUNDS=N` plays N rounds of policy improvement on top of them (round 0 is value-data's
-# run; round r fits V on rounds < r and plays --rerank value with it; every round's eval,
-# train-value and improve runs land in data/value.db); `make table-value` plays the value
-# planner's horizon grid and its references on SEED (20 episodes at the cap by default).
+# evaluation seed) into data/value.db; `make improve ROUNDS=N` plays N rounds of policy
+# improvement on top of them (round 0 is value-data's run; round r fits V, the points of
+# the next 40 placements, on rounds < r and plays --rerank value with it; every round's
+# eval, train-value and improve runs land in data/value.db); `make value` fits V on round 0
+# and rounds 1..VALUE_ROUNDS and ships it with its calibration figure: the shipped file is
+# `make value-data improve ROUNDS=23 value` (round 23's V). `make table-value` plays the
+# value planner's horizon grid and its references on SEED (20 episodes at the cap).
 VALUE_DB       ?= data/value.db
 VALUE_EPISODES ?= 14
 VALUE_LABEL    := round0 score H2 seed100
 VALUE_CKPT     := $(WEIGHTS)/value.safetensors
 ROUNDS         ?= 1
+VALUE_ROUNDS   ?= 22
 ROUND_EPISODES ?= 8
-ROUND_H        ?= 4
+ROUND_H        ?= 2
 
 value-data: | $(VENV)/.installed
 	mkdir -p $(dir $(VALUE_DB))
@@ -280,8 +282,9 @@ value-data: | $(VENV)/.installed
 
 value: $(VALUE_CKPT)
 $(VALUE_CKPT): | $(VENV)/.installed
-	$(DT) train-value --from-db $(VALUE_DB) --label "$(VALUE_LABEL)" --db $(PIPEDB) --out $@ \
-		--figure docs/figures/value_calibration.png
+	$(DT) train-value --from-db $(VALUE_DB) --label "$(VALUE_LABEL)" \
+		$(foreach r,$(shell seq 1 $(VALUE_ROUNDS)),--label "improve round $(r)") \
+		--db $(PIPEDB) --out $@ --figure docs/figures/value_calibration.png
 
 improve: install
 	$(DT) improve --rounds $(ROUNDS) --base-run "$(VALUE_LABEL)" --episodes $(ROUND_EPISODES) \
