@@ -99,7 +99,11 @@ def horizon_figure(series: dict[str, list[dict[str, Any]]], teachers: list[dict[
         if all_h:
             ax.set_xticks(all_h)
         ax.grid(alpha=0.3)
-    ax_s.set_ylabel("mean episode score (95% bootstrap CI)")
+    means = [r["mean"] for rows in series.values() for r in rows] + [t["mean"] for t in teachers]
+    if means and min(means) > 0 and max(means) > 20 * min(means):  # series far apart
+        ax_s.set_yscale("log")
+    ax_s.set_ylabel("mean episode score (95% bootstrap CI)"
+                    + (", log scale" if ax_s.get_yscale() == "log" else ""))
     ax_t.set_ylabel("lines cleared by tetrises (%)")
     ax_t.set_ylim(0, 100)
     ax_s.set_title("score")

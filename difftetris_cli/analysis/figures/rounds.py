@@ -6,7 +6,9 @@ r``, or named by the round's ``improve`` run), the mean episode score of each ro
 its 95% bootstrap CI, and beside it the
 share of lines cleared by tetrises with the bootstrap CI of its per-episode mean. Rounds
 are found by their labels, which ``improve`` writes (the one figure that reads labels:
-the round is not part of a run's config). Expert runs are drawn as reference lines.
+the round is not part of a run's config). The rounds are taken from the whole registry
+(an adopted round 0 may be an unfinished run); expert runs of the selection are drawn as
+reference lines.
 """
 
 from __future__ import annotations
@@ -33,16 +35,20 @@ def round_rows(registry: Registry, runs: Sequence[dict[str, Any]]
     share, the episodes and the share at the cap."""
     by_prefix: dict[str, dict[int, dict[str, Any]]] = defaultdict(dict)
     teachers = []
-    adopted = {}  # eval run -> (prefix, round) of the improve runs that name it
-    for row in registry.runs("improve"):
+    named: dict[str, list[tuple[str, str]]] = defaultdict(list)
+    for row in registry.runs("improve"):  # eval run -> the (prefix, round) that name it
         rec = run_config(row)
         if rec.get("eval_run") and rec.get("prefix") is not None:
-            adopted[rec["eval_run"]] = (str(rec["prefix"]), str(rec.get("round")))
-    for run in runs:
+            named[rec["eval_run"]].append((str(rec["prefix"]), str(rec.get("round"))))
+    # the rounds are the registry's (an adopted round 0 may be an interrupted run that a
+    # selection of complete runs leaves out); the teachers are the selection's
+    selected = {r["run_id"] for r in runs}
+    for run in registry.runs("eval"):
         label = run.get("label") or ""
         head, sep, tail = label.rpartition(" round ")
-        if run["run_id"] in adopted:
-            (head, tail), sep = adopted[run["run_id"]], " round "
+        rounds = named.get(run["run_id"]) or ([(head, tail)] if sep else [])
+        if not rounds and run["run_id"] not in selected:
+            continue
         cfg = run_config(run)
         if cfg.get("planner") == "expert":
             eps = TB.episode_metrics_frame(registry, run["run_id"])
@@ -51,7 +57,8 @@ def round_rows(registry: Registry, runs: Sequence[dict[str, Any]]
                                  "mean": float(eps["score"].mean()),
                                  "tetris_share": TB.score_metrics(eps)["tetris_share"]})
             continue
-        if not sep or not tail.isdigit():
+        rounds = [(h, t) for h, t in rounds if t.isdigit()]
+        if not rounds:
             continue
         eps = TB.episode_metrics_frame(registry, run["run_id"])
         if not len(eps):
@@ -60,12 +67,21 @@ def round_rows(registry: Registry, runs: Sequence[dict[str, Any]]
         share = 100.0 * eps["tetris_share"].to_numpy(np.float64)
         lo, hi = ST.bootstrap_ci(scores)
         slo, shi = ST.bootstrap_ci(share)
-        by_prefix[head][int(tail)] = {
-            "round": int(tail), "mean": float(scores.mean()), "ci_low": lo, "ci_high": hi,
-            "tetris_share": 100.0 * TB.score_metrics(eps)["tetris_share"],
-            "share_low": slo, "share_high": shi, "episodes": len(eps),
-            "pct_cap": 100.0 * float((eps["termination"] == "max_steps").mean())}
+        for head, tail in rounds:  # one eval run may stand as round 0 of several prefixes
+            by_prefix[head][int(tail)] = {
+                "round": int(tail), "mean": float(scores.mean()), "ci_low": lo, "ci_high": hi,
+                "tetris_share": 100.0 * TB.score_metrics(eps)["tetris_share"],
+                "share_low": slo, "share_high": shi, "episodes": len(eps),
+                "pct_cap": 100.0 * float((eps["termination"] == "max_steps").mean())}
     return ({p: [r[k] for k in sorted(r)] for p, r in by_prefix.items()}, teachers)
+
+
+def _games(rows: list[dict[str, Any]]) -> str:
+    """How many games each round played, in a few words."""
+    n = [r["episodes"] for r in rows]
+    if len(set(n[1:])) == 1 and len(n) > 1:
+        return f"round {rows[0]['round']}: {n[0]} games, then {n[1]} a round"
+    return "games per round: " + ", ".join(map(str, n))
 
 
 def rounds_figure(series: dict[str, list[dict[str, Any]]], teachers: list[dict[str, Any]]):
@@ -78,8 +94,7 @@ def rounds_figure(series: dict[str, list[dict[str, Any]]], teachers: list[dict[s
         ax_s.errorbar(x, [r["mean"] for r in rows],
                       yerr=[[r["mean"] - r["ci_low"] for r in rows],
                             [r["ci_high"] - r["mean"] for r in rows]],
-                      color=c, marker="o", capsize=4, label=f"{prefix} (n per round: "
-                      f"{', '.join(str(r['episodes']) for r in rows)})")
+                      color=c, marker="o", capsize=4, label=f"{prefix} ({_games(rows)})")
         ax_t.errorbar(x, [r["tetris_share"] for r in rows],
                       yerr=[[max(0.0, r["tetris_share"] - r["share_low"]) for r in rows],
                             [max(0.0, r["share_high"] - r["tetris_share"]) for r in rows]],
@@ -91,16 +106,22 @@ def rounds_figure(series: dict[str, list[dict[str, Any]]], teachers: list[dict[s
     rounds = sorted({r["round"] for rows in series.values() for r in rows})
     for ax in (ax_s, ax_t):
         ax.set_xlabel("round (0: the base planner's games; r: V fitted on rounds < r)")
-        ax.set_xticks(rounds)
+        ax.set_xticks(rounds[:: max(1, -(-len(rounds) // 12))])
         ax.grid(alpha=0.3)
-    ax_s.set_ylabel("mean episode score (95% bootstrap CI)")
+    means = [r["mean"] for rows in series.values() for r in rows]
+    if means and min(means) > 0 and max(means) > 20 * min(means):  # rounds far apart
+        ax_s.set_yscale("log")
+    ax_s.set_ylabel("mean episode score (95% bootstrap CI)"
+                    + (", log scale" if ax_s.get_yscale() == "log" else ""))
     ax_t.set_ylabel("lines cleared by tetrises (%, CI of the per-game share)")
     ax_t.set_ylim(0, 100)
     ax_s.set_title("score per round")
     ax_t.set_title("tetris share per round")
-    ax_s.legend(fontsize=8, loc="lower right")
+    handles, labels = ax_s.get_legend_handles_labels()
+    fig.set_size_inches(11.0, 4.6 + 0.2 * len(labels))
+    fig.legend(handles, labels, loc="lower center", ncol=2, fontsize=8, frameon=False)
     fig.suptitle("Does each round of policy improvement play better?", fontsize=12)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0.0, (0.1 + 0.2 * len(labels)) / (4.6 + 0.2 * len(labels)), 1.0, 1.0))
     return fig
 
 
