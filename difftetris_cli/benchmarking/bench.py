@@ -130,6 +130,8 @@ class BenchConfig(PlannerOptions, ArchitectureOptions):
     warmup: int = 2
     denoiser: str | None = BENCH_DENOISER
     dqn: str | None = None
+    value: str | None = None
+    """``--rerank value``: the value model (a name or a path; default the shipped one)."""
     baseline: str | None = None
     """Another denoiser (a name or a path) timed on the same states, interleaved, for a
     speed ratio measured in one run (e.g. ``--denoiser v2 --baseline v1``)."""
@@ -342,7 +344,12 @@ def _build(cfg: BenchConfig, arch: Architecture, model: Any, critic: Any, **opti
     opts = options_for(arch, cfg)
     for k, v in options.items():
         setattr(opts, k, v)
-    return arch.build_planner(model, cfg.planner_options(), opts, critic=critic)
+    extra: dict[str, Any] = {}
+    if cfg.rerank in arch.value_reranks:  # the learned value of the future at the leaf
+        from ..planning.value.model import load_value
+
+        extra["value"] = load_value(checkpoint_path(cfg.value, "value"))
+    return arch.build_planner(model, cfg.planner_options(), opts, critic=critic, **extra)
 
 
 def _measure_planner(cfg: BenchConfig, arch: Architecture, model: Any, critic: Any,

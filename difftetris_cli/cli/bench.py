@@ -52,6 +52,8 @@ def bench_cmd(
                                  "the docs track)."),
     dqn: str = typer.Option(_B.dqn, help="Critic checkpoint for --rerank dqn/hybrid (default: "
                             "the shipped one)."),
+    value: str = typer.Option(_B.value, help="Value model for --rerank value (default: the "
+                              "shipped one)."),
     precision: str = typer.Option(_B.precision, help=f"The plan model's "
                                   f"denoiser arithmetic ({', '.join(PRECISIONS)}): fp32 "
                                   "(the reference, "
@@ -74,7 +76,7 @@ def bench_cmd(
     cfg = BenchConfig(K=K, H=H, S=S, constraint=constraint, rerank=rerank, alpha=alpha,
                       decisions=decisions, sequential_decisions=sequential_decisions,
                       sequential=sequential, threads=threads, seed=seed, denoiser=denoiser,
-                      dqn=dqn, precision=precision, compile=compile, baseline=baseline,
+                      dqn=dqn, value=value, precision=precision, compile=compile, baseline=baseline,
                       futures=futures, gamma=gamma, tail=tail, device=device)
     cfg.validate()
     results = run_grid(cfg) if grid else [run_bench(cfg)]
