@@ -38,6 +38,33 @@ WHAT = {"denoiser": "denoiser", "dqn": "critic", "value": "value model"}
 C = TypeVar("C")
 
 
+class TupleFieldsConfig:
+    """A mixin for an architecture dataclass stored as JSON in a checkpoint: ``to_dict``
+    writes its int-tuple fields (``TUPLE_FIELDS``) as lists, ``from_dict`` reads them back
+    as tuples and refuses a field the dataclass does not know (``ValueError``)."""
+
+    TUPLE_FIELDS: tuple[str, ...] = ()
+
+    def to_dict(self) -> dict[str, Any]:
+        from dataclasses import asdict
+
+        d = asdict(self)  # type: ignore[call-overload]
+        for name in self.TUPLE_FIELDS:
+            d[name] = list(d[name])
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]):
+        unknown = sorted(set(d) - {f.name for f in fields(cls)})  # type: ignore[arg-type]
+        if unknown:
+            raise ValueError(f"unknown {cls.__name__} fields {unknown}")
+        d = dict(d)
+        for name in cls.TUPLE_FIELDS:
+            if name in d:
+                d[name] = tuple(int(v) for v in d[name])
+        return cls(**d)
+
+
 class CheckpointError(PlanningError):
     """A checkpoint that cannot be used: missing, corrupt, foreign or mismatched."""
 

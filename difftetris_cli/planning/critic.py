@@ -19,8 +19,8 @@ from __future__ import annotations
 import json
 import os
 import time
-from dataclasses import asdict, dataclass, fields
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
@@ -31,6 +31,7 @@ from ..game import engine as T
 from .base import Decision, Plan, PlanState, decision_regret
 from .checkpoints import (
     CheckpointError,
+    TupleFieldsConfig,
     check_format,
     load_weights,
     parse_config,
@@ -57,7 +58,7 @@ comparisons and sums stay NaN-free. Rerankers should leave such rows out of any 
 
 # ============================================================================ the network
 @dataclass
-class DQNConfig:
+class DQNConfig(TupleFieldsConfig):
     """Architecture of the Q-network (stored whole in every checkpoint).
 
     * trunk: ``len(conv_channels)`` 3x3 convolutions (padding 1, ReLU) over the 20x10 board;
@@ -79,22 +80,8 @@ class DQNConfig:
     piece_emb: int = 16
     hidden: int = 128
     head: str = "column"
+    TUPLE_FIELDS: ClassVar[tuple[str, ...]] = ("conv_channels",)
 
-    def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["conv_channels"] = list(self.conv_channels)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> DQNConfig:
-        names = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValueError(f"unknown DQNConfig fields {unknown}")
-        d = dict(d)
-        if "conv_channels" in d:
-            d["conv_channels"] = tuple(int(c) for c in d["conv_channels"])
-        return cls(**d)
 
 
 def rows_to_boards(rows: np.ndarray) -> torch.Tensor:

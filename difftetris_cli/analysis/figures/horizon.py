@@ -17,7 +17,16 @@ from pathlib import Path
 from typing import Any
 
 from ...runs.registry import Registry
-from .common import ReportFigure, arch_name, blank_figure, figure_rows, run_arch, run_config, save
+from .common import (
+    ReportFigure,
+    arch_name,
+    blank_figure,
+    figure_rows,
+    mean_score_axis,
+    run_arch,
+    run_config,
+    save,
+)
 
 HORIZON_FIGURE = "score_horizon.png"
 SERIES_KEYS = ("denoiser", "rerank", "futures", "tail", "K", "constraint", "seed", "max_steps",
@@ -99,11 +108,8 @@ def horizon_figure(series: dict[str, list[dict[str, Any]]], teachers: list[dict[
         if all_h:
             ax.set_xticks(all_h)
         ax.grid(alpha=0.3)
-    means = [r["mean"] for rows in series.values() for r in rows] + [t["mean"] for t in teachers]
-    if means and min(means) > 0 and max(means) > 20 * min(means):  # series far apart
-        ax_s.set_yscale("log")
-    ax_s.set_ylabel("mean episode score (95% bootstrap CI)"
-                    + (", log scale" if ax_s.get_yscale() == "log" else ""))
+    mean_score_axis(ax_s, [r["mean"] for rows in series.values() for r in rows]
+                    + [t["mean"] for t in teachers])
     ax_t.set_ylabel("lines cleared by tetrises (%)")
     ax_t.set_ylim(0, 100)
     ax_s.set_title("score")

@@ -23,7 +23,7 @@ import numpy as np
 from ...runs.registry import Registry
 from .. import statistics as ST
 from .. import table as TB
-from .common import ReportFigure, blank_figure, run_config, save
+from .common import ReportFigure, blank_figure, mean_score_axis, run_config, save
 
 ROUNDS_FIGURE = "improve_rounds.png"
 
@@ -108,11 +108,7 @@ def rounds_figure(series: dict[str, list[dict[str, Any]]], teachers: list[dict[s
         ax.set_xlabel("round (0: the base planner's games; r: V fitted on rounds < r)")
         ax.set_xticks(rounds[:: max(1, -(-len(rounds) // 12))])
         ax.grid(alpha=0.3)
-    means = [r["mean"] for rows in series.values() for r in rows]
-    if means and min(means) > 0 and max(means) > 20 * min(means):  # rounds far apart
-        ax_s.set_yscale("log")
-    ax_s.set_ylabel("mean episode score (95% bootstrap CI)"
-                    + (", log scale" if ax_s.get_yscale() == "log" else ""))
+    mean_score_axis(ax_s, [r["mean"] for rows in series.values() for r in rows])
     ax_t.set_ylabel("lines cleared by tetrises (%, CI of the per-game share)")
     ax_t.set_ylim(0, 100)
     ax_s.set_title("score per round")

@@ -9,8 +9,9 @@ games (no bootstrap), it reads as "points in the next N placements", and it stay
 currency of the points counted along a plan (docs/horizon.md says why N).
 
 The network: the board's ``game.value_features`` (clamped to the training set's range and
-standardised by its mean and spread, all stored as buffers) through an MLP whose 49 outputs are V for every
-(c, n) pair, so one forward pass values a leaf for every piece pair; ``afterstate``
+standardised by its mean and spread, all stored as buffers) through an MLP whose 49
+outputs are V for every (c, n) pair, so one forward pass values a leaf for every piece
+pair; ``afterstate``
 averages the 49 (the value of a leaf whose next two pieces are not known yet, i.e. the 7
 pieces enumerated for each unknown piece). ``ValueModel`` is the batched numpy wrapper
 the planners call: K x M leaves in one call.
@@ -21,8 +22,8 @@ Checkpoints use ``planning.checkpoints`` (kind ``value``, format ``difftetris-va
 from __future__ import annotations
 
 import os
-from dataclasses import asdict, dataclass, fields
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
@@ -32,6 +33,7 @@ from ...game import engine as T
 from ...game.value_features import N_FEATURES, value_features
 from ..checkpoints import (
     CheckpointError,
+    TupleFieldsConfig,
     check_format,
     load_weights,
     parse_config,
@@ -50,29 +52,14 @@ takes 10 placements), long enough to see a well pay and short enough that the ta
 
 
 @dataclass
-class ValueConfig:
+class ValueConfig(TupleFieldsConfig):
     """The value network's architecture and its return (stored whole in the checkpoint)."""
 
+    TUPLE_FIELDS: ClassVar[tuple[str, ...]] = ("hidden",)
     steps: int = DEFAULT_STEPS
     """The return's window N: points of the next N placements."""
     hidden: tuple[int, ...] = (128, 128)
     n_features: int = N_FEATURES
-
-    def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["hidden"] = list(self.hidden)
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> ValueConfig:
-        names = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise ValueError(f"unknown ValueConfig fields {unknown}")
-        d = dict(d)
-        if "hidden" in d:
-            d["hidden"] = tuple(int(h) for h in d["hidden"])
-        return cls(**d)
 
 
 class ValueNet(nn.Module):
