@@ -309,8 +309,13 @@ row-value-h4-m4: install
 	$(ROW_VALUE) --H 4 --futures 4 --label "Value (H=4, M=4)"
 row-value-h4-tail-m4: install
 	$(ROW_VALUE) --H 4 --tail value --futures 4 --label "Value (H=4, value tail, M=4)"
+row-score-h1: install
+	$(ROW_SCORE) --denoiser tetris --K 64 --H 1 --rerank score --label "Score (H=1)"
+row-score-h4-expectimax: install
+	$(ROW_SCORE) --denoiser tetris --K 64 --H 4 --rerank score --tail expectimax \
+		--label "Score (H=4, expectimax)"
 ROWS_VALUE := row-value-h1 row-value-h2 row-value-h4 row-value-h8 row-value-h4-tail \
-	row-value-h8-tail row-value-h4-m4 row-value-h4-tail-m4
+	row-value-h8-tail row-value-h4-m4 row-value-h4-tail-m4 row-score-h1 row-score-h4-expectimax
 
 .PHONY: value-data value improve table-value $(ROWS_VALUE)
 table-value: $(ROWS_VALUE) row-score-teacher row-score-h2-expectimax row-score-eltetris
