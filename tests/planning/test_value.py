@@ -69,9 +69,9 @@ def test_value_features_match_the_per_cell_reference():
     boards = _boards()
     feats = value_features(T.pack_rows(boards))
     assert feats.shape == (len(boards), len(FEATURE_NAMES))
-    for b, row in zip(boards, feats):
+    for b, row in zip(boards, feats, strict=True):
         ref = _ref_features(to_lists(b))
-        got = dict(zip(FEATURE_NAMES, row.tolist()))
+        got = dict(zip(FEATURE_NAMES, row.tolist(), strict=True))
         for name, value in ref.items():
             assert got[name] == pytest.approx(value), name
         phase = 2 * np.pi * (ref["cells"] % 40) / 40
