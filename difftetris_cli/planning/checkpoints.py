@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Callable
 from dataclasses import fields
 from pathlib import Path, PurePosixPath
 from typing import Any, TypeVar
@@ -246,6 +247,25 @@ def load_weights(module: nn.Module, path: str | os.PathLike, kind: str, arch: st
                               f"the weights do not match the {arch} architecture its config "
                               f"describes ({first})") from None
     return module.eval()
+
+
+def load_network(path: str | os.PathLike, kind: str, fmt: str, config_cls: type,
+                 net_cls: Callable[[Any], nn.Module], unstated: str | None = None) -> nn.Module:
+    """The network a ``kind`` checkpoint of format ``fmt`` describes: its header read and
+    checked, ``config_cls`` parsed from it, ``net_cls(config)`` built (a ``ValueError``
+    there is an unusable architecture) and the weights loaded (eval mode, CPU); every
+    refusal one ``CheckpointError`` line. ``unstated``: the format of a file that names
+    none (``check_format``)."""
+    meta = read_metadata(path, kind)
+    name = getattr(net_cls, "__name__", "network")
+    check_format(meta, path, kind, {fmt: name}, unstated=unstated)
+    config = parse_config(config_cls, meta, path, kind)
+    try:
+        net = net_cls(config)
+    except ValueError as exc:
+        raise CheckpointError(f"{WHAT[kind]} checkpoint {path} has an unusable architecture "
+                              f"in its metadata ({exc})") from None
+    return load_weights(net, path, kind, name)
 
 
 def _first_line(exc: BaseException) -> str:

@@ -32,9 +32,7 @@ from .base import Decision, Plan, PlanState, decision_regret
 from .checkpoints import (
     CheckpointError,
     TupleFieldsConfig,
-    check_format,
-    load_weights,
-    parse_config,
+    load_network,
     read_metadata,
     save_checkpoint,
 )
@@ -159,16 +157,8 @@ def save_dqn(net: QNetwork, path: str | os.PathLike, train: dict[str, Any] | Non
 def load_dqn(path: str | os.PathLike) -> QNetwork:
     """Rebuild the Q-network a checkpoint describes (eval mode, CPU); ``CheckpointError``
     (one line) for a missing, corrupt or foreign file or weights that do not fit."""
-    meta = read_metadata(path, CHECKPOINT_KIND)
-    check_format(meta, path, CHECKPOINT_KIND, {CHECKPOINT_FORMAT: "QNetwork"},
-                 unstated=CHECKPOINT_FORMAT)
-    config = parse_config(DQNConfig, meta, path, CHECKPOINT_KIND)
-    try:
-        net = QNetwork(config)
-    except ValueError as exc:
-        raise CheckpointError(f"critic checkpoint {path} has an unusable architecture in its "
-                              f"metadata ({exc})") from None
-    return load_weights(net, path, CHECKPOINT_KIND, "QNetwork")
+    return load_network(path, CHECKPOINT_KIND, CHECKPOINT_FORMAT, DQNConfig, QNetwork,
+                        unstated=CHECKPOINT_FORMAT)
 
 
 def load_critic(path: str | os.PathLike, device: str | torch.device = "cpu") -> DQNCritic:

@@ -31,15 +31,7 @@ from torch import nn
 
 from ...game import engine as T
 from ...game.value_features import N_FEATURES, value_features
-from ..checkpoints import (
-    CheckpointError,
-    TupleFieldsConfig,
-    check_format,
-    load_weights,
-    parse_config,
-    read_metadata,
-    save_checkpoint,
-)
+from ..checkpoints import TupleFieldsConfig, load_network, save_checkpoint
 from ..device import module_device
 
 CHECKPOINT_KIND = "value"
@@ -107,15 +99,7 @@ def save_value(net: ValueNet, path: str | os.PathLike, train: dict[str, Any] | N
 def load_value_net(path: str | os.PathLike) -> ValueNet:
     """The value network a checkpoint describes (eval mode, CPU); one-line
     ``CheckpointError`` for a missing, corrupt or foreign file."""
-    meta = read_metadata(path, CHECKPOINT_KIND)
-    check_format(meta, path, CHECKPOINT_KIND, {CHECKPOINT_FORMAT: "ValueNet"})
-    config = parse_config(ValueConfig, meta, path, CHECKPOINT_KIND)
-    try:
-        net = ValueNet(config)
-    except ValueError as exc:
-        raise CheckpointError(f"value model checkpoint {path} has an unusable architecture "
-                              f"in its metadata ({exc})") from None
-    return load_weights(net, path, CHECKPOINT_KIND, "ValueNet")
+    return load_network(path, CHECKPOINT_KIND, CHECKPOINT_FORMAT, ValueConfig, ValueNet)
 
 
 def load_value(path: str | os.PathLike, device: str | torch.device = "cpu") -> ValueModel:
