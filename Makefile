@@ -290,7 +290,8 @@ improve: install
 	$(DT) improve --rounds $(ROUNDS) --base-run "$(VALUE_LABEL)" --episodes $(ROUND_EPISODES) \
 		--H $(ROUND_H) --seed 100 --max-steps 2000 --workers $(WORKERS) --backend $(BACKEND) \
 		$(if $(RAY_ADDRESS),--address $(RAY_ADDRESS)) --db $(VALUE_DB)
-	$(DT) report --db $(VALUE_DB) --all --figures docs/figures
+	$(DT) report --db $(VALUE_DB) --all --figures scratch/value-figures
+	cp scratch/value-figures/improve_rounds.png docs/figures/
 
 ROW_VALUE = $(ROW_SCORE) --denoiser tetris --K 64 --rerank value --value $(VALUE_CKPT)
 row-value-h1: install
