@@ -252,29 +252,27 @@ class PlannerV2:
         the plan; the mean over the futures. A plan whose imagined game ends keeps the
         points it made and pays the death penalty: death forfeits the rest."""
         K, M = self.K, plans.leaf_rows.shape[1]
-        if self.H <= 2:
-            L = self.H
-            known = np.array([state.piece, state.next_piece][:L])
-            r = replay(state.rows, plans.actions[:, :L], known, 1.0, None)
-            pairs = self.value.pair_values(r.rows)  # (K, 7, 7): V(b, c, n)
-            if L == 1:  # n is known: V(b, n, .) over the 7 pieces after it
+        if self.H <= 2:  # the sampler placed the prefix: its board, points and death
+            rows = plans.prefix_rows
+            pairs = self.value.pair_values(rows)  # (K, 7, 7): V(b, c, n)
+            if self.H == 1:  # n is known: V(b, n, .) over the 7 pieces after it
                 ahead = pairs[:, state.next_piece].mean(axis=1)
             else:
-                blocked = ~np.stack([T.valid_mask_rows(r.rows, np.full(K, p)).any(axis=1)
-                                     for p in range(T.N_PIECES)], axis=1)  # (K, 7)
+                every = np.tile(np.arange(T.N_PIECES), K)
+                blocked = ~T.valid_mask_rows(np.repeat(rows, T.N_PIECES, axis=0),
+                                             every).any(axis=1).reshape(K, T.N_PIECES)
                 ahead = np.where(blocked, -self.death_penalty,
                                  pairs.mean(axis=2)).mean(axis=1)
-            dead = r.dead | plans.prefix_dead
-            value = r.points + np.where(dead, -self.death_penalty, ahead)
-            return np.where(plans.usable & r.usable, value, -np.inf)
-        seq = np.concatenate([np.full((M, 1), state.piece), np.full((M, 1), state.next_piece),
-                              futures], axis=1)  # (M, H + 2): the plan's pieces, two after
-        pieces = np.repeat(seq[None, :, : self.H + 1], K, axis=0).reshape(K * M, -1)
-        r = replay(state.rows, plans.future_actions.reshape(K * M, self.H), pieces, 1.0, None)
-        after = np.tile(seq[:, self.H:self.H + 2], (K, 1))  # (K*M, 2)
-        v = self.value.values(r.rows, after[:, 0], after[:, 1])
-        per = r.points + np.where(r.dead, -self.death_penalty, v)
-        per = np.where(r.usable, per, -np.inf).reshape(K, M)
+            value = plans.prefix_points + np.where(plans.prefix_dead, -self.death_penalty,
+                                                   ahead)
+            return np.where(plans.usable, value, -np.inf)
+        # the sampler played every (prefix, future) plan: the leaf, its points and death,
+        # with the death rule checked against the future's piece after the plan
+        after = np.tile(plans.leaf_pieces, (K, 1))  # (K*M, 2): the two pieces after it
+        v = self.value.values(plans.leaf_rows.reshape(K * M, T.ROWS), after[:, 0], after[:, 1])
+        dead = plans.leaf_dead.reshape(-1)
+        per = plans.leaf_points.reshape(-1) + np.where(dead, -self.death_penalty, v)
+        per = np.where(plans.leaf_usable.reshape(-1), per, -np.inf).reshape(K, M)
         return np.where(plans.usable, per.mean(axis=1), -np.inf)
 
     def _value_tail(self, rows: np.ndarray, pieces: np.ndarray, feasible: np.ndarray,
@@ -290,10 +288,11 @@ class PlannerV2:
         row = np.repeat(np.arange(R), top_n)[ok]
         after, lines, over = T.place_rows(rows[row], pieces[row, 0], top.reshape(-1)[ok])
         nxt, then = pieces[row, 1], pieces[row, 2]
-        stuck = ~T.valid_mask_rows(after, np.maximum(nxt, 0)).any(axis=1) & (nxt >= 0)
-        v = np.where(then >= 0, self.value.values(after, np.maximum(nxt, 0),
-                                                  np.maximum(then, 0)),
-                     self.value.given_current(after, np.maximum(nxt, 0)))
+        nxt0 = np.maximum(nxt, 0)
+        stuck = ~T.valid_mask_rows(after, nxt0).any(axis=1) & (nxt >= 0)
+        by_next = self.value.pair_values(after)[np.arange(after.shape[0]), nxt0]  # (n, 7)
+        v = np.where(then >= 0, by_next[np.arange(after.shape[0]), np.maximum(then, 0)],
+                     by_next.mean(axis=1))  # one forward pass; the mean where n+1 is unknown
         score = np.full(R * top_n, -np.inf)
         score[ok] = T.POINTS[lines] + np.where(over | stuck, -self.death_penalty, v)
         best = np.argmax(score.reshape(R, top_n), axis=1)

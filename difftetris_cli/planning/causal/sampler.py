@@ -59,6 +59,8 @@ class PlansV2:
     logits: np.ndarray | None = None  # (K, M, H, 40) float32 cached logits, NaN where not run
     leaf_terms: np.ndarray | None = None  # (K, M) El-Tetris placement terms (``eltetris``)
     prefix_terms: np.ndarray | None = None  # (K,) the same over the prefix only
+    prefix_points: np.ndarray | None = None  # (K,) int64: the game's points of the prefix
+    leaf_points: np.ndarray | None = None  # (K, M) int64: of the whole plan under future m
 
 
 COMPACT = 0.75
@@ -198,6 +200,7 @@ def sample_plans_v2(model: PlanModelV2, rows: np.ndarray, piece: int, next_piece
     p_logp = np.full(K, -np.inf)
     p_gumbel = np.full(K, -np.inf)
     p_terms = np.zeros(K, dtype=np.float64)
+    p_points = np.zeros(K, dtype=np.int64)
     logits_out = np.full((K, M, H, A), np.nan, dtype=np.float32) if keep_logits else None
     masked_sum, masked_n = 0, 0
     calls, n_rows = 1, 2  # start_first: the condition and the first token, one row
@@ -234,6 +237,7 @@ def sample_plans_v2(model: PlanModelV2, rows: np.ndarray, piece: int, next_piece
         actions[:n_k, 0] = a1
         usable[:n_k] = ok1
         p_rows[:n_k], p_lines[:n_k], p_dead[:n_k] = rows1, lines1, dead1
+        p_points[:n_k] = s1.points
         p_terms[:n_k] = terms1
         p_logp[:n_k], p_gumbel[:n_k] = phi1, gb1
         if keep_logits:
@@ -273,6 +277,7 @@ def sample_plans_v2(model: PlanModelV2, rows: np.ndarray, piece: int, next_piece
         p_gumbel[:n_k] = pool.ravel()[top]
         p_logp[:n_k] = np.where(child, phi2[parent, act], phi1[parent])
         p_rows[:n_k], p_lines[:n_k] = rows1[parent], lines1[parent]
+        p_points[:n_k] = s1.points[parent]
         p_terms[:n_k] = terms1[parent]
         p_dead[:n_k] = dead1[parent]
         usable[:n_k] = ok1[parent]
@@ -286,6 +291,7 @@ def sample_plans_v2(model: PlanModelV2, rows: np.ndarray, piece: int, next_piece
         c_i = ch[s2.feasible]
         p_rows[c_i] = s2.rows[s2.feasible]
         p_lines[c_i] += s2.lines[s2.feasible]
+        p_points[c_i] += s2.points[s2.feasible]
         if s2.terms is not None:
             p_terms[c_i] += s2.terms[s2.feasible]
         over2 = s2.game_over[s2.feasible]
@@ -354,20 +360,23 @@ def sample_plans_v2(model: PlanModelV2, rows: np.ndarray, piece: int, next_piece
     leaf_terms = np.repeat(p_terms[:, None], M, axis=1)
     leaf_dead = np.repeat(p_dead[:, None], M, axis=1)
     leaf_usable = np.repeat(usable[:, None], M, axis=1)
+    leaf_points = np.repeat(p_points[:, None], M, axis=1)
     future_actions = np.repeat(actions[:, None], M, axis=1)
     leaf_rows[k_of, m_of] = t_rows
     leaf_lines[k_of, m_of] = t_lines
     leaf_terms[k_of, m_of] = t_terms
     leaf_dead[k_of, m_of] = t_dead
     leaf_usable[k_of, m_of] = t_usable
+    leaf_points[k_of, m_of] = p_points[k_of] + tail.points
     future_actions[k_of, m_of, L:] = t_acts
     usable &= leaf_usable.all(axis=1)
     return PlansV2(
         actions=future_actions[:, 0].copy(), exists=exists, usable=usable, prefix_rows=p_rows,
         prefix_lines=p_lines, prefix_dead=p_dead, leaf_rows=leaf_rows, leaf_lines=leaf_lines,
         leaf_dead=leaf_dead, leaf_usable=leaf_usable, leaf_pieces=leaf_pieces,
-        leaf_terms=leaf_terms, prefix_terms=p_terms,
-        future_actions=future_actions, prefix_logp=p_logp, prefix_gumbel=p_gumbel,
+        leaf_terms=leaf_terms, prefix_terms=p_terms, prefix_points=p_points,
+        leaf_points=leaf_points, future_actions=future_actions, prefix_logp=p_logp,
+        prefix_gumbel=p_gumbel,
         masked_fraction=masked_sum / masked_n if masked_n else 0.0,
         forward_rows=n_rows, forward_calls=calls, logits=logits_out,
     )
@@ -392,4 +401,5 @@ def _empty(actions: np.ndarray, exists: np.ndarray, usable: np.ndarray, p_rows: 
         prefix_logp=np.full(K, -np.inf), prefix_gumbel=np.full(K, -np.inf),
         masked_fraction=1.0, forward_rows=0, forward_calls=0, logits=logits_out,
         leaf_terms=np.zeros((K, M), np.float64), prefix_terms=np.zeros(K, np.float64),
+        prefix_points=np.zeros(K, np.int64), leaf_points=np.zeros((K, M), np.int64),
     )

@@ -135,9 +135,3 @@ class ValueModel:
         """The value of boards whose two next pieces are unknown: the mean of V over the
         49 equally likely (c, n) pairs, ``(B,)``."""
         return self.pair_values(rows).mean(axis=(1, 2))
-
-    def given_current(self, rows: np.ndarray, pieces: np.ndarray) -> np.ndarray:
-        """The value of boards whose current piece is known and next is not: the mean of
-        V(b, c, n) over the 7 n, ``(B,)``."""
-        v = self.pair_values(rows)
-        return v[np.arange(v.shape[0]), np.asarray(pieces, np.int64)].mean(axis=1)
