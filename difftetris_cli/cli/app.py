@@ -51,6 +51,19 @@ def _check_out_path(out: str, option: str = "--out") -> Path:
     return p
 
 
+def positive_ints(flag: str, text: str, example: str) -> tuple[int, ...]:
+    """A comma-separated list of positive integers (``--conv-channels 32,32``), or a
+    one-line ``UserError`` naming ``flag`` and an ``example``."""
+    try:
+        values = tuple(int(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise UserError(f"{flag} must be comma-separated integers, e.g. {example} "
+                        f"(got {text!r})") from None
+    if not values or min(values) <= 0:
+        raise UserError(f"{flag} must be positive integers, e.g. {example} (got {text!r})")
+    return values
+
+
 def _choice(name: str, value: str, choices: tuple[str, ...]) -> None:
     if value not in choices:
         raise UserError(f"{name} must be one of {', '.join(choices)} (got {value!r})")

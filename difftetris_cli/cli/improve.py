@@ -13,8 +13,7 @@ import typer
 from ..evaluation.config import BACKENDS, EvalConfig
 from ..evaluation.improve import ImproveConfig
 from ..planning.value.training import ValueTrainConfig
-from .app import DB_HELP, DEFAULT_DB, app
-from .train_value import _widths
+from .app import DB_HELP, DEFAULT_DB, app, positive_ints
 
 _E, _I, _V = EvalConfig(), ImproveConfig(), ValueTrainConfig()
 
@@ -55,7 +54,8 @@ def improve_cmd(
     base = EvalConfig(denoiser=denoiser, K=K, H=H, futures=futures, episodes=episodes,
                       max_steps=max_steps, seed=seed, workers=workers, threads=threads,
                       backend=backend, address=address)
-    vcfg = ValueTrainConfig(steps=steps, epochs=epochs, hidden=_widths(hidden))
+    vcfg = ValueTrainConfig(steps=steps, epochs=epochs,
+                            hidden=positive_ints("--hidden", hidden, "128,128"))
     cfg = ImproveConfig(rounds=rounds, prefix=prefix, out_dir=out_dir, base_rerank=base_rerank,
                         base_tail=base_tail, base_H=base_H, base_run=base_run, value=vcfg)
     for summary in improve(cfg, base, db):

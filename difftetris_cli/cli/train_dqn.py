@@ -13,25 +13,13 @@ import json
 
 import typer
 
-from ..errors import UserError
 from ..planning.critic import HEADS, DQNConfig
 from ..planning.dqn_training import DQNTrainConfig
-from .app import DB_HELP, DEFAULT_DB, DEVICE_HELP, _check_out_path, app
+from .app import DB_HELP, DEFAULT_DB, DEVICE_HELP, _check_out_path, app, positive_ints
 
 DQN_OUT = "data/dqn.safetensors"
 _D = DQNTrainConfig()
 _M = _D.model
-
-
-def _parse_channels(text: str) -> tuple[int, ...]:
-    try:
-        values = tuple(int(v) for v in text.split(",") if v.strip())
-    except ValueError:
-        raise UserError(f"--conv-channels must be comma-separated integers, e.g. 32,32 "
-                        f"(got {text!r})") from None
-    if not values or min(values) <= 0:
-        raise UserError(f"--conv-channels must be positive integers, e.g. 32,32 (got {text!r})")
-    return values
 
 
 @app.command("train-dqn")
@@ -94,7 +82,8 @@ def train_dqn_cmd(
     from ..runs.jobs import run_train_dqn
 
 
-    model = DQNConfig(conv_channels=_parse_channels(conv_channels), row_channels=row_channels,
+    channels = positive_ints("--conv-channels", conv_channels, "32,32")
+    model = DQNConfig(conv_channels=channels, row_channels=row_channels,
                       col_channels=col_channels, piece_emb=piece_emb, hidden=hidden, head=head)
     cfg = DQNTrainConfig(
         steps=steps, num_envs=num_envs, replay_size=replay_size, batch_size=batch_size,

@@ -13,20 +13,10 @@ import json
 
 import typer
 
-from ..errors import UserError
 from ..planning.value.training import ValueTrainConfig
-from .app import DB_HELP, DEFAULT_DB, _check_out_path, app
+from .app import DB_HELP, DEFAULT_DB, _check_out_path, app, positive_ints
 
 _V = ValueTrainConfig()
-
-
-def _widths(text: str) -> tuple[int, ...]:
-    try:
-        values = tuple(int(v) for v in text.split(",") if v.strip())
-    except ValueError:
-        raise UserError(f"--hidden must be comma-separated integers, e.g. 128,128 "
-                        f"(got {text!r})") from None
-    return values
 
 
 @app.command("train-value")
@@ -56,7 +46,8 @@ def train_value_cmd(
     """Fit V(board, c, n), the points of the next N placements, on recorded games."""
     from ..runs.value_data import run_train_value, sources_of
 
-    cfg = ValueTrainConfig(steps=steps, hidden=_widths(hidden), epochs=epochs,
+    widths = positive_ints("--hidden", hidden, "128,128")
+    cfg = ValueTrainConfig(steps=steps, hidden=widths, epochs=epochs,
                            batch_size=batch_size, lr=lr, weight_decay=weight_decay,
                            val_fraction=val_fraction, seed=seed, threads=threads)
     cfg.validate()

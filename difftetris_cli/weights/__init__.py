@@ -7,9 +7,10 @@ teacher (``denoiser_tetris.safetensors``), ``dqn`` the critic, ``points`` a crit
 game's points that learned beside the score-seeking teacher's steps
 (``dqn_points.safetensors``), ``value`` the learned value of the future
 (``value.safetensors``, ``--rerank value``). Every file has a JSON sidecar (same stem) with
-its training options, run id and dataset sha256; the sidecars written since issue 24 also
-hold the tensors' sha256 and the machine (docs/reproduction.md §9). The shipped files keep
-the bytes every stored run names them by (docs/design.md, "Checkpoint bytes").
+its training options, run id and dataset sha256; the sidecars written since checkpoints
+stopped holding timings and paths also hold the tensors' sha256 and the machine
+(docs/reproduction.md §9). The shipped files keep the bytes every stored run names them by
+(docs/design.md, "Checkpoint bytes").
 """
 
 from __future__ import annotations
