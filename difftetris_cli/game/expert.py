@@ -432,3 +432,60 @@ def tetris_scores(rows: np.ndarray, piece: int, next_piece: int, death_penalty: 
         rows, np.array([piece]), np.array([next_piece]), np.array([p.weights]),
         np.array([p.high_stack]), np.array([p.death + death_penalty]),
         well_column=p.well_column, expectimax_plans=p.expectimax_plans)[0]
+
+
+def tetris_scores_among(rows: np.ndarray, pieces: np.ndarray, next_pieces: np.ndarray,
+                        proposals: np.ndarray, params: TetrisParams | None = None,
+                        death_penalty: float = 0.0) -> np.ndarray:
+    """The ``tetris`` two-piece scores (no expectimax ply) of given first actions only.
+
+    ``rows (R, 20)``, ``pieces (R,)``, ``next_pieces (R,)`` (-1: unknown, the one-placement
+    plan is valued), ``proposals (R, n)`` action ids, -1 for none. Returns ``(R, n)``:
+    each proposal's best two-piece plan's value, exactly ``tetris_scores_batch``'s score of
+    that action (its ``expectimax_plans = 0`` path), -inf for -1 or infeasible proposals.
+    Each row is its own root: its mode (low or high stack) is read on ``rows[r]``.
+    """
+    p = tetris_params() if params is None else params
+    rows = np.asarray(rows, dtype=np.int32)
+    pieces = np.asarray(pieces, dtype=np.int64)
+    next_pieces = np.asarray(next_pieces, dtype=np.int64)
+    proposals = np.asarray(proposals, dtype=np.int64)
+    r_n, n = proposals.shape
+    out = np.full(r_n * n, -np.inf)
+    flat = proposals.reshape(-1)
+    row = np.repeat(np.arange(r_n), n)
+    cand = np.flatnonzero(flat >= 0)
+    if cand.size:
+        feas = T.valid_mask_rows(rows[row[cand]], pieces[row[cand]])
+        cand = cand[feas[np.arange(cand.size), flat[cand]]]
+    if cand.size == 0:
+        return out.reshape(r_n, n)
+    root = row[cand]
+    empty = np.zeros(cand.size)
+    start = _Plans(root, flat[cand], rows[root], empty, empty, empty,
+                   np.zeros(cand.size, bool), np.zeros(cand.size, bool))
+    p1 = start.extend(np.arange(cand.size), pieces[root], flat[cand])
+    weights = np.repeat(np.array([p.weights]), r_n, axis=0)
+    low = stack_height(rows, p.well_column) < p.high_stack
+    death = np.full(r_n, p.death + death_penalty)
+    known = next_pieces[root] >= 0
+    ends = ~known.copy()  # unknown next piece: the one-placement plan is the plan
+    i2 = np.zeros(0, dtype=np.int64)
+    if known.any():
+        sub = np.flatnonzero(known)
+        mask = T.valid_mask_rows(p1.rows[sub], next_pieces[root[sub]]) & ~p1.over[sub, None]
+        j, a2 = np.nonzero(mask)
+        i2 = sub[j]
+        p2 = p1.extend(i2, next_pieces[root[i2]], a2)
+        has_second = np.zeros(cand.size, bool)
+        has_second[i2] = True
+        ends |= known & ~has_second  # no place for the next piece: the game ends there
+    best = np.full(cand.size, -np.inf)
+    if i2.size:
+        best = _group_max(i2, p2.values(weights, low, p.well_column, death), cand.size)
+    if ends.any():
+        one = p1.take(np.flatnonzero(ends))
+        one.over = one.over | known[ends]  # a blocked next piece is a death
+        best[ends] = one.values(weights, low, p.well_column, death)
+    out[cand] = best
+    return out.reshape(r_n, n)

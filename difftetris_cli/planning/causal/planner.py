@@ -38,7 +38,7 @@ import numpy as np
 from ...errors import OptionError
 from ...game import engine as T
 from ...game import seeds
-from ...game.expert import eltetris_board_terms, tetris_params
+from ...game.expert import eltetris_board_terms, tetris_params, tetris_scores_among
 from ...game.score import expectimax_values, plan_values
 from ..base import (
     CRITIC_RERANKS,
@@ -60,6 +60,7 @@ from .spec import (
     DEFAULT_TAIL,
     RERANKS,
     TAILS,
+    TEACHER_TAIL_TOP,
     VALUE_RERANKS,
     VALUE_TAIL_TOP,
 )
@@ -99,6 +100,8 @@ class PlannerV2:
             raise OptionError("tail", f"must be one of {', '.join(TAILS)} (got {tail!r})")
         if tail == "value" and rerank not in VALUE_RERANKS:
             raise OptionError("tail", f"value goes with --rerank value (got {rerank})")
+        if tail == "teacher" and rerank not in VALUE_RERANKS + ("score",):
+            raise OptionError("tail", f"teacher goes with --rerank value or score (got {rerank})")
         if tail == "expectimax" and rerank != "score":
             raise OptionError("tail", f"expectimax goes with --rerank score (got {rerank})")
         if tail == "expectimax" and H < 2:
@@ -128,7 +131,7 @@ class PlannerV2:
                                 self.K, self.H, self.tau, self.rng, futures,
                                 masked=self.constraint == "mask",
                                 eltetris=self.rerank_mode == "eltetris", timer=timer,
-                                tail_choice=self._value_tail if self.tail == "value" else None)
+                                tail_choice=self._tail_choice())
         with timer.part("scoring"):  # the sampler times its own parts (decode, engine, tail)
             rollout, critic_value = self._score(state, plans, futures)
             chosen = self._choose(rollout, critic_value, plans)
@@ -297,6 +300,24 @@ class PlannerV2:
         score[ok] = T.POINTS[lines] + np.where(over | stuck, -self.death_penalty, v)
         best = np.argmax(score.reshape(R, top_n), axis=1)
         return np.where(ok.reshape(R, top_n).any(axis=1), top[np.arange(R), best], greedy)
+
+    def _tail_choice(self):
+        """The sampler's ``tail_choice`` for this planner's tail (None: the model's greedy)."""
+        return {"value": self._value_tail, "teacher": self._teacher_tail}.get(self.tail)
+
+    def _teacher_tail(self, rows: np.ndarray, pieces: np.ndarray, feasible: np.ndarray,
+                      logits: np.ndarray, greedy: np.ndarray) -> np.ndarray:
+        """``--tail teacher``: for R tail rows, the teacher's two-piece choice (``tetris``
+        evaluation, no ply; the future's next piece) among the model's
+        ``TEACHER_TAIL_TOP`` most likely feasible placements; ties to the more likely."""
+        z = np.where(feasible, logits, -np.inf)
+        top = np.argsort(-z, axis=1, kind="stable")[:, :TEACHER_TAIL_TOP]
+        top = np.where(np.take_along_axis(feasible, top, axis=1), top, -1)
+        score = tetris_scores_among(rows, pieces[:, 0], pieces[:, 1], top,
+                                    death_penalty=self.death_penalty)
+        best = np.argmax(score, axis=1)
+        pick = top[np.arange(rows.shape[0]), best]
+        return np.where(pick >= 0, pick, greedy)
 
     def _death_cost(self) -> float:
         """What an imagined death costs under ``score``: the teacher's, plus the penalty."""

@@ -13,7 +13,7 @@ the plan's real points plus the learned value of the future at its end (``--valu
 VALUE_RERANKS = ("value",)
 """The reranks whose leaf is the learned value of the future (``planning.value``): they
 need ``--value``."""
-TAILS = ("survival", "leaf", "expectimax", "value")
+TAILS = ("survival", "leaf", "expectimax", "value", "teacher")
 """How the imagined tail enters a candidate's value. ``survival`` (the default): the value
 is the known prefix's leaf score minus the death penalty times the share of futures in
 which the greedy tail dies; ``leaf``: the score of the board at the end of the tail;
@@ -22,10 +22,17 @@ which the greedy tail dies; ``leaf``: the score of the board at the end of the t
 cost times the share of futures in which the greedy tail dies; ``value`` (``--rerank
 value`` only): each tail placement chosen among the model's top ``VALUE_TAIL_TOP``
 proposals by its points plus the learned value of the board it leaves, not only the
-model's greedy guess."""
+model's greedy guess; ``teacher`` (``--rerank value`` or ``score``): a rollout, each tail
+placement played by a fixed cheap policy, the teacher's two-piece search without its ply
+(the ``tetris`` evaluation with the future's next piece) among the model's top
+``TEACHER_TAIL_TOP`` proposals, then valued as ``value`` (real points along the plan, the
+learned value at its end) or ``survival`` (``score``) value it."""
 VALUE_TAIL_TOP = 4
 """``--tail value``: each tail placement is the best, by its points plus the learned value
 of the board it leaves, of the model's this many most likely feasible proposals."""
+TEACHER_TAIL_TOP = 4
+"""``--tail teacher``: the rollout policy chooses among the model's this many most likely
+feasible placements (all 40 cost about 8x as much for the same choice in most rows)."""
 DEFAULT_FUTURES = 1
 """One imagined future: the speed target at K=64, H=8 holds with it (docs/reproduction.md)."""
 DEFAULT_TAIL = "survival"
