@@ -105,3 +105,18 @@ def test_teacher_tail_rolls_every_future_out_with_the_teacher():
 def test_teacher_tail_goes_with_rerank_value_or_score():
     with pytest.raises(Exception, match="teacher goes with --rerank value or score"):
         PlannerV2(_tiny_v2(), K=4, H=4, rerank="heuristic", tail="teacher")
+
+
+def test_teacher_tail_under_score_values_the_prefix_with_the_teachers_ply():
+    """At H=2 there is no tail: --tail teacher is --tail expectimax, score for score; at H=4
+    the prefix keeps the ply and only the tail's deaths (now the teacher's) are charged."""
+    state = PlanState(rows=_boards(4)[3:4], piece=1, next_piece=6)
+    runs = {}
+    for tail in ("teacher", "expectimax"):
+        planner = PlannerV2(_tiny_v2(), K=6, H=2, rerank="score", tail=tail)
+        planner.start_episode(3, 0)
+        runs[tail] = planner.plan(state).rollout_scores
+    np.testing.assert_array_equal(runs["teacher"], runs["expectimax"])
+    planner = PlannerV2(_tiny_v2(), K=6, H=2, rerank="score", tail="survival")
+    planner.start_episode(3, 0)
+    assert not np.array_equal(planner.plan(state).rollout_scores, runs["teacher"])

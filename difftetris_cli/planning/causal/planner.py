@@ -104,8 +104,8 @@ class PlannerV2:
             raise OptionError("tail", f"teacher goes with --rerank value or score (got {rerank})")
         if tail == "expectimax" and rerank != "score":
             raise OptionError("tail", f"expectimax goes with --rerank score (got {rerank})")
-        if tail == "expectimax" and H < 2:
-            raise OptionError("tail", "expectimax values two known placements: it needs H >= 2")
+        if tail in ("expectimax", "teacher") and H < 2:
+            raise OptionError("tail", f"{tail} values two known placements: it needs H >= 2")
         self.tail = tail
         self.rng = np.random.default_rng(0)
         self.timer: NullTimer | StageTimer = NO_TIMER
@@ -170,7 +170,7 @@ class PlannerV2:
             L = min(self.H, 2)
             tail_death = (plans.leaf_dead & ~plans.prefix_dead[:, None]).mean(axis=1)
             known = np.array([state.piece, state.next_piece][:L])
-            if self.tail == "expectimax":
+            if self.tail in ("expectimax", "teacher"):  # the teacher's ply on the prefix
                 with self.timer.part("expectimax"):
                     base = expectimax_values(state.rows, plans.actions[:, :L], known,
                                              plans.prefix_dead, self.death_penalty,

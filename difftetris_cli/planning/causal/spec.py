@@ -25,8 +25,10 @@ proposals by its points plus the learned value of the board it leaves, not only 
 model's greedy guess; ``teacher`` (``--rerank value`` or ``score``): a rollout, each tail
 placement played by a fixed cheap policy, the teacher's two-piece search without its ply
 (the ``tetris`` evaluation with the future's next piece) among the model's top
-``TEACHER_TAIL_TOP`` proposals, then valued as ``value`` (real points along the plan, the
-learned value at its end) or ``survival`` (``score``) value it."""
+``TEACHER_TAIL_TOP`` proposals; ``--rerank value`` values it as ``value`` does (real points
+along the plan, the learned value at its end), ``--rerank score`` as ``expectimax`` does
+(the teacher's ply on the known prefix, minus the death cost times the share of futures in
+which the rolled-out tail dies)."""
 VALUE_TAIL_TOP = 4
 """``--tail value``: each tail placement is the best, by its points plus the learned value
 of the board it leaves, of the model's this many most likely feasible proposals."""
