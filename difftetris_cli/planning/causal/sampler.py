@@ -169,11 +169,12 @@ def sample_plans_v2(model: PlanModelV2, rows: np.ndarray, piece: int, next_piece
     needs no second simulation. ``timer`` (``planning.timing``): the model's steps are
     timed as the part ``decode`` (and each position h as the detail ``decode_h``, its
     token rows counted as ``rows_h``), the prefix's feasibility and placements as
-    ``engine``, the tail's plan replay as ``tail``; the beam search's arithmetic and the
-    leaves' assembly are the rest. ``tail_choice(rows (R, 20), pieces (R, 3), feasible
-    (R, 40), logits (R, 40), greedy (R,)) -> (R,)``: where given, it picks each tail
-    placement instead of the greedy argmax (``pieces``: the piece placed, then the two
-    after it, -1 past the futures); masked, it must pick feasible actions.
+    ``engine``, the tail's plan replay and its ``tail_choice`` as ``tail``; the beam
+    search's arithmetic and the leaves' assembly are the rest. ``tail_choice(rows (R, 20),
+    pieces (R, 3), feasible (R, 40), logits (R, 40), greedy (R,)) -> (R,)``: where given,
+    it picks each tail placement instead of the greedy argmax (``pieces``: the piece
+    placed, then the two after it, -1 past the futures); masked, it must pick feasible
+    actions.
     """
     place = placement_terms if eltetris else None  # the engine's place_rows, or with terms
     rows = np.asarray(rows, dtype=np.int32).reshape(-1, T.ROWS)
@@ -346,7 +347,8 @@ def sample_plans_v2(model: PlanModelV2, rows: np.ndarray, piece: int, next_piece
         else:
             a = lg.argmax(axis=1)
         if tail_choice is not None:  # e.g. the best of the model's top proposals by a value
-            a = tail_choice(tail.rows[live], seq[m_of[live], L + j:L + j + 3], feas, lg, a)
+            with timer.part("tail"):
+                a = tail_choice(tail.rows[live], seq[m_of[live], L + j:L + j + 3], feas, lg, a)
         t_acts[live, j] = a
         with timer.part("tail"):
             ok = tail.play(live, a, checked=masked)  # masked: chosen among the feasible
