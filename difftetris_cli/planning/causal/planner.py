@@ -38,7 +38,8 @@ import numpy as np
 from ...errors import OptionError
 from ...game import engine as T
 from ...game import seeds
-from ...game.expert import eltetris_board_terms, tetris_params, tetris_scores_among
+from ...game.expert import eltetris_board_terms, tetris_params
+from ...game.rollout import teacher_rollout
 from ...game.score import expectimax_values, plan_values
 from ..base import (
     CRITIC_RERANKS,
@@ -53,14 +54,14 @@ from ..critic import DEFAULT_CRITIC_REWARD, NO_MOVE_VALUE
 from ..scoring import mpc_values, replay
 from ..timing import NO_TIMER, NullTimer, StageTimer
 from .model import PlanModelV2
-from .sampler import sample_plans_v2
+from .sampler import sample_plans_v2, top_k_stable
 from .spec import (
     DEFAULT_FUTURES,
     DEFAULT_GAMMA,
     DEFAULT_TAIL,
     RERANKS,
+    ROLLOUT_TOP,
     TAILS,
-    TEACHER_TAIL_TOP,
     VALUE_RERANKS,
     VALUE_TAIL_TOP,
 )
@@ -100,8 +101,8 @@ class PlannerV2:
             raise OptionError("tail", f"must be one of {', '.join(TAILS)} (got {tail!r})")
         if tail == "value" and rerank not in VALUE_RERANKS:
             raise OptionError("tail", f"value goes with --rerank value (got {rerank})")
-        if tail == "teacher" and rerank not in VALUE_RERANKS + ("score",):
-            raise OptionError("tail", f"teacher goes with --rerank value or score (got {rerank})")
+        if tail == "teacher" and rerank != "score":
+            raise OptionError("tail", f"teacher goes with --rerank score (got {rerank})")
         if tail == "expectimax" and rerank != "score":
             raise OptionError("tail", f"expectimax goes with --rerank score (got {rerank})")
         if tail in ("expectimax", "teacher") and H < 2:
@@ -127,6 +128,8 @@ class PlannerV2:
         t0 = time.perf_counter()
         timer = self.timer
         futures = self._futures(state)
+        if self.tail == "teacher":
+            return self._plan_rollout(state, futures, t0)
         plans = sample_plans_v2(self.model, state.rows, state.piece, state.next_piece,
                                 self.K, self.H, self.tau, self.rng, futures,
                                 masked=self.constraint == "mask",
@@ -146,6 +149,52 @@ class PlannerV2:
             regret=decision_regret(scores, chosen), latency_ms=latency,
             # the prefix, then the tail under future 0, for c, n and that future's pieces
             plan=replayed_plan(state.rows, np.r_[max(action, 0), plans.actions[chosen, 1:]],
+                               np.r_[state.piece, state.next_piece, futures[0]][: self.H + 1]))
+
+    def _plan_rollout(self, state: PlanState, futures: np.ndarray, t0: float) -> Decision:
+        """``--tail teacher``: a rollout. The K prefixes over the known pieces are valued as
+        ``--tail expectimax`` values them (the teacher's ply); the best ``ROLLOUT_TOP`` of
+        the alive ones are each played on for H - 2 placements by the fixed rollout policy
+        (``game.rollout``: the teacher's two-piece search without its ply) under each of
+        the M imagined futures, common to all of them; a prefix's value is its ply value
+        minus the death cost times the share of futures in which its rollout dies. The
+        prefixes not rolled out are charged the worst share of those that were, so none of
+        them beats a rolled-out one. H = 2: no rollout, the expectimax tail exactly."""
+        timer = self.timer
+        L = min(self.H, 2)
+        plans = sample_plans_v2(self.model, state.rows, state.piece, state.next_piece,
+                                self.K, L, self.tau, self.rng, futures,
+                                masked=self.constraint == "mask", timer=timer)
+        known = np.array([state.piece, state.next_piece][:L])
+        with timer.part("expectimax"):
+            base = expectimax_values(state.rows, plans.actions[:, :L], known, plans.prefix_dead,
+                                     self.death_penalty, tetris_params().expectimax_plans)
+        actions = np.full((self.K, self.H), -1, dtype=np.int64)
+        actions[:, :L] = plans.actions[:, :L]
+        charge = np.zeros(self.K)
+        alive = plans.usable & ~plans.prefix_dead
+        top = top_k_stable(np.where(alive, base, -np.inf), ROLLOUT_TOP)
+        if self.H > L and top.size:
+            with timer.part("tail"):
+                M = futures.shape[0]
+                ro = teacher_rollout(np.repeat(plans.prefix_rows[top], M, axis=0),
+                                     np.tile(futures[:, : self.H - 1], (top.size, 1)))
+            share = ro.dead.reshape(top.size, M).mean(axis=1)
+            charge[:] = share.max()
+            charge[top] = share
+            actions[top, L:] = ro.actions.reshape(top.size, M, -1)[:, 0]
+        with timer.part("scoring"):
+            rollout = np.where(plans.usable, base - self._death_cost() * charge, -np.inf)
+            chosen = int(np.argmax(rollout))
+        action = int(actions[chosen, 0])
+        scores = rollout.astype(np.float32)
+        return Decision(
+            action=action if action >= 0 else 0, chosen=chosen,
+            n_usable=int(plans.usable.sum()), masked_fraction=plans.masked_fraction,
+            rollout_scores=scores, dqn_values=None, regret=decision_regret(scores, chosen),
+            latency_ms=(time.perf_counter() - t0) * 1e3,
+            # the prefix, then its rollout under future 0 (-1 where it was not rolled out)
+            plan=replayed_plan(state.rows, np.r_[max(action, 0), actions[chosen, 1:]],
                                np.r_[state.piece, state.next_piece, futures[0]][: self.H + 1]))
 
     # ------------------------------------------------------------------ scoring
@@ -170,7 +219,7 @@ class PlannerV2:
             L = min(self.H, 2)
             tail_death = (plans.leaf_dead & ~plans.prefix_dead[:, None]).mean(axis=1)
             known = np.array([state.piece, state.next_piece][:L])
-            if self.tail in ("expectimax", "teacher"):  # the teacher's ply on the prefix
+            if self.tail == "expectimax":
                 with self.timer.part("expectimax"):
                     base = expectimax_values(state.rows, plans.actions[:, :L], known,
                                              plans.prefix_dead, self.death_penalty,
@@ -303,21 +352,7 @@ class PlannerV2:
 
     def _tail_choice(self):
         """The sampler's ``tail_choice`` for this planner's tail (None: the model's greedy)."""
-        return {"value": self._value_tail, "teacher": self._teacher_tail}.get(self.tail)
-
-    def _teacher_tail(self, rows: np.ndarray, pieces: np.ndarray, feasible: np.ndarray,
-                      logits: np.ndarray, greedy: np.ndarray) -> np.ndarray:
-        """``--tail teacher``: for R tail rows, the teacher's two-piece choice (``tetris``
-        evaluation, no ply; the future's next piece) among the model's
-        ``TEACHER_TAIL_TOP`` most likely feasible placements; ties to the more likely."""
-        z = np.where(feasible, logits, -np.inf)
-        top = np.argsort(-z, axis=1, kind="stable")[:, :TEACHER_TAIL_TOP]
-        top = np.where(np.take_along_axis(feasible, top, axis=1), top, -1)
-        score = tetris_scores_among(rows, pieces[:, 0], pieces[:, 1], top,
-                                    death_penalty=self.death_penalty)
-        best = np.argmax(score, axis=1)
-        pick = top[np.arange(rows.shape[0]), best]
-        return np.where(pick >= 0, pick, greedy)
+        return self._value_tail if self.tail == "value" else None
 
     def _death_cost(self) -> float:
         """What an imagined death costs under ``score``: the teacher's, plus the penalty."""

@@ -22,19 +22,16 @@ which the greedy tail dies; ``leaf``: the score of the board at the end of the t
 cost times the share of futures in which the greedy tail dies; ``value`` (``--rerank
 value`` only): each tail placement chosen among the model's top ``VALUE_TAIL_TOP``
 proposals by its points plus the learned value of the board it leaves, not only the
-model's greedy guess; ``teacher`` (``--rerank value`` or ``score``): a rollout, each tail
-placement played by a fixed cheap policy, the teacher's two-piece search without its ply
-(the ``tetris`` evaluation with the future's next piece) among the model's top
-``TEACHER_TAIL_TOP`` proposals; ``--rerank value`` values it as ``value`` does (real points
-along the plan, the learned value at its end), ``--rerank score`` as ``expectimax`` does
-(the teacher's ply on the known prefix, minus the death cost times the share of futures in
-which the rolled-out tail dies)."""
+model's greedy guess; ``teacher`` (``--rerank score`` only): a rollout, the prefixes
+valued with the teacher's ply as under ``expectimax``, the best ``ROLLOUT_TOP`` of them
+each played on for H - 2 placements by a fixed cheap policy (``game.rollout``: the
+teacher's two-piece search without its ply) under the M common futures, and charged the
+death cost times the share of futures in which the rollout dies."""
 VALUE_TAIL_TOP = 4
 """``--tail value``: each tail placement is the best, by its points plus the learned value
 of the board it leaves, of the model's this many most likely feasible proposals."""
-TEACHER_TAIL_TOP = 4
-"""``--tail teacher``: the rollout policy chooses among the model's this many most likely
-feasible placements (all 40 cost about 8x as much for the same choice in most rows)."""
+ROLLOUT_TOP = 8
+"""``--tail teacher``: the prefixes (best first by the teacher's ply) that are rolled out."""
 DEFAULT_FUTURES = 1
 """One imagined future: the speed target at K=64, H=8 holds with it (docs/reproduction.md)."""
 DEFAULT_TAIL = "survival"
