@@ -315,18 +315,16 @@ row-score-h1: install
 row-score-h4-expectimax: install
 	$(ROW_SCORE) --denoiser tetris --K 64 --H 4 --rerank score --tail expectimax \
 		--label "Score (H=4, expectimax)"
-# The rollout rows (docs/horizon.md §7): the tail played by the teacher's two-piece search
-# without its ply (--tail teacher), the known prefix valued with the ply, K=16, M=2.
-ROW_ROLLOUT = $(ROW_SCORE) --denoiser tetris --K 16 --futures 2 --rerank score --tail teacher
-row-rollout-h2: install
-	$(ROW_ROLLOUT) --H 2 --label "Rollout (H=2, M=2, K=16)"
+# The rollout rows (docs/horizon.md §7): the best 8 prefixes by the teacher's ply, each
+# played on by the teacher's two-piece search without its ply (--tail teacher), M=2.
+ROW_ROLLOUT = $(ROW_SCORE) --denoiser tetris --K 64 --futures 2 --rerank score --tail teacher
 row-rollout-h4: install
-	$(ROW_ROLLOUT) --H 4 --label "Rollout (H=4, M=2, K=16)"
+	$(ROW_ROLLOUT) --H 4 --label "Rollout (H=4, M=2)"
 row-rollout-h8: install
-	$(ROW_ROLLOUT) --H 8 --label "Rollout (H=8, M=2, K=16)"
+	$(ROW_ROLLOUT) --H 8 --label "Rollout (H=8, M=2)"
 ROWS_VALUE := row-value-h1 row-value-h2 row-value-h4 row-value-h8 row-value-h4-tail \
 	row-value-h8-tail row-value-h4-m4 row-value-h4-tail-m4 row-score-h1 row-score-h4-expectimax \
-	row-rollout-h2 row-rollout-h4 row-rollout-h8
+	row-rollout-h4 row-rollout-h8
 
 .PHONY: value-data value improve table-value $(ROWS_VALUE)
 table-value: $(ROWS_VALUE) row-score-teacher row-score-h2-expectimax row-score-eltetris
