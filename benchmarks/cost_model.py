@@ -1,11 +1,14 @@
 """A cost model of a causal decision: ms as a function of K, H and M, fitted to a grid.
 
-    .venv/bin/python benchmarks/cost_model.py [--denoiser v2] [--decisions 15] [--json F]
+    .venv/bin/python benchmarks/cost_model.py [--denoiser v2] [--rerank heuristic]
+        [--tail survival] [--decisions 15] [--json F]
     .venv/bin/python benchmarks/cost_model.py --predict-makefile Makefile [--set WORKERS=2]
-        [--fit docs/bench/cost_model_v2.json] [--registry DB ...] [--check DB] [--json F]
+        [--fit docs/bench/cost_model_v2.json ...] [--registry DB ...] [--check DB] [--json F]
 
 Times ``bench`` (1 thread, fp32, the bench's fixed states) on K in (16, 64, 256), H in
-(2, 4, 8), M in (1, 4) with the heuristic rerank, then fits by least squares
+(2, 4, 8), M in (1, 4) with the heuristic rerank and the survival tail (or ``--rerank``,
+``--tail``: docs/bench/cost_model_score.json is the score planner's), then fits by least
+squares
 
     ms = a + b * H + c * (K * M * (H - 2)) + d * K
 
@@ -16,7 +19,8 @@ ms, and the fit's worst relative error. Say whether the machine was idle when yo
 ``--predict-makefile`` times nothing. It reads the fit (``--fit``) and the rows of a
 Makefile target (``--target``, default ``table-score``: its prerequisites, each a rule whose
 recipe is a ``difftetris eval``; make's variables expanded, ``--set VAR=VALUE`` as on make's
-command line) and predicts each row's ms per decision and hours:
+command line) and predicts each row's ms per decision and hours, from the fit of the row's
+rerank and tail where one of the ``--fit`` files is (repeat ``--fit``), else the first:
 
     hours = episodes x decisions per episode x ms / min(workers, episodes) / 3.6e6
 
@@ -90,8 +94,8 @@ def run_grid(args: argparse.Namespace) -> None:
     for K, H, M in itertools.product((16, 64, 256), (2, 4, 8), (1, 4)):
         if H <= 2 and M > 1:  # no tail: the futures play no part
             continue
-        cfg = BenchConfig(denoiser=args.denoiser, K=K, H=H, futures=M, rerank="heuristic",
-                          decisions=args.decisions, sequential=False)
+        cfg = BenchConfig(denoiser=args.denoiser, K=K, H=H, futures=M, rerank=args.rerank,
+                          tail=args.tail, decisions=args.decisions, sequential=False)
         r = run_bench(cfg, model=model, source=source, arch=arch, states=states,
                       progress=None)
         grid.append({"K": K, "H": H, "M": M, "ms": r["batched_ms"],
@@ -108,7 +112,8 @@ def run_grid(args: argparse.Namespace) -> None:
         g["fit_ms"] = float(f)
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump({"denoiser": args.denoiser, "grid": grid,
+            json.dump({"denoiser": args.denoiser, "rerank": args.rerank, "tail": args.tail,
+                       "grid": grid,
                        "coef": dict(zip(COEF_NAMES, map(float, coef), strict=True)),
                        "worst_rel_error": worst}, fh, indent=2)
 
@@ -129,23 +134,46 @@ def row_hours(ms: float, episodes: int, steps: float, workers: int) -> float:
     return episodes * steps * ms / min(workers, episodes) / 3.6e6
 
 
-def coverage(cfg: dict) -> tuple[str, list[str]]:
-    """``fit``, ``sampler only`` or ``not covered``, and why."""
+def coverage(cfg: dict, fit_rerank: str = FIT_RERANK, fit_tail: str = FIT_TAIL
+             ) -> tuple[str, list[str]]:
+    """``fit``, ``sampler only`` or ``not covered``, and why, for a fit timed with
+    ``fit_rerank`` and ``fit_tail``."""
     if cfg["planner"] != "diffusion":
         return "not covered", [f"planner {cfg['planner']}: no sampler"]
     if cfg["denoiser"] not in FIT_DENOISERS:
         return "not covered", [f"denoiser {cfg['denoiser'] or '(default)'} is not v2's network"]
     notes = []
-    if cfg["rerank"] != FIT_RERANK:
-        notes.append(f"rerank {cfg['rerank']} not timed (the fit: {FIT_RERANK})")
-    if cfg["tail"] != FIT_TAIL:
-        notes.append(f"tail {cfg['tail']} not timed (the fit: {FIT_TAIL})")
+    if cfg["rerank"] != fit_rerank:
+        notes.append(f"rerank {cfg['rerank']} not timed (the fit: {fit_rerank})")
+    if cfg["tail"] != fit_tail:
+        notes.append(f"tail {cfg['tail']} not timed (the fit: {fit_tail})")
     for name, v, (lo, hi) in (("K", cfg["K"], FIT_K), ("H", cfg["H"], FIT_H)):
         if not lo <= v <= hi:
             notes.append(f"{name}={v} outside the grid ({lo}-{hi})")
     if cfg["constraint"] != "mask" or cfg["precision"] != "fp32":
         notes.append("not masked fp32")
     return ("fit" if not notes else "sampler only"), notes
+
+
+def as_fits(coef) -> list[dict]:
+    """Fits as ``{"coef", "rerank", "tail", "name"}``: a list of fit files' contents, or one
+    bare coefficient dict (a fit of the heuristic rerank and the survival tail)."""
+    if isinstance(coef, dict) and "fixed ms" in coef:
+        coef = [{"coef": coef}]
+    return [{"coef": f["coef"], "rerank": f.get("rerank", FIT_RERANK),
+             "tail": f.get("tail", FIT_TAIL), "name": f.get("name", "fit")} for f in coef]
+
+
+def choose_fit(cfg: dict, fits: list[dict]) -> tuple[dict, str, list[str]]:
+    """The first fit whose rerank and tail are the row's (``fit``), else the first fit with
+    the row's ``sampler only`` or ``not covered`` status and notes."""
+    first = None
+    for f in fits:
+        status, notes = coverage(cfg, f["rerank"], f["tail"])
+        if status == "fit":
+            return f, status, notes
+        first = first or (f, status, notes)
+    return first
 
 
 def match_key(cfg: dict) -> tuple:
@@ -336,14 +364,17 @@ def compare_run(run: dict, ms: float | None) -> dict:
     return out
 
 
-def predict_rows(rows: list[dict], coef: dict[str, float], runs: list[dict]) -> list[dict]:
-    """Each Makefile row's predicted ms and hours, and the registry runs that match it."""
+def predict_rows(rows: list[dict], coef, runs: list[dict]) -> list[dict]:
+    """Each Makefile row's predicted ms and hours, and the registry runs that match it.
+    ``coef``: one coefficient dict, or fits (``as_fits``); each row takes the fit of its
+    rerank and tail where there is one."""
     out = []
+    fits = as_fits(coef)
     for row in rows:
         cfg = row["config"]
-        status, notes = coverage(cfg)
-        ms = predict_ms(coef, cfg["K"], cfg["H"], cfg["futures"]) if status != "not covered" \
-            else None
+        fit, status, notes = choose_fit(cfg, fits)
+        ms = predict_ms(fit["coef"], cfg["K"], cfg["H"], cfg["futures"]) \
+            if status != "not covered" else None
         matched = [r for r in runs if match_key(r["config"]) == match_key(cfg)]
         same_cap = [r for r in matched if r["max_steps"] == cfg["max_steps"] and r["episodes"]]
         same_cap.sort(key=lambda r: (r["seed"] != cfg["seed"], -r["episodes"]))
@@ -357,6 +388,7 @@ def predict_rows(rows: list[dict], coef: dict[str, float], runs: list[dict]) -> 
         episodes, workers = cfg["episodes"], cfg["workers"]
         out.append({
             "row": row["row"], "label": cfg.get("label"), "coverage": status, "notes": notes,
+            "fit": fit["name"],
             "K": cfg["K"], "H": cfg["H"], "M": cfg["futures"], "tail": cfg["tail"],
             "rerank": cfg["rerank"], "denoiser": cfg["denoiser"], "planner": cfg["planner"],
             "episodes": episodes, "workers": workers, "max_steps": cfg["max_steps"],
@@ -372,19 +404,24 @@ def _total(rows: list[dict], key: str) -> float:
     return sum(r[key] for r in rows if r[key] is not None)
 
 
-def predict(makefile_text: str, coef: dict[str, float], runs: list[dict],
+def predict(makefile_text: str, coef, runs: list[dict],
             target: str = "table-score", overrides: dict[str, str] | None = None,
             check_runs: list[dict] | None = None) -> dict:
     rows = predict_rows(makefile_rows(makefile_text, target, overrides), coef, runs)
     covered = [r for r in rows if r["predicted_h"] is not None]
     check = []
+    fits = as_fits(coef)
     for run in check_runs or []:
-        status, notes = coverage(run["config"])
         c = run["config"]
-        ms = predict_ms(coef, c["K"], c["H"], c["futures"]) if status != "not covered" else None
-        check.append(compare_run(run, ms) | {"coverage": status, "notes": notes})
+        fit, status, notes = choose_fit(c, fits)
+        ms = predict_ms(fit["coef"], c["K"], c["H"], c["futures"]) \
+            if status != "not covered" else None
+        check.append(compare_run(run, ms) | {"coverage": status, "notes": notes,
+                                             "fit": fit["name"]})
     return {
-        "target": target, "overrides": overrides or {}, "coef": coef,
+        "target": target, "overrides": overrides or {},
+        "fits": [{"name": f["name"], "rerank": f["rerank"], "tail": f["tail"],
+                  "coef": f["coef"]} for f in fits],
         "assumptions": [
             "hours = episodes x decisions per episode x predicted ms / min(workers, episodes)",
             "decisions per episode: the mean of a registry run of the same configuration and "
@@ -448,15 +485,17 @@ def _check_defaults() -> None:
 
 def run_predict(args: argparse.Namespace) -> None:
     _check_defaults()
-    with open(args.fit) as fh:
-        fit = json.load(fh)
+    fits = []
+    for path in args.fit or ["docs/bench/cost_model_v2.json"]:
+        with open(path) as fh:
+            fits.append(json.load(fh) | {"name": Path(path).name})
     overrides = dict(s.split("=", 1) for s in args.set)
     runs = [r for db in args.registry if Path(db).exists() for r in registry_runs(db)]
     check = registry_runs(args.check) if args.check and Path(args.check).exists() else []
-    result = predict(Path(args.predict_makefile).read_text(), fit["coef"], runs,
+    result = predict(Path(args.predict_makefile).read_text(), fits, runs,
                      target=args.target, overrides=overrides, check_runs=check)
-    result |= {"fit": args.fit, "fit_denoiser": fit.get("denoiser"),
-               "fit_worst_rel_error": fit.get("worst_rel_error"),
+    result |= {"fit_files": args.fit, "fit_denoisers": [f.get("denoiser") for f in fits],
+               "fit_worst_rel_errors": [f.get("worst_rel_error") for f in fits],
                "makefile": args.predict_makefile, "registries": list(args.registry),
                "check_db": args.check}
     print(markdown(result))
@@ -477,7 +516,11 @@ def main() -> None:
     ap.add_argument("--target", default="table-score")
     ap.add_argument("--set", action="append", default=[], metavar="VAR=VALUE",
                     help="a make variable, as on make's command line (WORKERS=2)")
-    ap.add_argument("--fit", default="docs/bench/cost_model_v2.json")
+    ap.add_argument("--fit", action="append", default=None,
+                    help="a grid's fit (repeat: each row takes the fit of its rerank and "
+                    "tail; default docs/bench/cost_model_v2.json)")
+    ap.add_argument("--rerank", default="heuristic", help="the grid's rerank")
+    ap.add_argument("--tail", default="survival", help="the grid's tail")
     ap.add_argument("--registry", action="append", default=None,
                     help="registries whose eval runs are matched to the rows (default: "
                     "data/horizon.db, data/value.db, runs.db, data/pipeline.db)")

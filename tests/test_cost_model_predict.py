@@ -56,6 +56,21 @@ def test_makefile_rows_expand_like_make():
     assert rows[2]["config"]["planner"] == "expert"
 
 
+def test_each_row_takes_the_fit_of_its_rerank_and_tail():
+    score = {"fixed ms": 10.0, "ms per position": 0.0, "ms per tail candidate-step": 0.0,
+             "ms per candidate": 0.0}
+    fits = [{"coef": COEF, "name": "v2"},
+            {"coef": score, "rerank": "score", "tail": "survival", "name": "score"}]
+    text = MAKEFILE.replace("--K 8", "--K 16")  # inside the grids' K
+    a, b, c = cm.predict(text, fits, [], "table", {"EPISODES": "5"})["rows"]
+    assert (a["fit"], a["coverage"], a["predicted_ms"]) == ("score", "fit", 10.0)
+    assert (b["fit"], b["coverage"]) == ("v2", "fit")  # heuristic, survival: v2's grid
+    assert c["coverage"] == "not covered"
+    # no fit of a row's rerank and tail: the first fit's sampler cost, marked
+    only_score = cm.predict(text, fits[1:], [], "table", {})["rows"][1]
+    assert (only_score["coverage"], only_score["predicted_ms"]) == ("sampler only", 10.0)
+
+
 def test_predicted_ms_and_hours_by_hand():
     # row-a: 2 + 1 * 4 + 0.5 * (8 * 2 * (4 - 2)) + 0.25 * 8 = 24 ms; 5 episodes at the
     # 100 cap on 2 workers: 5 * 100 * 24 / 2 ms = 6000 ms
