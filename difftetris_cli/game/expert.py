@@ -455,9 +455,8 @@ def tetris_scores_among(rows: np.ndarray, pieces: np.ndarray, next_pieces: np.nd
     flat = proposals.reshape(-1)
     row = np.repeat(np.arange(r_n), n)
     cand = np.flatnonzero(flat >= 0)
-    if cand.size:
-        feas = T.valid_mask_rows(rows[row[cand]], pieces[row[cand]])
-        cand = cand[feas[np.arange(cand.size), flat[cand]]]
+    if cand.size:  # one mask per row, not per proposal
+        cand = cand[T.valid_mask_rows(rows, pieces)[row[cand], flat[cand]]]
     if cand.size == 0:
         return out.reshape(r_n, n)
     root = row[cand]
@@ -469,7 +468,7 @@ def tetris_scores_among(rows: np.ndarray, pieces: np.ndarray, next_pieces: np.nd
     low = stack_height(rows, p.well_column) < p.high_stack
     death = np.full(r_n, p.death + death_penalty)
     known = next_pieces[root] >= 0
-    ends = ~known.copy()  # unknown next piece: the one-placement plan is the plan
+    ends = ~known  # unknown next piece: the one-placement plan is the plan
     i2 = np.zeros(0, dtype=np.int64)
     if known.any():
         sub = np.flatnonzero(known)

@@ -134,21 +134,29 @@ class PlannerV2:
                                 self.K, self.H, self.tau, self.rng, futures,
                                 masked=self.constraint == "mask",
                                 eltetris=self.rerank_mode == "eltetris", timer=timer,
-                                tail_choice=self._tail_choice())
+                                tail_choice=self._value_tail if self.tail == "value" else None)
         with timer.part("scoring"):  # the sampler times its own parts (decode, engine, tail)
             rollout, critic_value = self._score(state, plans, futures)
             chosen = self._choose(rollout, critic_value, plans)
-        action = int(plans.actions[chosen, 0])
-        latency = (time.perf_counter() - t0) * 1e3
+        return self._decision(state, plans, futures, plans.actions[chosen], chosen, rollout,
+                              critic_value, t0)
+
+    def _decision(self, state: PlanState, plans, futures: np.ndarray, actions: np.ndarray,
+                  chosen: int, rollout: np.ndarray, critic_value: np.ndarray | None,
+                  t0: float) -> Decision:
+        """The record of a decision that plays ``actions[0]`` (the chosen plan's H actions,
+        under future 0: -1 where it does not go on)."""
+        action = int(actions[0])
         scores = rollout.astype(np.float32)
         return Decision(
             action=action if action >= 0 else 0, chosen=chosen,
             n_usable=int(plans.usable.sum()), masked_fraction=plans.masked_fraction,
             rollout_scores=scores,
             dqn_values=None if critic_value is None else critic_value.astype(np.float32),
-            regret=decision_regret(scores, chosen), latency_ms=latency,
+            regret=decision_regret(scores, chosen),
+            latency_ms=(time.perf_counter() - t0) * 1e3,
             # the prefix, then the tail under future 0, for c, n and that future's pieces
-            plan=replayed_plan(state.rows, np.r_[max(action, 0), plans.actions[chosen, 1:]],
+            plan=replayed_plan(state.rows, np.r_[max(action, 0), actions[1:]],
                                np.r_[state.piece, state.next_piece, futures[0]][: self.H + 1]))
 
     def _plan_rollout(self, state: PlanState, futures: np.ndarray, t0: float) -> Decision:
@@ -161,16 +169,16 @@ class PlannerV2:
         prefixes not rolled out are charged the worst share of those that were, so none of
         them beats a rolled-out one. H = 2: no rollout, the expectimax tail exactly."""
         timer = self.timer
-        L = min(self.H, 2)
+        L = 2  # the known prefix (the planner refuses H < 2 with this tail)
         plans = sample_plans_v2(self.model, state.rows, state.piece, state.next_piece,
                                 self.K, L, self.tau, self.rng, futures,
                                 masked=self.constraint == "mask", timer=timer)
-        known = np.array([state.piece, state.next_piece][:L])
         with timer.part("expectimax"):
-            base = expectimax_values(state.rows, plans.actions[:, :L], known, plans.prefix_dead,
+            base = expectimax_values(state.rows, plans.actions, np.array([state.piece,
+                                     state.next_piece]), plans.prefix_dead,
                                      self.death_penalty, tetris_params().expectimax_plans)
         actions = np.full((self.K, self.H), -1, dtype=np.int64)
-        actions[:, :L] = plans.actions[:, :L]
+        actions[:, :L] = plans.actions
         charge = np.zeros(self.K)
         alive = plans.usable & ~plans.prefix_dead
         top = top_k_stable(np.where(alive, base, -np.inf), ROLLOUT_TOP)
@@ -186,16 +194,8 @@ class PlannerV2:
         with timer.part("scoring"):
             rollout = np.where(plans.usable, base - self._death_cost() * charge, -np.inf)
             chosen = int(np.argmax(rollout))
-        action = int(actions[chosen, 0])
-        scores = rollout.astype(np.float32)
-        return Decision(
-            action=action if action >= 0 else 0, chosen=chosen,
-            n_usable=int(plans.usable.sum()), masked_fraction=plans.masked_fraction,
-            rollout_scores=scores, dqn_values=None, regret=decision_regret(scores, chosen),
-            latency_ms=(time.perf_counter() - t0) * 1e3,
-            # the prefix, then its rollout under future 0 (-1 where it was not rolled out)
-            plan=replayed_plan(state.rows, np.r_[max(action, 0), actions[chosen, 1:]],
-                               np.r_[state.piece, state.next_piece, futures[0]][: self.H + 1]))
+        # its plan: the prefix, then its rollout under future 0 (-1 if not rolled out)
+        return self._decision(state, plans, futures, actions[chosen], chosen, rollout, None, t0)
 
     # ------------------------------------------------------------------ scoring
     def _score(self, state: PlanState, plans, futures: np.ndarray
@@ -349,10 +349,6 @@ class PlannerV2:
         score[ok] = T.POINTS[lines] + np.where(over | stuck, -self.death_penalty, v)
         best = np.argmax(score.reshape(R, top_n), axis=1)
         return np.where(ok.reshape(R, top_n).any(axis=1), top[np.arange(R), best], greedy)
-
-    def _tail_choice(self):
-        """The sampler's ``tail_choice`` for this planner's tail (None: the model's greedy)."""
-        return self._value_tail if self.tail == "value" else None
 
     def _death_cost(self) -> float:
         """What an imagined death costs under ``score``: the teacher's, plus the penalty."""
