@@ -40,6 +40,12 @@ EVALS = {
                                  "mpc", "--dqn", "points", "--gamma", "0.97"],
     "v2 K64 H8 mpc leaf": ["--denoiser", "v2", "--K", "64", "--H", "8", "--rerank", "mpc",
                            "--tail", "leaf"],
+    "teacher tetris": ["--planner", "expert", "--expert-eval", "tetris"],
+    "tetris K64 H8 score teacher M2": ["--denoiser", "tetris", "--K", "64", "--H", "8",
+                                       "--futures", "2", "--rerank", "score", "--tail",
+                                       "teacher"],
+    "tetris K64 H4 value": ["--denoiser", "tetris", "--K", "64", "--H", "4", "--rerank",
+                            "value"],
 }
 BENCHES = {
     "bench v1 K16 H4": ["--denoiser", "v1", "--K", "16", "--H", "4"],

@@ -316,3 +316,14 @@ def eltetris_expert_scores(board: list[list[bool]], piece: int, next_piece: int,
             best = max(best, v)
         scores.append(best)
     return scores
+
+
+def tetris_board_features(board: list[list[bool]], well: int) -> list[int]:
+    """The ``tetris`` evaluation's six board features one cell at a time: El-Tetris' row
+    and column transitions, holes and cumulative wells with the well column filled in, the
+    filled cells of the well column and the tallest column outside it."""
+    masked = [[cell or j == well for j, cell in enumerate(row)] for row in board]
+    heights = column_heights(board)
+    return [row_transitions(masked), column_transitions(masked), holes(masked),
+            cumulative_wells(masked), sum(row[well] for row in board),
+            max(h for c, h in enumerate(heights) if c != well)]

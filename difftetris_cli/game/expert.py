@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import engine as T
+from . import kernels as K
 
 ELTETRIS_WEIGHTS = {
     "landing_height": -4.500158825082766,
@@ -36,37 +37,12 @@ ELTETRIS_WEIGHTS = {
     "holes": -7.899265427351652,
     "wells": -3.3855972247263626,
 }
+_ELTETRIS_VECTOR = np.array(list(ELTETRIS_WEIGHTS.values()))
 EXPERT_EVALS = ("eltetris", "heuristic", "tetris")
 DEFAULT_EXPERT_EVAL = "eltetris"
 """El-Tetris reaches the 2000 cap in 20/20 episodes, the section-2 score in 15/20 (docs)."""
 EXPERT_DEATH_PENALTY = 1.0e4
 
-_WALLED = np.arange(1 << T.COLS)
-_ROW_TRANSITIONS = np.array(
-    [bin(((r << 1) | 1 | (1 << (T.COLS + 1))) ^ (((r << 1) | 1 | (1 << (T.COLS + 1))) >> 1))
-     .count("1") - 1 for r in _WALLED],
-    dtype=np.int64,
-)
-"""Filled/empty changes along a row with both walls counted as filled."""
-
-
-_PACKED_SHAPES = np.bitwise_or.reduce(
-    T.PIECE_ROWS.astype(np.int64) << (10 * np.arange(4, dtype=np.int64)), axis=-1)
-"""``(7, 40)`` int64: the piece's four row masks side by side, 10 bits each."""
-_FLOOR4 = np.full((1, 4), T.FULL_ROW, dtype=np.int64)
-
-
-def _landing(rows: np.ndarray, packed: np.ndarray) -> np.ndarray:
-    """``engine.landing_rows`` for pieces given as packed row masks ``(B,)``: every
-    4-row window of the board (padded with a full floor) packed the same way, so one
-    AND per offset finds the collisions (the same first collision, the same row)."""
-    b = rows.shape[0]
-    padded = np.concatenate([rows.astype(np.int64), np.broadcast_to(_FLOOR4, (b, 4))], axis=1)
-    windows = (padded[:, 0:T.ROWS + 1] | (padded[:, 1:T.ROWS + 2] << 10)
-               | (padded[:, 2:T.ROWS + 3] << 20) | (padded[:, 3:T.ROWS + 4] << 30))
-    collide = (windows & packed[:, None]) != 0  # (B, 21)
-    collide[:, T.ROWS] = True  # the floor always stops the piece
-    return np.argmax(collide[:, 1:], axis=1)
 
 
 def placement_parts(
@@ -75,34 +51,10 @@ def placement_parts(
     """Place and return ``(rows_after, lines, game_over, landing_height, eroded_cells)``.
 
     The drop, lock and clear of ``engine.place_rows`` (the same boards, lines and game
-    overs), with the landing row found once for the placement and the eroded cells."""
-    pieces = np.asarray(pieces, dtype=np.int64)
-    actions = np.asarray(actions, dtype=np.int64)
-    b = rows.shape[0]
-    y = _landing(rows, _PACKED_SHAPES[pieces, actions])
-    shapes = T.PIECE_ROWS[pieces, actions]
-    h = T.PIECE_HEIGHTS[pieces, actions]
-    padded = np.concatenate([rows, np.full((b, 4), T.FULL_ROW, dtype=rows.dtype)], axis=1)
-    ar = np.arange(b)
-    # eroded cells: (lines cleared) x (piece cells in the cleared rows)
-    piece_cells_in_full = np.zeros(b, dtype=np.int64)
-    for i in range(4):
-        r = np.minimum(y + i, T.ROWS - 1)
-        valid = shapes[:, i] != 0
-        merged = rows[ar, r] | shapes[:, i]
-        piece_cells_in_full += np.where(valid & (merged == T.FULL_ROW),
-                                        T._POPCOUNT[shapes[:, i]], 0)
-        padded[ar, y + i] |= shapes[:, i]
-    after = padded[:, :T.ROWS]
-    full = after == T.FULL_ROW
-    lines = full.sum(axis=1)
-    if lines.any():
-        order = np.argsort(~full, axis=1, kind="stable")  # full rows first, order kept
-        after = np.take_along_axis(after, order, axis=1)
-        after[np.arange(T.ROWS)[None, :] < lines[:, None]] = 0
-    lines = lines.astype(np.int64)
-    landing_height = T.ROWS - y - (h - 1) / 2.0
-    return after, lines, after[:, 0] != 0, landing_height, lines * piece_cells_in_full
+    overs) with the landing height and the eroded cells (lines cleared x the piece's cells
+    in them), one board at a time in ``kernels.place``. The actions must be feasible."""
+    return K.place(np.asarray(rows), np.asarray(pieces, dtype=np.int64),
+                   np.asarray(actions, dtype=np.int64))
 
 
 def placement_terms(
@@ -116,23 +68,12 @@ def placement_terms(
 
 
 def eltetris_board_terms(rows: np.ndarray) -> np.ndarray:
-    """Board part of the El-Tetris evaluation, ``(B,)``."""
+    """Board part of the El-Tetris evaluation, ``(B,)``: its weighted row and column
+    transitions, holes and cumulative wells (``kernels.eltetris_features``)."""
     w = ELTETRIS_WEIGHTS
-    row_t = _ROW_TRANSITIONS[rows].sum(axis=1)
-    below = np.concatenate([rows[:, 1:], np.full((rows.shape[0], 1), T.FULL_ROW, rows.dtype)], 1)
-    col_t = T._POPCOUNT[rows ^ below].sum(axis=1)
-    holes, _, _, _ = T.features_rows(rows)
-    filled = T.unpack_rows(rows)
-    left = np.pad(filled, ((0, 0), (0, 0), (1, 0)), constant_values=True)[:, :, :-1]
-    right = np.pad(filled, ((0, 0), (0, 0), (0, 1)), constant_values=True)[:, :, 1:]
-    well = ~filled & left & right
-    run = np.zeros((rows.shape[0], T.COLS), dtype=np.int64)
-    wells = np.zeros(rows.shape[0], dtype=np.int64)
-    for i in range(T.ROWS):
-        run = np.where(well[:, i], run + 1, 0)
-        wells += run.sum(axis=1)
-    return (w["row_transitions"] * row_t + w["col_transitions"] * col_t
-            + w["holes"] * holes + w["wells"] * wells)
+    f = K.eltetris_features(np.asarray(rows))
+    return (w["row_transitions"] * f[:, 0] + w["col_transitions"] * f[:, 1]
+            + w["holes"] * f[:, 2] + w["wells"] * f[:, 3])
 
 
 @dataclass
@@ -239,29 +180,6 @@ def tetris_params() -> TetrisParams:
     return _TETRIS_PARAMS
 
 
-_WALLS = 1 | (1 << (T.COLS + 1))
-_INNER = T.FULL_ROW << 1
-
-
-def _cumulative_wells_rows(rows: np.ndarray) -> np.ndarray:
-    """El-Tetris' cumulative wells of ``(B, 20)`` row masks, on the masks themselves.
-
-    A well cell is empty with both neighbours filled (walls count as filled); a vertical
-    run of L well cells costs 1 + 2 + ... + L, i.e. every well cell counts the run's
-    cells from the run's top down to itself. ``run`` holds, for k = 1, 2, ..., the cells
-    that are the k-th (or deeper) cell of a run, and each step counts them."""
-    walled = (rows.astype(np.int64) << 1) | _WALLS
-    well = ~walled & (walled << 1) & (walled >> 1) & _INNER
-    total = T._POPCOUNT[well >> 1].sum(axis=1)
-    run = well
-    for k in range(1, T.ROWS):
-        run = run[:, 1:] & well[:, : T.ROWS - k]
-        if not run.any():
-            break
-        total = total + T._POPCOUNT[run >> 1].sum(axis=1)
-    return total
-
-
 def _heights_above(rows: np.ndarray) -> np.ndarray:
     """Per row, the columns filled in it or any row above, ``(B, 20)`` masks."""
     return np.bitwise_or.accumulate(rows, axis=1)
@@ -270,19 +188,9 @@ def _heights_above(rows: np.ndarray) -> np.ndarray:
 def tetris_board_features(rows: np.ndarray, well_column: int) -> np.ndarray:
     """Board features of the low-stack evaluation, ``(B, 6)`` float64: row transitions,
     column transitions, holes and wells with the well column counted as filled, then the
-    filled cells of the well column and the tallest column outside it."""
-    bit = 1 << well_column
-    masked = rows | bit
-    row_t = _ROW_TRANSITIONS[masked].sum(axis=1)
-    below = np.concatenate([masked[:, 1:], np.full((rows.shape[0], 1), T.FULL_ROW, rows.dtype)],
-                           1)
-    col_t = T._POPCOUNT[masked ^ below].sum(axis=1)
-    covered = _heights_above(rows)  # the well column's own cells do not matter here
-    holes = T._POPCOUNT[covered & ~bit].sum(axis=1) - T._POPCOUNT[rows & ~bit].sum(axis=1)
-    wells = _cumulative_wells_rows(masked)
-    well_cells = ((rows >> well_column) & 1).sum(axis=1)
-    max_h = ((covered & ~bit) != 0).sum(axis=1)
-    return np.stack([row_t, col_t, holes, wells, well_cells, max_h], axis=1).astype(np.float64)
+    filled cells of the well column and the tallest column outside it
+    (``kernels.tetris_features``)."""
+    return K.tetris_features(np.asarray(rows), int(well_column)).astype(np.float64)
 
 
 def stack_height(rows: np.ndarray, well_column: int) -> np.ndarray:
@@ -304,11 +212,13 @@ class _Plans:
     @classmethod
     def start(cls, rows: np.ndarray, pieces: np.ndarray) -> _Plans:
         """Every feasible placement of ``pieces[g]`` on ``rows[g]``."""
-        g, a = np.nonzero(T.valid_mask_rows(rows, pieces))
-        empty = np.zeros(g.size)
-        plan = cls(g, a, rows[g], empty, empty, empty, np.zeros(g.size, bool),
-                   np.zeros(g.size, bool))
-        return plan.extend(np.arange(g.size), pieces[g], a)
+        g_n = rows.shape[0]
+        zeros = np.zeros(g_n)
+        roots = cls(np.arange(g_n), np.zeros(g_n, dtype=np.int64), rows, zeros, zeros, zeros,
+                    np.zeros(g_n, bool), np.zeros(g_n, bool))
+        _, a, plans = roots._expand(pieces)
+        plans.first = a
+        return plans
 
     def extend(self, parent: np.ndarray, pieces: np.ndarray, actions: np.ndarray) -> _Plans:
         """Child plans: ``parent`` plans each continued by one placement."""
@@ -327,9 +237,32 @@ class _Plans:
     def children(self, pieces: np.ndarray) -> tuple[np.ndarray, _Plans]:
         """Every feasible placement of ``pieces[i]`` after plan i (dead plans have none);
         returns ``(parent index, child plans)``."""
-        mask = T.valid_mask_rows(self.rows, pieces) & ~self.over[:, None]
-        i, a = np.nonzero(mask)
-        return i, self.extend(i, pieces[i], a)
+        i, _, child = self._expand(pieces)
+        return i, child
+
+    def _expand(self, pieces: np.ndarray) -> tuple[np.ndarray, np.ndarray, _Plans]:
+        """``children``, and each child's action: ``extend`` of every feasible placement
+        (``kernels.expand``: the mask's ``np.nonzero`` order, ``placement_parts``' boards)."""
+        i, a, after, lines, over, lh, er = K.expand(
+            np.asarray(self.rows), np.asarray(pieces, dtype=np.int64),
+            np.asarray(self.over, dtype=bool))
+        child = _Plans(self.root[i], self.first[i], after.astype(self.rows.dtype, copy=False),
+                       self.landing[i] + lh, self.eroded[i] + er,
+                       self.points[i] + T.POINTS[lines],
+                       self.small[i] | ((lines > 0) & (lines < 4)), self.over[i] | over)
+        return i, a, child
+
+    def children_best(self, pieces: np.ndarray, weights: np.ndarray, low: np.ndarray,
+                      well_column: int, death: np.ndarray) -> np.ndarray:
+        """``max`` of ``values`` over ``children(pieces)`` per plan, ``(n,)`` (-inf where a
+        plan has no child), without building the children (``kernels.children_best``)."""
+        return K.children_best(
+            np.asarray(self.rows), np.asarray(pieces, dtype=np.int64),
+            np.asarray(self.over, dtype=bool), np.asarray(self.landing, dtype=np.float64),
+            np.asarray(self.eroded, dtype=np.float64), np.asarray(self.points, dtype=np.float64),
+            np.asarray(self.small, dtype=bool), np.asarray(self.root, dtype=np.int64),
+            np.ascontiguousarray(weights, dtype=np.float64), np.asarray(low, dtype=bool),
+            np.asarray(death, dtype=np.float64), int(well_column), _ELTETRIS_VECTOR)
 
     def values(self, weights: np.ndarray, low: np.ndarray, well_column: int,
                death: np.ndarray) -> np.ndarray:
@@ -405,10 +338,7 @@ def tetris_scores_batch(
         # each alive plan once per possible third piece, plan-major
         each = np.repeat(alive, T.N_PIECES)
         third = np.tile(np.arange(T.N_PIECES), alive.size)
-        sub = p2.take(each)
-        i3, p3 = sub.children(third)
-        v3 = p3.values(weights, low, well_column, death)
-        best = _group_max(i3, v3, each.size)
+        best = p2.take(each).children_best(third, weights, low, well_column, death)
         blocked = ~np.isfinite(best)  # no placement of this piece: the game ends
         best[blocked] = value[each[blocked]] - death[p2.root[each[blocked]]]
         expect[is_alive] = best.reshape(alive.size, T.N_PIECES).mean(axis=1)
@@ -469,19 +399,12 @@ def tetris_scores_among(rows: np.ndarray, pieces: np.ndarray, next_pieces: np.nd
     death = np.full(r_n, p.death + death_penalty)
     known = next_pieces[root] >= 0
     ends = ~known  # unknown next piece: the one-placement plan is the plan
-    i2 = np.zeros(0, dtype=np.int64)
-    if known.any():
-        sub = np.flatnonzero(known)
-        mask = T.valid_mask_rows(p1.rows[sub], next_pieces[root[sub]]) & ~p1.over[sub, None]
-        j, a2 = np.nonzero(mask)
-        i2 = sub[j]
-        p2 = p1.extend(i2, next_pieces[root[i2]], a2)
-        has_second = np.zeros(cand.size, bool)
-        has_second[i2] = True
-        ends |= known & ~has_second  # no place for the next piece: the game ends there
     best = np.full(cand.size, -np.inf)
-    if i2.size:
-        best = _group_max(i2, p2.values(weights, low, p.well_column, death), cand.size)
+    if known.any():  # each plan's best second placement (none: the game ends there)
+        sub = np.flatnonzero(known)
+        best[sub] = p1.take(sub).children_best(next_pieces[root[sub]], weights, low,
+                                               p.well_column, death)
+        ends |= known & ~np.isfinite(best)
     if ends.any():
         one = p1.take(np.flatnonzero(ends))
         one.over = one.over | known[ends]  # a blocked next piece is a death

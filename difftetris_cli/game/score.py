@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import engine as T
-from .expert import TetrisParams, _group_max, _Plans, stack_height, tetris_params
+from .expert import TetrisParams, _Plans, stack_height, tetris_params
 
 
 def _replayed(rows: np.ndarray, actions: np.ndarray, pieces: np.ndarray) -> _Plans:
@@ -96,9 +96,7 @@ def expectimax_values(rows: np.ndarray, prefix: np.ndarray, pieces: np.ndarray,
     plans.over = np.zeros(keep.size, dtype=bool)
     each = np.repeat(np.arange(keep.size), T.N_PIECES)
     third = np.tile(np.arange(T.N_PIECES), keep.size)
-    i3, p3 = plans.take(each).children(third)
-    v3 = p3.values(weights, low, p.well_column, death)
-    best = _group_max(i3, v3, each.size)
+    best = plans.take(each).children_best(third, weights, low, p.well_column, death)
     blocked = ~np.isfinite(best)
     best[blocked] = two[keep][each[blocked]] - death[0]
     expect = best.reshape(keep.size, T.N_PIECES).mean(axis=1)

@@ -69,11 +69,7 @@ def raised(board: np.ndarray, rows: int) -> np.ndarray:
 # --------------------------------------------------------------------------- the reference
 def ref_board_features(board: list[list[bool]], well: int = WELL) -> list[float]:
     """``tetris_board_features`` one cell at a time."""
-    masked = [[cell or j == well for j, cell in enumerate(row)] for row in board]
-    heights = ref.column_heights(board)
-    return [ref.row_transitions(masked), ref.column_transitions(masked), ref.holes(masked),
-            ref.cumulative_wells(masked), sum(row[well] for row in board),
-            max(h for c, h in enumerate(heights) if c != well)]
+    return ref.tetris_board_features(board, well)
 
 
 def ref_stack(board: list[list[bool]], well: int = WELL) -> int:

@@ -1,0 +1,346 @@
+"""Compiled kernels (numba) of the teacher's search: placements and board features one
+board at a time, in machine code, instead of numpy's many small whole-array passes.
+
+They are exact replacements, bit for bit, of the numpy code in ``expert`` they stand in
+for (tests/game/test_kernels.py checks them against it and against tests/reference.py's
+per-cell rules):
+
+* ``expand``: every feasible placement of each plan's piece on its board (the order of
+  ``np.nonzero`` on ``engine.valid_mask_rows``: plan-major, action ids ascending) with the
+  drop, lock and clear of ``engine.place_rows``, the landing height and eroded cells;
+* ``tetris_features`` / ``eltetris_features``: the integer board features of the
+  ``tetris`` (well counted as filled) and El-Tetris evaluations;
+* ``children_best``: a plan's best continuation by one placement of a given piece under
+  the ``tetris`` evaluation (the expectimax ply's inner max), with the evaluation's float
+  arithmetic done in numpy's own order: the 10 low-stack products summed as numpy's
+  pairwise sum sums a row of 10, El-Tetris left to right as ``expert`` writes it. Integer
+  work is exact anywhere; the float operations are the same IEEE operations in the same
+  order (no fast-math, no reassociation), so the values do not depend on the CPU.
+
+Every kernel runs on one thread; numba caches the compiled code beside this file
+(``cache=True``), so a process pays the compile once per machine (a few seconds).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from . import engine as T
+
+_ROWS = T.ROWS
+_COLS = T.COLS
+_FULL = T.FULL_ROW
+_WALLS = 1 | (1 << (T.COLS + 1))
+_INNER = T.FULL_ROW << 1
+_PIECE_ROWS = T.PIECE_ROWS.astype(np.int64)  # (7, 40, 4)
+_HEIGHTS = T.PIECE_HEIGHTS.astype(np.int64)  # (7, 40)
+_STATIC = T.STATIC_FEASIBLE.copy()  # (7, 40)
+_POINTS = T.POINTS.astype(np.int64)
+_POPCOUNT = T._POPCOUNT.astype(np.int64)
+ROW_TRANSITIONS = np.array(
+    [bin(((r << 1) | _WALLS) ^ (((r << 1) | _WALLS) >> 1)).count("1") - 1
+     for r in range(1 << T.COLS)], dtype=np.int64)
+"""Filled/empty changes along a row with both walls counted as filled."""
+
+
+@njit(cache=True, nogil=True)
+def _feasible(board, piece, action):
+    if not _STATIC[piece, action]:
+        return False
+    for k in range(4):
+        if _PIECE_ROWS[piece, action, k] & board[k]:
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def _place(board, piece, action, out):
+    """Drop, lock and clear onto ``out`` (20,); returns (lines, landing y, eroded cells)."""
+    y = _ROWS - 1
+    # no collision while every piece row is above the stack's first row
+    for cand in range(max(1, _top(board) - 3), _ROWS + 1):
+        hit = False
+        for k in range(4):
+            s = _PIECE_ROWS[piece, action, k]
+            if s == 0:
+                continue
+            r = cand + k
+            row = _FULL if r >= _ROWS else board[r]
+            if s & row:
+                hit = True
+                break
+        if hit:
+            y = cand - 1
+            break
+    cells = 0
+    for r in range(_ROWS):
+        out[r] = board[r]
+    for k in range(4):
+        s = _PIECE_ROWS[piece, action, k]
+        if s != 0:
+            out[y + k] |= s
+            if out[y + k] == _FULL:
+                cells += _POPCOUNT[s]
+    lines = 0
+    for r in range(_ROWS):
+        if out[r] == _FULL:
+            lines += 1
+    if lines:
+        w = _ROWS - 1
+        for r in range(_ROWS - 1, -1, -1):
+            if out[r] != _FULL:
+                out[w] = out[r]
+                w -= 1
+        while w >= 0:
+            out[w] = 0
+            w -= 1
+    return lines, y, lines * cells
+
+
+@njit(cache=True, nogil=True)
+def _top(board):
+    """The first non-empty row (20 for an empty board)."""
+    for r in range(_ROWS):
+        if board[r] != 0:
+            return r
+    return _ROWS
+
+
+@njit(cache=True, nogil=True)
+def _well_bits(row):
+    """Well cells of one row mask: empty with both neighbours filled (walls count), shifted
+    up by one (bits 1..10)."""
+    walled = (row << 1) | _WALLS
+    return ~walled & (walled << 1) & (walled >> 1) & _INNER
+
+
+@njit(cache=True, nogil=True)
+def _wells(board, mask, start, levels):
+    """El-Tetris' cumulative wells of ``board | mask`` from row ``start`` down (the rows above
+    must hold no well cell): a run of L well cells costs 1 + 2 + ... + L.
+
+    ``levels[k]`` holds the columns whose run reaches k + 1 cells at the current row (the
+    levels nest), so each well cell is counted once per cell of its run above and at it."""
+    total = 0
+    n_levels = 0
+    for r in range(start, _ROWS):
+        well = _well_bits(board[r] | mask)
+        carry = well
+        k = 0
+        while carry:
+            old = levels[k] if k < n_levels else 0
+            levels[k] = carry
+            total += _POPCOUNT[carry >> 1]
+            carry = old & well
+            k += 1
+        n_levels = k
+    return total
+
+
+@njit(cache=True, nogil=True)
+def _tetris_features(board, well_column, out, levels):
+    """``expert.tetris_board_features``' six integers of one board into ``out``."""
+    bit = 1 << well_column
+    # the empty rows above the stack: row transitions of the bare well, nothing else
+    start = max(_top(board) - 1, 0)
+    row_t = start * ROW_TRANSITIONS[bit]
+    col_t = 0
+    covered_cells = 0
+    filled = 0
+    well_cells = 0
+    max_h = 0
+    cov = 0
+    for r in range(start, _ROWS):
+        m = board[r] | bit
+        row_t += ROW_TRANSITIONS[m]
+        below = (board[r + 1] | bit) if r + 1 < _ROWS else _FULL
+        col_t += _POPCOUNT[m ^ below]
+        cov |= board[r]
+        covered_cells += _POPCOUNT[cov & ~bit]
+        filled += _POPCOUNT[board[r] & ~bit]
+        well_cells += (board[r] >> well_column) & 1
+        if cov & ~bit:
+            max_h += 1
+    out[0] = row_t
+    out[1] = col_t
+    out[2] = covered_cells - filled
+    # a bare well column next to a wall (columns 1 and 8) makes wells in empty rows
+    out[3] = _wells(board, bit, 0 if _well_bits(bit) else start, levels)
+    out[4] = well_cells
+    out[5] = max_h
+
+
+@njit(cache=True, nogil=True)
+def _eltetris_features(board, out, levels):
+    """Row transitions, column transitions, holes and cumulative wells of one board."""
+    start = max(_top(board) - 1, 0)
+    row_t = start * ROW_TRANSITIONS[0]
+    col_t = 0
+    covered_cells = 0
+    filled = 0
+    cov = 0
+    for r in range(start, _ROWS):
+        row_t += ROW_TRANSITIONS[board[r]]
+        below = board[r + 1] if r + 1 < _ROWS else _FULL
+        col_t += _POPCOUNT[board[r] ^ below]
+        cov |= board[r]
+        covered_cells += _POPCOUNT[cov]
+        filled += _POPCOUNT[board[r]]
+    out[0] = row_t
+    out[1] = col_t
+    out[2] = covered_cells - filled
+    out[3] = _wells(board, 0, start, levels)
+
+
+@njit(cache=True, nogil=True)
+def tetris_features(rows, well_column):
+    """``(B, 20)`` row masks -> ``(B, 6)`` int64: ``expert.tetris_board_features``."""
+    out = np.empty((rows.shape[0], 6), dtype=np.int64)
+    board = np.empty(_ROWS, dtype=np.int64)
+    levels = np.empty(_ROWS, dtype=np.int64)
+    for b in range(rows.shape[0]):
+        for r in range(_ROWS):
+            board[r] = rows[b, r]
+        _tetris_features(board, well_column, out[b], levels)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def eltetris_features(rows):
+    """``(B, 20)`` row masks -> ``(B, 4)`` int64: row and column transitions, holes, wells."""
+    out = np.empty((rows.shape[0], 4), dtype=np.int64)
+    board = np.empty(_ROWS, dtype=np.int64)
+    levels = np.empty(_ROWS, dtype=np.int64)
+    for b in range(rows.shape[0]):
+        for r in range(_ROWS):
+            board[r] = rows[b, r]
+        _eltetris_features(board, out[b], levels)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def expand(rows, pieces, over):
+    """Every feasible placement of ``pieces[i]`` on ``rows[i]`` (none where ``over[i]``).
+
+    Returns ``(parent, action, after (n, 20) int32, lines, game_over, landing_height,
+    eroded_cells)`` in ``np.nonzero`` order of the feasibility masks."""
+    b_n = rows.shape[0]
+    cap = 0
+    for i in range(b_n):
+        if not over[i]:
+            cap += T.N_ACTIONS
+    parent = np.empty(cap, dtype=np.int64)
+    action = np.empty(cap, dtype=np.int64)
+    after = np.empty((cap, _ROWS), dtype=np.int32)
+    lines = np.empty(cap, dtype=np.int64)
+    dead = np.empty(cap, dtype=np.bool_)
+    landing = np.empty(cap, dtype=np.float64)
+    eroded = np.empty(cap, dtype=np.int64)
+    board = np.empty(_ROWS, dtype=np.int64)
+    out = np.empty(_ROWS, dtype=np.int64)
+    n = 0
+    for i in range(b_n):
+        if over[i]:
+            continue
+        for r in range(_ROWS):
+            board[r] = rows[i, r]
+        p = pieces[i]
+        for a in range(T.N_ACTIONS):
+            if not _feasible(board, p, a):
+                continue
+            cl, y, er = _place(board, p, a, out)
+            for r in range(_ROWS):
+                after[n, r] = out[r]
+            parent[n] = i
+            action[n] = a
+            lines[n] = cl
+            dead[n] = out[0] != 0
+            landing[n] = (_ROWS - y) - (_HEIGHTS[p, a] - 1) / 2.0
+            eroded[n] = er
+            n += 1
+    return (parent[:n].copy(), action[:n].copy(), after[:n].copy(), lines[:n].copy(),
+            dead[:n].copy(), landing[:n].copy(), eroded[:n].copy())
+
+
+@njit(cache=True, nogil=True)
+def children_best(rows, pieces, over, landing, eroded, points, small, root, weights, low,
+                  death, well_column, elt):
+    """Per plan i, the best ``tetris`` value over every feasible placement of
+    ``pieces[i]`` after it, ``(n,)`` float64 (-inf: none, or the plan's game is over).
+
+    A child's value is ``expert._Plans.values``' of the plan extended by that placement,
+    with its root's ``weights[root[i]]`` (10, TETRIS_TERMS order), ``low[root[i]]`` and
+    ``death[root[i]]``; ``elt``: El-Tetris' six weights (landing height, eroded cells,
+    row transitions, column transitions, holes, wells)."""
+    n_plans = rows.shape[0]
+    best = np.full(n_plans, -np.inf)
+    board = np.empty(_ROWS, dtype=np.int64)
+    out = np.empty(_ROWS, dtype=np.int64)
+    f = np.empty(6, dtype=np.int64)
+    levels = np.empty(_ROWS, dtype=np.int64)
+    p_ = np.empty(10, dtype=np.float64)
+    for i in range(n_plans):
+        if over[i]:
+            continue
+        for r in range(_ROWS):
+            board[r] = rows[i, r]
+        g = root[i]
+        piece = pieces[i]
+        for a in range(T.N_ACTIONS):
+            if not _feasible(board, piece, a):
+                continue
+            cl, y, er = _place(board, piece, a, out)
+            lh = landing[i] + ((_ROWS - y) - (_HEIGHTS[piece, a] - 1) / 2.0)
+            ero = eroded[i] + er
+            if low[g]:
+                _tetris_features(out, well_column, f, levels)
+                sm = small[i] or (cl > 0 and cl < 4)
+                p_[0] = lh * weights[g, 0]
+                p_[1] = ero * weights[g, 1]
+                p_[2] = np.float64(f[0]) * weights[g, 2]
+                p_[3] = np.float64(f[1]) * weights[g, 3]
+                p_[4] = np.float64(f[2]) * weights[g, 4]
+                p_[5] = np.float64(f[3]) * weights[g, 5]
+                p_[6] = (points[i] + _POINTS[cl]) * weights[g, 6]
+                p_[7] = np.float64(f[4]) * weights[g, 7]
+                p_[8] = (1.0 if sm else 0.0) * weights[g, 8]
+                p_[9] = np.float64(f[5]) * weights[g, 9]
+                # numpy's pairwise sum of a row of 10
+                v = (((p_[0] + p_[1]) + (p_[2] + p_[3])) + ((p_[4] + p_[5]) + (p_[6] + p_[7])))
+                v = (v + p_[8]) + p_[9]
+            else:
+                _eltetris_features(out, f, levels)
+                board_terms = (((elt[2] * np.float64(f[0]) + elt[3] * np.float64(f[1]))
+                                + elt[4] * np.float64(f[2])) + elt[5] * np.float64(f[3]))
+                v = (elt[0] * lh + elt[1] * ero) + board_terms
+            v = v - death[g] * (1.0 if out[0] != 0 else 0.0)
+            if v > best[i]:
+                best[i] = v
+    return best
+
+
+@njit(cache=True, nogil=True)
+def place(rows, pieces, actions):
+    """``expert.placement_parts``: one given (feasible) placement on each board; returns
+    ``(after (B, 20), lines, game_over, landing_height, eroded_cells)``."""
+    b_n = rows.shape[0]
+    after = np.empty((b_n, _ROWS), dtype=rows.dtype)
+    lines = np.empty(b_n, dtype=np.int64)
+    dead = np.empty(b_n, dtype=np.bool_)
+    landing = np.empty(b_n, dtype=np.float64)
+    eroded = np.empty(b_n, dtype=np.int64)
+    board = np.empty(_ROWS, dtype=np.int64)
+    out = np.empty(_ROWS, dtype=np.int64)
+    for i in range(b_n):
+        for r in range(_ROWS):
+            board[r] = rows[i, r]
+        p, a = pieces[i], actions[i]
+        cl, y, er = _place(board, p, a, out)
+        for r in range(_ROWS):
+            after[i, r] = out[r]
+        lines[i] = cl
+        dead[i] = out[0] != 0
+        landing[i] = (_ROWS - y) - (_HEIGHTS[p, a] - 1) / 2.0
+        eroded[i] = er
+    return after, lines, dead, landing, eroded

@@ -1,0 +1,117 @@
+"""The compiled kernels (``game.kernels``) against the engine's rules, the per-cell
+references of tests/reference.py and the numpy arithmetic they stand in for, bit for bit.
+
+The boards are random play with random holes punched in (so covered wells, holes and
+high stacks all occur), and every well column, including 1 and 8, where the bare well
+column beside a wall makes a well in every empty row."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import reference as ref
+
+from difftetris_cli.game import engine as T
+from difftetris_cli.game import expert as X
+from difftetris_cli.game import kernels as K
+
+
+def _boards(seed: int, n: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        rows = T.pack_rows(ref.random_play_board(seed * 1000 + i, int(rng.integers(0, 70)))[None])
+        if rng.random() < 0.5:  # punch holes below the spawn rows, fill some cells
+            flip = np.where(rng.random(T.ROWS) < 0.15, rng.integers(0, 1 << T.COLS, T.ROWS), 0)
+            rows[0] ^= flip.astype(np.int32)
+            rows[0, :4] = np.where(rng.random(4) < 0.2, rows[0, :4], 0)
+        if rng.random() < 0.4:  # the bottom rows full but for one column: lines clear
+            k = int(rng.integers(1, 6))
+            gap = 1 << int(rng.integers(T.COLS)) if rng.random() < 0.7 else 1 << 9
+            rows[0, T.ROWS - k:] = T.FULL_ROW ^ gap
+            rows[0, : T.ROWS - k] = np.where(np.arange(T.ROWS - k) < T.ROWS - k - 6, 0,
+                                             rows[0, k:T.ROWS] & ~gap)
+        rows[0][rows[0] == T.FULL_ROW] ^= 1 << int(rng.integers(T.COLS))  # no full row
+        out.append(rows[0])
+    return np.array(out, dtype=np.int32)
+
+
+BOARDS = _boards(7, 200)
+
+
+def test_expand_is_the_engines_placements_in_mask_order():
+    rng = np.random.default_rng(1)
+    pieces = rng.integers(0, T.N_PIECES, BOARDS.shape[0])
+    over = rng.random(BOARDS.shape[0]) < 0.1
+    parent, action, after, lines, dead, lh, er = K.expand(BOARDS, pieces, over)
+    i, a = np.nonzero(T.valid_mask_rows(BOARDS, pieces) & ~over[:, None])
+    np.testing.assert_array_equal(parent, i)
+    np.testing.assert_array_equal(action, a)
+    rows, want_lines, want_over = T.place_rows(BOARDS[i], pieces[i], a)
+    np.testing.assert_array_equal(after, rows)
+    np.testing.assert_array_equal(lines, want_lines)
+    np.testing.assert_array_equal(dead, want_over)
+    y = T.landing_rows(BOARDS[i], pieces[i], a)
+    np.testing.assert_array_equal(lh, T.ROWS - y - (T.PIECE_HEIGHTS[pieces[i], a] - 1) / 2.0)
+    assert (lines > 0).sum() > 10 and dead.any()
+    # the kernel's ``place`` is the same placement, one given action per board
+    got = K.place(BOARDS[i], pieces[i], a)
+    for g, w in zip(got, (after, lines, dead, lh, er), strict=True):
+        np.testing.assert_array_equal(g, w)
+
+
+def test_eroded_cells_match_the_per_cell_rule():
+    rng = np.random.default_rng(2)
+    checked = 0
+    for b in BOARDS[:60]:
+        board = ref.to_lists(T.unpack_rows(b[None])[0])
+        piece = int(rng.integers(T.N_PIECES))
+        feas = np.flatnonzero(T.valid_mask_rows(b[None], np.array([piece]))[0])
+        if feas.size == 0:
+            continue
+        _, action, _, lines, _, lh, er = K.expand(b[None], np.array([piece]),
+                                                  np.zeros(1, bool))
+        for a, n_lines, h, e in zip(action, lines, lh, er, strict=True):
+            assert e == ref.eroded_cells(board, piece, int(a))
+            assert h == ref.landing_height(board, piece, int(a))
+            checked += int(n_lines > 0)
+    assert checked > 5
+
+
+@pytest.mark.parametrize("well", range(T.COLS))
+def test_tetris_features_match_the_per_cell_reference(well):
+    got = K.tetris_features(BOARDS, well)
+    for b, g in zip(BOARDS[::3], got[::3], strict=True):
+        assert g.tolist() == ref.tetris_board_features(ref.to_lists(T.unpack_rows(b[None])[0]),
+                                                       well)
+
+
+def test_eltetris_features_match_the_per_cell_reference():
+    got = K.eltetris_features(BOARDS)
+    for b, g in zip(BOARDS, got, strict=True):
+        f = ref.eltetris_board_features(ref.to_lists(T.unpack_rows(b[None])[0]))
+        assert g.tolist() == [f["row_transitions"], f["col_transitions"], f["holes"],
+                              f["wells"]]
+
+
+def test_children_best_is_the_max_of_the_numpy_values_bit_for_bit():
+    """The fused ply equals ``values`` of the built children (numpy's pairwise row sum,
+    El-Tetris left to right) reduced by max: the same float64 bits, both modes, per-root
+    weights, dead children charged, plans over and plans with no child."""
+    rng = np.random.default_rng(3)
+    n_roots = BOARDS.shape[0]
+    roots = X._Plans.start(BOARDS, rng.integers(0, T.N_PIECES, n_roots))
+    keep = rng.choice(roots.root.size, 400, replace=False)
+    plans = roots.take(keep)
+    plans.over = rng.random(keep.size) < 0.05
+    pieces = rng.integers(0, T.N_PIECES, keep.size)
+    weights = np.array(X.tetris_params().weights) * rng.uniform(0.3, 3.0, (n_roots, 10))
+    low = rng.random(n_roots) < 0.6
+    death = rng.uniform(100, 20000, n_roots)
+    for well in (9, 1):
+        got = plans.children_best(pieces, weights, low, well, death)
+        i, child = plans.children(pieces)
+        want = X._group_max(i, child.values(weights, low, well, death), keep.size)
+        assert got.tobytes() == want.tobytes()
+        assert np.isinf(got).any() and np.isfinite(got).sum() > 300
+        assert low[plans.root[np.isfinite(got)]].any() and (~low[plans.root]).any()
