@@ -87,6 +87,7 @@ from ..planning.architectures import (
 from ..planning.base import (
     CONSTRAINTS,
     CRITIC_RERANKS,
+    ROLLOUT_TAIL,
     PlannerOptions,
     PlanState,
     check_horizon,
@@ -277,7 +278,7 @@ def run_bench(cfg: BenchConfig, model: Any = None, critic: Any = None,
         model, source, arch = load_bench_denoiser(cfg.denoiser)
     check_options(arch, cfg, cfg.denoiser)
     model.to(device)
-    check_horizon(cfg.H, model.cfg.horizon)
+    check_horizon(cfg.H, model.cfg.horizon, cfg.tail)
     if cfg.rerank in CRITIC_RERANKS and critic is None:
         critic, critic_source = load_bench_critic(cfg.dqn)
     if cfg.rerank not in CRITIC_RERANKS:
@@ -661,7 +662,7 @@ def run_grid(cfg: BenchConfig, grid: Sequence[tuple[int, int]] = PAPER_GRID,
     states = realistic_states(cfg.decisions, cfg.seed)
     out = []
     for K, H in grid:
-        if H > model.cfg.horizon:
+        if (min(H, 2) if cfg.tail == ROLLOUT_TAIL else H) > model.cfg.horizon:
             _note(f"note: skipping K={K} H={H}: above the denoiser's horizon "
                   f"{model.cfg.horizon}")
             continue

@@ -43,10 +43,17 @@ class PlanningError(UserError):
     """A planner or network that cannot be built or run as asked (one line for the user)."""
 
 
-def check_horizon(H: int, trained: int) -> None:
+ROLLOUT_TAIL = "teacher"
+"""The tail played by the fixed rollout policy (``game.rollout``), not by the plan model."""
+
+
+def check_horizon(H: int, trained: int, tail: str | None = None) -> None:
     """Refuse a plan horizon ``H`` above the plan model's trained horizon ``trained``
     (its ``cfg.horizon``: positions it has no embedding for) as an ``OptionError`` on
-    ``H``. Every planner and the bench call this before sampling."""
+    ``H``. Every planner and the bench call this before sampling. With the rollout tail
+    the model decodes the two known placements only, so any H is allowed."""
+    if tail == ROLLOUT_TAIL:
+        H = min(H, 2)
     if H > trained:
         raise OptionError("H", f"{H} exceeds the denoiser's trained horizon {trained}; "
                                f"use at most {trained}")

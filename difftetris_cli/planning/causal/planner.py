@@ -77,7 +77,7 @@ class PlannerV2:
                  death_penalty: float = T.DEFAULT_DEATH_PENALTY, oracle_pieces: bool = False,
                  critic=None, futures: int = DEFAULT_FUTURES, gamma: float = DEFAULT_GAMMA,
                  critic_reward: str | None = None, tail: str = DEFAULT_TAIL, value=None):
-        check_horizon(H, model.cfg.horizon)
+        check_horizon(H, model.cfg.horizon, tail)
         if rerank not in V2_RERANKS:
             raise OptionError("rerank", f"must be one of {', '.join(V2_RERANKS)} "
                                         f"(got {rerank!r})")
