@@ -2,7 +2,8 @@
 package (``--base DIR``, e.g. ``git archive`` of the parent commit) and this tree in bf16.
 
 Every bench state is planned by each planner in turn (the order rotates, so load drift
-hits all alike); the medians of wall and CPU time (``time.process_time``) and their
+hits all alike); ``--vs 'OPTIONS'`` adds another configuration of this tree (e.g. v2
+beside the score planner); the medians of wall and CPU time (``time.process_time``) and their
 ratios to the first planner are printed as one JSON line. One torch thread.
 
     .venv/bin/python benchmarks/causal_ab.py --base /tmp/dt_base --denoiser v2 --K 64 --H 8
@@ -12,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import sys
 import time
 
@@ -61,6 +63,10 @@ def main() -> None:
     ap.add_argument("--futures", type=int, default=1)
     ap.add_argument("--states", type=int, default=30)
     ap.add_argument("--reps", type=int, default=1)
+    ap.add_argument("--vs", default=None,
+                    help="another configuration of this tree, interleaved with it, e.g. "
+                         "'--denoiser v2 --rerank heuristic' (options it does not name are "
+                         "this run's)")
     a = ap.parse_args()
     torch.set_num_threads(1)
     planners = {}
@@ -70,6 +76,8 @@ def main() -> None:
     planners["this"] = build(mine, a, "fp32")
     if a.bf16:
         planners["this_bf16"] = build(mine, a, "bf16")
+    if a.vs:  # the later options win
+        planners["vs"] = build(mine, ap.parse_args(sys.argv[1:] + shlex.split(a.vs)), "fp32")
     wall = {k: [] for k in planners}
     cpu = {k: [] for k in planners}
     actions = {k: [] for k in planners}

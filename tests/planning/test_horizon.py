@@ -38,6 +38,19 @@ def test_both_planners_refuse_h_above_the_trained_horizon(tiny_maskgit):
     PlannerV2(v2, H=4)
     _refused(lambda: DiffusionPlanner(tiny_maskgit, H=5))
     _refused(lambda: PlannerV2(v2, H=5))
+    _refused(lambda: PlannerV2(v2, H=5, rerank="score", tail="expectimax"))
+
+
+def test_the_rollout_tail_may_look_past_the_models_horizon():
+    """With ``--tail teacher`` the model decodes the two known placements and the fixed
+    policy plays the rest, so H is bounded by nothing the model has."""
+    check_horizon(24, 4, "teacher")
+    _refused(lambda: check_horizon(5, 4, "survival"))
+    torch.manual_seed(0)
+    v2 = PlanModelV2(PlanModelV2Config(horizon=4, d_model=32, n_layers=1, n_heads=2, d_ff=32))
+    assert PlannerV2(v2, H=16, rerank="score", tail="teacher").H == 16
+    with pytest.raises(OptionError, match="trained horizon 1"):
+        check_horizon(3, 1, "teacher")
 
 
 def test_maskgit_forward_refuses_more_tokens_than_the_trained_horizon(tiny_maskgit):

@@ -146,12 +146,12 @@ def test_the_rollout_rerank_charges_each_prefix_its_rollouts_deaths():
     board = random_play_board(11, 60)
     rows = T.pack_rows(board[None]).astype(np.int32)
     state = PlanState(rows=rows, piece=3, next_piece=0)
-    K, H, M = 12, 6, 3
-    planner = PlannerV2(_tiny_v2(8), K=K, H=H, rerank="score", tail="teacher", futures=M)
+    K, H, M = 12, 6, 3  # H above the model's horizon (4): the rollout plays past it
+    planner = PlannerV2(_tiny_v2(4), K=K, H=H, rerank="score", tail="teacher", futures=M)
     planner.start_episode(1, 2)
     dec = planner.plan(state)
     # the reference: the same prefixes and futures, drawn again from the same generator
-    ref = PlannerV2(_tiny_v2(8), K=K, H=2, rerank="score", tail="expectimax", futures=M)
+    ref = PlannerV2(_tiny_v2(4), K=K, H=2, rerank="score", tail="expectimax", futures=M)
     ref.start_episode(1, 2)
     ref.H = H  # the futures of an H-step plan, then the H=2 sampler's prefixes
     futures = ref._futures(state)
