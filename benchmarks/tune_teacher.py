@@ -188,7 +188,13 @@ def main(argv: list[str] | None = None) -> int:
                     help="fitness cost of a death, points per placement")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--expectimax", type=int, default=16,
-                    help="expectimax plans of the shipped search (the search itself uses 0)")
+                    help="expectimax plans of the shipped search")
+    ap.add_argument("--search-expectimax", type=int, default=0,
+                    help="expectimax plans of the search's own games (0: the two-piece search)")
+    ap.add_argument("--start", metavar="JSON", default=None,
+                    help="start from this weights file's evaluation (default: the hand-set "
+                         "START), with --start-scale x START_STD as the first std")
+    ap.add_argument("--start-scale", type=float, default=1.0)
     ap.add_argument("--out", default=str(OUT))
     ap.add_argument("--no-write", action="store_true")
     ap.add_argument("--validate", metavar="JSON",
@@ -206,8 +212,12 @@ def main(argv: list[str] | None = None) -> int:
 
     t_start = time.time()
     rng = np.random.default_rng([args.seed, TEACHER_TUNING])
-    mean = to_vector(START)
-    std = np.array([START_STD[k] for k in TETRIS_TERMS] + [START_STD["high_stack"]])
+    start = START
+    if args.start:
+        start = json.loads(Path(args.start).read_text())["evaluation"]
+    mean = to_vector(start)
+    std = args.start_scale * np.array([START_STD[k] for k in TETRIS_TERMS]
+                                      + [START_STD["high_stack"]])
     extra0 = args.noise * std
     n_elite = max(2, int(round(args.elite * args.population)))
     history = []
@@ -220,7 +230,8 @@ def main(argv: list[str] | None = None) -> int:
             pop = clip_high_stack(mean + std * rng.standard_normal((args.population, mean.size)))
             pop[0] = mean  # the current mean is always scored too
             seeds = [(args.seed * 1000 + it, e) for e in range(args.episodes)]
-            res = evaluate(pool, pop, seeds, args.length, args.death, 0, args.workers)
+            res = evaluate(pool, pop, seeds, args.length, args.death, args.search_expectimax,
+                           args.workers)
             fit = fitness(res, args.length, args.death_cost)
             order = np.argsort(-fit, kind="stable")
             elite = pop[order[:n_elite]]
@@ -243,7 +254,8 @@ def main(argv: list[str] | None = None) -> int:
         # the final mean against the best single vector, on fresh episodes, same search
         finalists = np.stack([mean, np.array(best["vector"])])
         seeds = [(args.seed * 1000 + 999, e) for e in range(2 * args.episodes)]
-        res = evaluate(pool, finalists, seeds, args.length, args.death, 0, args.workers)
+        res = evaluate(pool, finalists, seeds, args.length, args.death, args.search_expectimax,
+                       args.workers)
         fit = fitness(res, args.length, args.death_cost)
         winner = finalists[int(np.argmax(fit))]
         choice = "mean" if int(np.argmax(fit)) == 0 else "best"
@@ -260,7 +272,7 @@ def main(argv: list[str] | None = None) -> int:
             "command": "python benchmarks/tune_teacher.py " + " ".join(sys.argv[1:] if argv is None
                                                                        else argv),
             "config": vars(args) | {"out": os.path.relpath(args.out, OUT.parent.parent.parent)},
-            "start": START, "start_std": START_STD, "terms": list(TETRIS_TERMS) + ["high_stack"],
+            "start": start, "start_std": START_STD, "terms": list(TETRIS_TERMS) + ["high_stack"],
             "final": {"chosen": choice, "fitness_mean": float(fit[0]),
                       "fitness_best": float(fit[1])},
             "seconds": round(seconds, 1), "cpu_count": os.cpu_count(),

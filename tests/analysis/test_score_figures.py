@@ -49,7 +49,7 @@ def test_series_are_grouped_by_config_not_label(db):
     assert [r["H"] for r in score] == [2, 3]
     mpc = next(k for k in series if "mpc" in k)
     assert "critic dqn" in mpc and [r["H"] for r in series[mpc]] == [2, 4]
-    assert [t["name"] for t in teachers] == ["expert (tetris)"]
+    assert [t["name"] for t in teachers] == ["expert (tetris), seed 0, 2 episodes"]
 
 
 def test_the_figure_is_written_by_report(db, tmp_path, capsys):
@@ -63,3 +63,23 @@ def test_no_series_no_figure(db, tmp_path):
     with Registry(db, create=False) as reg:
         runs = [r for r in TB.eval_runs(reg) if json.loads(r["config"]).get("H") != 2]
         assert write_horizon_figure(reg, runs, tmp_path / "x.png") is None
+
+
+def _row(h: int, mean: float) -> dict:
+    return {"H": h, "mean": mean, "ci_low": 0.9 * mean, "ci_high": 1.1 * mean,
+            "tetris_share": 0.5}
+
+
+def test_a_zoom_panel_appears_where_the_score_axis_is_logarithmic():
+    from difftetris_cli.analysis.figures.horizon import horizon_figure
+
+    near = {"near": [_row(2, 8000.0), _row(4, 7500.0)]}
+    far = {**near, "far": [_row(2, 40.0), _row(4, 20.0)]}
+    teacher = [{**_row(0, 7900.0), "name": "teacher"}]
+    assert len(horizon_figure(near, teacher).axes) == 2
+    fig = horizon_figure(far, teacher)
+    assert len(fig.axes) == 3 and fig.axes[0].get_yscale() == "log"
+    zoom = fig.axes[1]
+    assert zoom.get_yscale() == "linear"
+    assert len(zoom.containers) == 1  # only the series near the best is drawn there
+    assert 5000 < zoom.get_ylim()[0] < 7500

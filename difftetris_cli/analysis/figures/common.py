@@ -184,11 +184,15 @@ def pick(rows: Sequence[dict[str, Any]], arch: str | None, constraint: str, rera
     return next(r for r in match if (r["K"] or 0) == top)
 
 
-def mean_score_axis(ax, means: Sequence[float]) -> None:
-    """Label a mean-score axis; a log scale where the means lie more than 20x apart (a
-    planner at 8,000 points and one at 20 on one panel)."""
+def needs_log_scale(means: Sequence[float]) -> bool:
+    """Means more than 20x apart (a planner at 8,000 points and one at 20 on one panel)."""
     means = [m for m in means if finite(m)]
-    if means and min(means) > 0 and max(means) > 20 * min(means):
+    return bool(means) and min(means) > 0 and max(means) > 20 * min(means)
+
+
+def mean_score_axis(ax, means: Sequence[float]) -> None:
+    """Label a mean-score axis; a log scale where ``needs_log_scale``."""
+    if needs_log_scale(means):
         ax.set_yscale("log")
     ax.set_ylabel("mean episode score (95% bootstrap CI)"
                   + (", log scale" if ax.get_yscale() == "log" else ""))

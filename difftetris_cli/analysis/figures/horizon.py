@@ -23,6 +23,7 @@ from .common import (
     blank_figure,
     figure_rows,
     mean_score_axis,
+    needs_log_scale,
     run_arch,
     run_config,
     save,
@@ -59,7 +60,8 @@ def horizon_series(registry: Registry, runs: Sequence[dict[str, Any]],
         cfg = run_config(run)
         row["H"] = cfg.get("H")
         if cfg.get("planner") == "expert":
-            row["name"] = f"expert ({cfg.get('expert_eval')})"
+            row["name"] = (f"expert ({cfg.get('expert_eval')}), seed {cfg.get('seed')}, "
+                           f"{row.get('episodes')} episodes")
             teachers.append(row)
             continue
         if cfg.get("planner", "diffusion") != "diffusion" or row["H"] is None:
@@ -83,9 +85,20 @@ def horizon_series(registry: Registry, runs: Sequence[dict[str, Any]],
 
 
 def horizon_figure(series: dict[str, list[dict[str, Any]]], teachers: list[dict[str, Any]]):
-    """The figure object (two panels: score with CI, tetris share; against H)."""
-    fig = blank_figure(11.0, 4.4)
-    ax_s, ax_t = fig.add_subplot(1, 2, 1), fig.add_subplot(1, 2, 2)
+    """The figure object (panels: score with CI, tetris share; against H). Where the
+    score axis needs a log scale, a third panel shows the series near the best on a
+    linear one (those whose best mean is at least half the best of all), where their
+    differences can be read."""
+    means_all = ([r["mean"] for rows in series.values() for r in rows]
+                 + [t["mean"] for t in teachers])
+    zoom = needs_log_scale(means_all)
+    width = 16.0 if zoom else 11.0
+    fig = blank_figure(width, 4.4)
+    n = 3 if zoom else 2
+    ax_s = fig.add_subplot(1, n, 1)
+    ax_z = fig.add_subplot(1, n, 2) if zoom else None
+    ax_t = fig.add_subplot(1, n, n)
+    top = max(means_all) if means_all else 0.0
     colors = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b"]
     for i, (name, rows) in enumerate(sorted(series.items())):
         c = colors[i % len(colors)]
@@ -96,29 +109,39 @@ def horizon_figure(series: dict[str, list[dict[str, Any]]], teachers: list[dict[
                [max(0.0, r["ci_high"] - r["mean"]) if r["ci_high"] is not None else 0.0
                 for r in rows]]
         ax_s.errorbar(hs, means, yerr=err, color=c, marker="o", capsize=4, label=name)
+        if ax_z is not None and max(means) >= 0.5 * top:
+            ax_z.errorbar(hs, means, yerr=err, color=c, marker="o", capsize=4)
         ax_t.plot(hs, [100.0 * r["tetris_share"] for r in rows], color=c, marker="o",
                   label=name)
     for j, t in enumerate(teachers):
-        style = dict(color="0.35", linestyle=["--", ":", "-."][j % 3], linewidth=1.2)
+        style = dict(color="0.35", linewidth=1.2,
+                     linestyle=["--", ":", "-.", (0, (5, 1, 1, 1, 1, 1))][j % 4])
         ax_s.axhline(t["mean"], label=f"{t['name']}: {t['mean']:.0f}", **style)
+        if ax_z is not None:
+            ax_z.axhline(t["mean"], **style)
         ax_t.axhline(100.0 * t["tetris_share"], label=f"{t['name']}", **style)
     all_h = sorted({r["H"] for rows in series.values() for r in rows})
-    for ax in (ax_s, ax_t):
+    for ax in (ax_s, ax_z, ax_t):
+        if ax is None:
+            continue
         ax.set_xlabel("planning horizon H (placements)")
         if all_h:
             ax.set_xticks(all_h)
         ax.grid(alpha=0.3)
-    mean_score_axis(ax_s, [r["mean"] for rows in series.values() for r in rows]
-                    + [t["mean"] for t in teachers])
+    mean_score_axis(ax_s, means_all)
     ax_t.set_ylabel("lines cleared by tetrises (%)")
     ax_t.set_ylim(0, 100)
     ax_s.set_title("score")
+    if ax_z is not None:
+        ax_z.set_title("score, the series near the best (linear)")
+        ax_z.set_ylabel("mean episode score (95% bootstrap CI)")
     ax_t.set_title("tetris share")
-    # one legend under both panels, where it covers no line
+    # one legend under the panels, where it covers no line
     handles, labels = ax_s.get_legend_handles_labels()
-    rows = -(-len(labels) // 2)
-    fig.set_size_inches(11.0, 4.4 + 0.22 * rows)
-    fig.legend(handles, labels, loc="lower center", ncol=2, fontsize=8, frameon=False)
+    ncol = 3 if zoom else 2
+    rows = -(-len(labels) // ncol)
+    fig.set_size_inches(width, 4.4 + 0.22 * rows)
+    fig.legend(handles, labels, loc="lower center", ncol=ncol, fontsize=8, frameon=False)
     fig.suptitle("Does looking further ahead buy points?", fontsize=12)
     fig.tight_layout(rect=(0.0, (0.05 + 0.22 * rows) / (4.4 + 0.22 * rows) + 0.02, 1.0, 1.0))
     return fig
