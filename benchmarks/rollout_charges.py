@@ -8,7 +8,8 @@ counts the decisions whose best and median score are more than ``--gap`` apart, 
 and by the stack height (outside the well) of the board the decision was taken on, and
 lists where each run's games ended.
 
-    .venv/bin/python benchmarks/rollout_charges.py --db data/horizon.db --label "Rollout (H=16, M=4), 20 episodes"
+    .venv/bin/python benchmarks/rollout_charges.py --db data/horizon.db \
+        --label "Rollout (H=16, M=4), 20 episodes"
 """
 
 from __future__ import annotations
