@@ -322,9 +322,14 @@ row-rollout-h4: install
 	$(ROW_ROLLOUT) --H 4 --label "Rollout (H=4, M=2)"
 row-rollout-h8: install
 	$(ROW_ROLLOUT) --H 8 --label "Rollout (H=8, M=2)"
+# the long rollout of §8: 14 placements past the known pieces, under 4 futures (the model
+# decodes the two known placements only, so H may exceed its trained horizon)
+row-rollout-h16-m4: install
+	$(ROW_SCORE) --denoiser tetris --K 64 --futures 4 --rerank score --tail teacher --H 16 \
+		--label "Rollout (H=16, M=4)"
 ROWS_VALUE := row-value-h1 row-value-h2 row-value-h4 row-value-h8 row-value-h4-tail \
 	row-value-h8-tail row-value-h4-m4 row-value-h4-tail-m4 row-score-h1 row-score-h4-expectimax \
-	row-rollout-h4 row-rollout-h8
+	row-rollout-h4 row-rollout-h8 row-rollout-h16-m4
 
 .PHONY: value-data value improve table-value $(ROWS_VALUE)
 table-value: $(ROWS_VALUE) row-score-teacher row-score-h2-expectimax row-score-eltetris
