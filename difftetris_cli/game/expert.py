@@ -37,12 +37,13 @@ ELTETRIS_WEIGHTS = {
     "holes": -7.899265427351652,
     "wells": -3.3855972247263626,
 }
-_ELTETRIS_VECTOR = np.array(list(ELTETRIS_WEIGHTS.values()))
+_ELTETRIS_VECTOR = np.array([ELTETRIS_WEIGHTS[k] for k in (
+    "landing_height", "eroded_cells", "row_transitions", "col_transitions", "holes", "wells")])
+"""El-Tetris' weights in the order ``kernels.children_best`` reads them."""
 EXPERT_EVALS = ("eltetris", "heuristic", "tetris")
 DEFAULT_EXPERT_EVAL = "eltetris"
 """El-Tetris reaches the 2000 cap in 20/20 episodes, the section-2 score in 15/20 (docs)."""
 EXPERT_DEATH_PENALTY = 1.0e4
-
 
 
 def placement_parts(
