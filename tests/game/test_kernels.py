@@ -115,3 +115,21 @@ def test_children_best_is_the_max_of_the_numpy_values_bit_for_bit():
         assert got.tobytes() == want.tobytes()
         assert np.isinf(got).any() and np.isfinite(got).sum() > 300
         assert low[plans.root[np.isfinite(got)]].any() and (~low[plans.root]).any()
+
+
+def test_the_compiled_ply_has_no_fused_multiply_add():
+    """A fused multiply-add rounds once where numpy rounds twice: the values would then
+    depend on whether the CPU has FMA. numba leaves LLVM's contraction off; this checks
+    the machine code of an uncached compile (cached code cannot be inspected)."""
+    from numba import njit
+
+    own = {k: v for k, v in K.children_best.targetoptions.items() if k != "nopython"}
+    f = njit(**own)(K.children_best.py_func)  # the kernel's own options, uncached
+    z = np.zeros(2)
+    f(np.zeros((2, T.ROWS), np.int32), np.zeros(2, np.int64), np.zeros(2, bool), z, z, z,
+      np.zeros(2, bool), np.zeros(2, np.int64), np.ones((1, 10)), np.ones(1, bool),
+      np.ones(1), 9, np.ones(6))
+    (sig,) = f.signatures
+    asm = f.inspect_asm(sig)
+    assert "vmulsd" in asm or "mulsd" in asm  # the products are there, as scalar ops
+    assert not any(op in asm for op in ("vfmadd", "vfmsub", "vfnmadd", "vfnmsub"))
