@@ -99,6 +99,33 @@ def _place(board, piece, action, out):
 
 
 @njit(cache=True, nogil=True)
+def _landing_height(y, piece, action):
+    """El-Tetris' landing height of a piece whose bounding box tops at row ``y``."""
+    return (_ROWS - y) - (_HEIGHTS[piece, action] - 1) / 2.0
+
+
+@njit(cache=True, nogil=True)
+def _placed(n_boards, dtype):
+    """The five output arrays of ``n_boards`` placements (``place`` / ``expand``)."""
+    return (np.empty((n_boards, _ROWS), dtype=dtype), np.empty(n_boards, dtype=np.int64),
+            np.empty(n_boards, dtype=np.bool_), np.empty(n_boards, dtype=np.float64),
+            np.empty(n_boards, dtype=np.int64))
+
+
+@njit(cache=True, nogil=True)
+def _store(k, board, piece, action, after, lines, dead, landing, eroded, out):
+    """Place ``piece`` by ``action`` on ``board`` into ``out`` and write the result as
+    entry ``k`` of the output arrays."""
+    cl, y, er = _place(board, piece, action, out)
+    for r in range(_ROWS):
+        after[k, r] = out[r]
+    lines[k] = cl
+    dead[k] = out[0] != 0
+    landing[k] = _landing_height(y, piece, action)
+    eroded[k] = er
+
+
+@njit(cache=True, nogil=True)
 def _top(board):
     """The first non-empty row (20 for an empty board)."""
     for r in range(_ROWS):
@@ -232,11 +259,7 @@ def expand(rows, pieces, over):
             cap += T.N_ACTIONS
     parent = np.empty(cap, dtype=np.int64)
     action = np.empty(cap, dtype=np.int64)
-    after = np.empty((cap, _ROWS), dtype=np.int32)
-    lines = np.empty(cap, dtype=np.int64)
-    dead = np.empty(cap, dtype=np.bool_)
-    landing = np.empty(cap, dtype=np.float64)
-    eroded = np.empty(cap, dtype=np.int64)
+    after, lines, dead, landing, eroded = _placed(cap, np.int32)
     board = np.empty(_ROWS, dtype=np.int64)
     out = np.empty(_ROWS, dtype=np.int64)
     n = 0
@@ -249,18 +272,12 @@ def expand(rows, pieces, over):
         for a in range(T.N_ACTIONS):
             if not _feasible(board, p, a):
                 continue
-            cl, y, er = _place(board, p, a, out)
-            for r in range(_ROWS):
-                after[n, r] = out[r]
+            _store(n, board, p, a, after, lines, dead, landing, eroded, out)
             parent[n] = i
             action[n] = a
-            lines[n] = cl
-            dead[n] = out[0] != 0
-            landing[n] = (_ROWS - y) - (_HEIGHTS[p, a] - 1) / 2.0
-            eroded[n] = er
             n += 1
-    return (parent[:n].copy(), action[:n].copy(), after[:n].copy(), lines[:n].copy(),
-            dead[:n].copy(), landing[:n].copy(), eroded[:n].copy())
+    return (parent[:n], action[:n], after[:n], lines[:n], dead[:n], landing[:n],
+            eroded[:n])
 
 
 @njit(cache=True, nogil=True)
@@ -291,7 +308,7 @@ def children_best(rows, pieces, over, landing, eroded, points, small, root, weig
             if not _feasible(board, piece, a):
                 continue
             cl, y, er = _place(board, piece, a, out)
-            lh = landing[i] + ((_ROWS - y) - (_HEIGHTS[piece, a] - 1) / 2.0)
+            lh = landing[i] + _landing_height(y, piece, a)
             ero = eroded[i] + er
             if low[g]:
                 _tetris_features(out, well_column, f, levels)
@@ -325,22 +342,11 @@ def place(rows, pieces, actions):
     """``expert.placement_parts``: one given (feasible) placement on each board; returns
     ``(after (B, 20), lines, game_over, landing_height, eroded_cells)``."""
     b_n = rows.shape[0]
-    after = np.empty((b_n, _ROWS), dtype=rows.dtype)
-    lines = np.empty(b_n, dtype=np.int64)
-    dead = np.empty(b_n, dtype=np.bool_)
-    landing = np.empty(b_n, dtype=np.float64)
-    eroded = np.empty(b_n, dtype=np.int64)
+    after, lines, dead, landing, eroded = _placed(b_n, rows.dtype)
     board = np.empty(_ROWS, dtype=np.int64)
     out = np.empty(_ROWS, dtype=np.int64)
     for i in range(b_n):
         for r in range(_ROWS):
             board[r] = rows[i, r]
-        p, a = pieces[i], actions[i]
-        cl, y, er = _place(board, p, a, out)
-        for r in range(_ROWS):
-            after[i, r] = out[r]
-        lines[i] = cl
-        dead[i] = out[0] != 0
-        landing[i] = (_ROWS - y) - (_HEIGHTS[p, a] - 1) / 2.0
-        eroded[i] = er
+        _store(i, board, pieces[i], actions[i], after, lines, dead, landing, eroded, out)
     return after, lines, dead, landing, eroded
