@@ -87,10 +87,10 @@ from ..planning.architectures import (
 from ..planning.base import (
     CONSTRAINTS,
     CRITIC_RERANKS,
-    ROLLOUT_TAIL,
     PlannerOptions,
     PlanState,
     check_horizon,
+    decoded_horizon,
 )
 from ..planning.critic import DQNCritic, load_critic
 from ..planning.device import DEFAULT_DEVICE, DEVICES, resolve_device, synchronize
@@ -662,7 +662,7 @@ def run_grid(cfg: BenchConfig, grid: Sequence[tuple[int, int]] = PAPER_GRID,
     states = realistic_states(cfg.decisions, cfg.seed)
     out = []
     for K, H in grid:
-        if (min(H, 2) if cfg.tail == ROLLOUT_TAIL else H) > model.cfg.horizon:
+        if decoded_horizon(H, cfg.tail) > model.cfg.horizon:
             _note(f"note: skipping K={K} H={H}: above the denoiser's horizon "
                   f"{model.cfg.horizon}")
             continue
