@@ -1,7 +1,8 @@
 """Paired comparison pooled over seeds: each ``--pair "A|B"`` names two runs of one seed
-(labels in the registry); their episodes are paired by episode index, the pairs of every
-``--pair`` are pooled, and ``analysis.compare.paired_stats`` gives the mean difference, its
-95% paired bootstrap CI, the Wilcoxon p and the win shares, per pair and pooled.
+(labels in the registry, resolved as ``difftetris compare`` resolves them); their episodes
+are paired by episode index, the pairs of every ``--pair`` are pooled, and
+``analysis.compare.paired_stats`` gives the mean difference, its 95% paired bootstrap CI,
+the Wilcoxon p and the win shares, per pair and pooled.
 
     .venv/bin/python benchmarks/pooled_compare.py --db data/horizon.db \\
         --pair "Rollout (H=4, M=4), 20 episodes|Teacher (tetris), 20 episodes" \\
@@ -13,18 +14,17 @@ from __future__ import annotations
 import argparse
 import json
 
-from difftetris_cli.analysis.compare import paired_stats
+from difftetris_cli.analysis.compare import paired_stats, resolve_label
+from difftetris_cli.analysis.table import episodes_frame
 from difftetris_cli.runs.registry import Registry
 
 
 def _episodes(registry: Registry, label: str) -> dict[int, tuple[float, bool]]:
-    """Episode index -> (score, ended before its run's cap) of the latest run so labelled."""
-    (run_id, config) = next(iter(registry.db.execute(
-        "SELECT run_id, config FROM runs WHERE label = ? ORDER BY started_at DESC", [label])))
-    cap = json.loads(config).get("max_steps")
-    return {int(e): (float(s), cap is not None and int(n) < int(cap))
-            for e, s, n in registry.db.execute(
-                "SELECT episode, score, steps FROM episodes WHERE run_id = ?", [run_id])}
+    """Episode index -> (score, ended before the cap) of the run ``compare`` takes for the
+    label (``resolve_label``)."""
+    eps = episodes_frame(registry, resolve_label(registry, label)["run_id"])
+    return {int(e): (float(s), t != "max_steps")
+            for e, s, t in zip(eps["episode"], eps["score"], eps["termination"], strict=True)}
 
 
 def _row(name: str, a: list[float], b: list[float], deaths: tuple[int, int]

@@ -19,6 +19,8 @@ import json
 
 import numpy as np
 
+from difftetris_cli.analysis.compare import resolve_label
+from difftetris_cli.analysis.table import episodes_frame
 from difftetris_cli.game import engine as T
 from difftetris_cli.game.expert import stack_height
 from difftetris_cli.runs.registry import Registry
@@ -41,9 +43,8 @@ def charges(registry: Registry, run_id: str, gap: float) -> dict[str, object]:
         band = (height >= lo) & (height < hi)
         out[f"stack {lo}-{hi - 1}"] = (f"{charged[band].mean():.1%} of {band.mean():.1%}"
                                        if band.any() else "—")
-    ends = [int(s) for (s,) in registry.db.execute(
-        "SELECT steps FROM episodes WHERE run_id = ? ORDER BY episode", [run_id])]
-    out["deaths at"] = [s for s in ends if s < 2000]
+    eps = episodes_frame(registry, run_id)
+    out["deaths at"] = eps["steps"][eps["termination"] != "max_steps"].astype(int).tolist()
     return out
 
 
@@ -55,8 +56,7 @@ def main() -> None:
     args = ap.parse_args()
     with Registry(args.db, create=False) as registry:
         for label in args.label:
-            (run_id,) = next(iter(registry.db.execute(
-                "SELECT run_id FROM runs WHERE label = ? ORDER BY started_at DESC", [label])))
+            run_id = resolve_label(registry, label)["run_id"]
             print(json.dumps({"label": label, **charges(registry, run_id, args.gap)}))
 
 
