@@ -64,6 +64,10 @@ def eval_cmd(
     denoiser: str = typer.Option(_E.denoiser, help="Denoiser checkpoint: a shipped name (v1, "
                                  "v2) or a path (default: the shipped default)."),
     dqn: str = typer.Option(_E.dqn, help="Critic checkpoint: a path (default: the shipped one)."),
+    tetris_weights: str = typer.Option(_E.tetris_weights, help="Another tetris evaluation's "
+                                       "weights file (a JSON like the shipped "
+                                       "tetris_weights.json) for --expert-eval tetris and "
+                                       "--rerank score (default: the shipped one)."),
     value: str = typer.Option(_E.value, help="causal (v2) only, --rerank value: the learned "
                               "value of the future, a shipped name (value) or a checkpoint "
                               "of `difftetris train-value` (default: the shipped one)."),
@@ -117,6 +121,7 @@ def eval_cmd(
                      H=H, S=S, tau=tau, constraint=constraint, rerank=rerank, alpha=alpha,
                      death_penalty=death_penalty, oracle_pieces=oracle_pieces,
                      expert_eval=expert_eval, denoiser=denoiser, dqn=dqn, value=value,
+                     tetris_weights=tetris_weights,
                      precision=precision, compile=compile, futures=futures, gamma=gamma, tail=tail,
                      label=label,
                      workers=workers, threads=threads, backend=backend, address=address,

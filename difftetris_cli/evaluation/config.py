@@ -49,7 +49,7 @@ hash (``device``: cuda and mps may change float results, so records are comparab
 within one device; docs/device.md)."""
 FROM_COMMAND_LINE = ("workers", "threads", "backend", "address", "device")
 """Execution options a resume takes from its own command line, not from the stored run."""
-LOCATION_ONLY = ("denoiser", "dqn", "value")
+LOCATION_ONLY = ("denoiser", "dqn", "value", "tetris_weights")
 """Where the checkpoints are (a name or a path): kept for information, left out of the
 hash, where their sha256 stands for them."""
 DERIVED = ("arch",)
@@ -90,6 +90,10 @@ class EvalConfig(PlannerOptions, ArchitectureOptions):
     dataset_sha256: str | None = None  # the denoiser's training data (from its metadata)
     arch: str | None = None
     """The denoiser's architecture (``planning.architectures``), from its checkpoint."""
+    tetris_weights: str | None = None
+    """``--tetris-weights``: another ``tetris`` evaluation's weights file (a JSON like the
+    shipped tetris_weights.json, e.g. from ``benchmarks/tune_teacher.py --out``) for every
+    part of the run that plays by that evaluation; None: the shipped one."""
     teacher_sha256: str | None = None
     """The sha256 of the ``tetris`` evaluation's weights file where the run plays by it
     (``--expert-eval tetris``, ``--rerank score``): the weights change play as a checkpoint
@@ -199,6 +203,7 @@ def resolve_checkpoints(cfg: EvalConfig) -> None:
         raise OptionError("value", f"goes with --rerank value (got --rerank {cfg.rerank})")
     else:
         cfg.value_sha256 = None
+    check_tetris_weights(cfg)
     cfg.teacher_sha256 = teacher_weights_sha256(cfg)
     if needs_dqn:
         cfg.dqn = cfg.dqn or weights.DEFAULT_DQN
@@ -209,12 +214,40 @@ def resolve_checkpoints(cfg: EvalConfig) -> None:
         cfg.dqn, cfg.dqn_sha256 = None, None
 
 
-def teacher_weights_sha256(cfg: EvalConfig) -> str | None:
-    """The sha256 of the tuned ``tetris`` weights where ``cfg`` plays by them, else None."""
-    uses = ((cfg.planner == "expert" and cfg.expert_eval == "tetris")
+def plays_tetris_evaluation(cfg: EvalConfig) -> bool:
+    """Whether some part of ``cfg``'s play uses the ``tetris`` evaluation (the teacher,
+    ``--rerank score`` and its tails)."""
+    return ((cfg.planner == "expert" and cfg.expert_eval == "tetris")
             or (cfg.planner == "diffusion" and cfg.rerank == "score"))
-    if not uses:
+
+
+def check_tetris_weights(cfg: EvalConfig) -> None:
+    """``--tetris-weights``: only where the ``tetris`` evaluation plays, and a readable
+    weights file (one line, exit 2, otherwise)."""
+    if cfg.tetris_weights is None:
+        return
+    if not plays_tetris_evaluation(cfg):
+        raise OptionError("tetris_weights", "goes with --planner expert --expert-eval tetris "
+                          "or --rerank score (nothing else plays by the tetris evaluation)")
+    from ..game.expert import parse_tetris_weights
+
+    p = Path(cfg.tetris_weights)
+    if not p.is_file():
+        raise UserError(f"tetris evaluation weights {cfg.tetris_weights} "
+                        f"{'is a directory' if p.is_dir() else 'does not exist'}")
+    try:
+        parse_tetris_weights(p.read_text())
+    except (ValueError, UnicodeDecodeError) as e:
+        raise UserError(f"tetris evaluation weights {cfg.tetris_weights}: {e}") from None
+
+
+def teacher_weights_sha256(cfg: EvalConfig) -> str | None:
+    """The sha256 of the ``tetris`` weights (``--tetris-weights``, else the shipped tuned
+    file) where ``cfg`` plays by them, else None."""
+    if not plays_tetris_evaluation(cfg):
         return None
+    if cfg.tetris_weights is not None:
+        return weights.sha256(Path(cfg.tetris_weights))
     from ..game.expert import tetris_weights_path
 
     return weights.sha256(Path(str(tetris_weights_path())))
@@ -262,6 +295,20 @@ def _resume_checkpoint(run_id: str, kind: str, recorded: str, digest: str | None
                     f"pass {flag} PATH to a copy with sha256 {short}")
 
 
+def _resume_tetris_weights(run_id: str, stored: EvalConfig, given: EvalConfig) -> None:
+    """The resumed run's ``--tetris-weights``: its recorded file, or the one given, with the
+    sha256 the run started with, else refuse."""
+    path = given.tetris_weights or stored.tetris_weights
+    p = Path(path)
+    now = weights.sha256(p) if p.is_file() else None
+    if now != stored.teacher_sha256:
+        state = "does not exist" if now is None else f"has sha256 {now[:12]}"
+        raise UserError(f"tetris evaluation weights {path} {state}; run {run_id} used sha256 "
+                        f"{(stored.teacher_sha256 or 'none')[:12]}; refusing to resume (pass "
+                        "--tetris-weights PATH to a copy of that file)")
+    stored.tetris_weights = path
+
+
 def _ignored_options(given: EvalConfig, stored: EvalConfig) -> list[str]:
     """Decision options set on the command line (not defaults) that the resume overrides."""
     default = EvalConfig()
@@ -302,6 +349,8 @@ def resume_config(registry: Registry, run_id: str, given: EvalConfig) -> EvalCon
     if stored.value_sha256 is not None:
         stored.value = _resume_checkpoint(run_id, "value", stored.value or "",
                                           stored.value_sha256, given.value)
+    if stored.tetris_weights is not None:
+        _resume_tetris_weights(run_id, stored, given)
     ignored = _ignored_options(given, stored)
     if ignored:
         warn(f"--resume continues run {run_id} with its recorded options; ignoring "
@@ -316,9 +365,11 @@ def build_planner(cfg: EvalConfig):
     """The planner an eval config describes (checkpoints are loaded here, each planner
     built from its own options, the networks moved to ``cfg.device``). A device this
     machine lacks is an ``OptionError``, for every planner, before anything is loaded."""
+    from ..game.expert import use_tetris_weights
     from ..planning.base import ExpertPlanner
 
     device = resolve_device(cfg.device)
+    use_tetris_weights(cfg.tetris_weights)  # None: the shipped evaluation
     if cfg.planner == "expert":
         return ExpertPlanner(cfg.expert_eval, cfg.death_penalty)
     from ..planning.critic import DQNPlanner, load_critic

@@ -171,13 +171,40 @@ def tetris_weights_path():
 
 
 def tetris_params() -> TetrisParams:
-    """The shipped ``tetris`` evaluation, read once from tetris_weights.json."""
+    """The process' ``tetris`` evaluation: the shipped tetris_weights.json (read once),
+    unless ``use_tetris_weights`` chose another file."""
     global _TETRIS_PARAMS
     if _TETRIS_PARAMS is None:
-        import json
-        from importlib import resources
-        text = resources.files(__package__).joinpath(TETRIS_WEIGHTS_FILE).read_text()
-        _TETRIS_PARAMS = TetrisParams.from_dict(json.loads(text)["evaluation"])
+        _TETRIS_PARAMS = parse_tetris_weights(tetris_weights_path().read_text())
+    return _TETRIS_PARAMS
+
+
+def parse_tetris_weights(text: str) -> TetrisParams:
+    """The evaluation of a weights file's text (``{"evaluation": {"weights": {...},
+    "high_stack", "well_column", "death", "expectimax_plans"}}``, as tetris_weights.json
+    and ``benchmarks/tune_teacher.py --out`` write it); ``ValueError`` if it is not one."""
+    import json
+
+    try:
+        params = TetrisParams.from_dict(json.loads(text)["evaluation"])
+    except (ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"not a tetris evaluation weights file ({type(e).__name__}: {e})"
+                         ) from None
+    if not 0 <= params.well_column < T.COLS:
+        raise ValueError(f"well_column {params.well_column} is not a column (0-{T.COLS - 1})")
+    return params
+
+
+def use_tetris_weights(path: str | None) -> TetrisParams:
+    """Make ``path``'s evaluation (None: the shipped one) the process' ``tetris`` evaluation,
+    the one the teacher, ``--rerank score`` and the rollout tail play by; returns it."""
+    global _TETRIS_PARAMS
+    if path is None:
+        _TETRIS_PARAMS = None
+        return tetris_params()
+    from pathlib import Path
+
+    _TETRIS_PARAMS = parse_tetris_weights(Path(path).read_text())
     return _TETRIS_PARAMS
 
 

@@ -121,7 +121,9 @@ def test_a_score_reranked_diffusion_run_records_and_hashes_the_teacher(tmp_path,
     EvalConfig(denoiser="v1", arch="maskgit", rerank="dqn", dqn="dqn", dqn_sha256="3" * 64,
                S=3, label="a label"),
     EvalConfig(planner="dqn", dqn="dqn", dqn_sha256="3" * 64, death_penalty=50.0),
-], ids=["expert-tetris", "v2-score", "v1-dqn", "dqn"])
+    EvalConfig(planner="expert", expert_eval="tetris", tetris_weights="/some/w.json",
+               teacher_sha256="4" * 64),
+], ids=["expert-tetris", "v2-score", "v1-dqn", "dqn", "expert-tetris-weights"])
 def test_eval_command_writes_only_flags_eval_has(cfg):
     """Every flag of the command parses with the real ``eval`` command; none of the
     recorded digests (which no option sets) is written."""
@@ -131,3 +133,4 @@ def test_eval_command_writes_only_flags_eval_has(cfg):
                    "--dataset-sha256", "--arch"):
         assert digest not in shlex.split(command)
     assert params["episodes"] == cfg.episodes and params["seed"] == cfg.seed
+    assert params["tetris_weights"] == cfg.tetris_weights
