@@ -19,7 +19,12 @@ import pytest
 from helpers import COMPARED, connect, records, run_cli
 
 from difftetris_cli.evaluation.config import EvalConfig, build_planner
-from difftetris_cli.game.expert import TETRIS_TERMS, tetris_params, tetris_weights_path, use_tetris_weights
+from difftetris_cli.game.expert import (
+    TETRIS_TERMS,
+    tetris_params,
+    tetris_weights_path,
+    use_tetris_weights,
+)
 from difftetris_cli.runs.registry import sha256_file
 
 COMMON = ["eval", "--planner", "expert", "--expert-eval", "tetris", "--episodes", "2",
