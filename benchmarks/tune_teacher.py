@@ -34,7 +34,12 @@ from pathlib import Path
 import numpy as np
 
 from difftetris_cli.game import engine as T
-from difftetris_cli.game.expert import TETRIS_TERMS, TetrisParams, tetris_scores_batch
+from difftetris_cli.game.expert import (
+    SURFACE_TERMS,
+    TETRIS_TERMS,
+    TetrisParams,
+    tetris_scores_batch,
+)
 from difftetris_cli.game.seeds import TEACHER_TUNING
 
 OUT = Path(__file__).resolve().parent.parent / "difftetris_cli" / "game" / "tetris_weights.json"
@@ -54,17 +59,30 @@ START_STD = {
     "landing_height": 1.5, "eroded_cells": 1.5, "row_transitions": 1.0,
     "col_transitions": 3.0, "holes": 3.0, "wells": 1.0, "points": 1.5,
     "well_cells": 8.0, "small_clear": 25.0, "max_height": 2.0, "high_stack": 2.0,
+    "misfits": 4.0, "bumpiness": 0.5, "height_excess_sq": 0.3, "well_garbage": 8.0,
+    "ready_deficit": 5.0, "ready_rows": 4.0,
 }
 HIGH_STACK_RANGE = (8, 18)
 
 
-def to_vector(d: dict) -> np.ndarray:
-    return np.array([d["weights"][k] for k in TETRIS_TERMS] + [d["high_stack"]], float)
+def terms(surface: bool) -> list[str]:
+    """The search vector's entries: the ten terms, the surface terms with ``--surface``,
+    then ``high_stack``."""
+    return list(TETRIS_TERMS) + (list(SURFACE_TERMS) if surface else []) + ["high_stack"]
+
+
+def to_vector(d: dict, surface: bool = False) -> np.ndarray:
+    sw = d.get("surface_weights") or {}
+    return np.array([d["weights"][k] for k in TETRIS_TERMS]
+                    + ([float(sw.get(k, 0.0)) for k in SURFACE_TERMS] if surface else [])
+                    + [d["high_stack"]], float)
 
 
 def to_params(v: np.ndarray, death: float, expectimax: int) -> TetrisParams:
-    return TetrisParams(tuple(float(x) for x in v[:-1]), int(round(v[-1])), T.COLS - 1,
-                        death, expectimax)
+    n = len(TETRIS_TERMS)
+    surface = tuple(float(x) for x in v[n:-1])
+    return TetrisParams(tuple(float(x) for x in v[:n]), int(round(v[-1])), T.COLS - 1,
+                        death, expectimax, surface if any(surface) else ())
 
 
 def clip_high_stack(v: np.ndarray) -> np.ndarray:
@@ -79,7 +97,9 @@ def play_lockstep(vectors: np.ndarray, seeds: list[tuple[int, int]], length: int
     one batched call per step. Returns per-game score, steps, lines, tetris lines."""
     n_v, n_e = len(vectors), len(seeds)
     vec = np.repeat(vectors, n_e, axis=0)
-    weights = vec[:, :-1]
+    n = len(TETRIS_TERMS)
+    weights = vec[:, :n]
+    surface = vec[:, n:-1] if vec.shape[1] > n + 1 else None
     high = np.round(vec[:, -1]).astype(np.int64)
     deaths = np.full(len(vec), death + T.DEFAULT_DEATH_PENALTY)  # as `eval` charges it
     rngs = [T.episode_rng(s, e) for _ in range(n_v) for s, e in seeds]
@@ -97,7 +117,8 @@ def play_lockstep(vectors: np.ndarray, seeds: list[tuple[int, int]], length: int
         if idx.size == 0:
             break
         sc = tetris_scores_batch(rows[idx], piece[idx], nxt[idx], weights[idx], high[idx],
-                                 deaths[idx], expectimax_plans=expectimax)
+                                 deaths[idx], expectimax_plans=expectimax,
+                                 surface=None if surface is None else surface[idx])
         act = np.argmax(sc, axis=1)
         st = T.play_step(rows[idx], piece[idx], act, nxt[idx])
         ok = st.feasible
@@ -138,7 +159,7 @@ def validate(path: str, episodes: int, seed: int, max_steps: int, expectimax: li
     for each expectimax setting, and store the figures under ``validation`` in the file."""
     doc = json.loads(Path(path).read_text())
     p = TetrisParams.from_dict(doc["evaluation"])
-    vec = np.array([[*p.weights, p.high_stack]])
+    vec = np.array([[*p.weights, *p.surface, p.high_stack]])
     seeds = [(seed, e) for e in range(episodes)]
     out = {}
     ctx = mp.get_context("fork")
@@ -195,6 +216,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="start from this weights file's evaluation (default: the hand-set "
                          "START), with --start-scale x START_STD as the first std")
     ap.add_argument("--start-scale", type=float, default=1.0)
+    ap.add_argument("--surface", action="store_true",
+                    help="search the surface terms (expert.SURFACE_TERMS) too")
+    ap.add_argument("--set", metavar="TERM=VALUE", action="append", default=[],
+                    help="start value of one term (any of the searched ones), e.g. holes=-25")
     ap.add_argument("--out", default=str(OUT))
     ap.add_argument("--no-write", action="store_true")
     ap.add_argument("--validate", metavar="JSON",
@@ -215,9 +240,14 @@ def main(argv: list[str] | None = None) -> int:
     start = START
     if args.start:
         start = json.loads(Path(args.start).read_text())["evaluation"]
-    mean = to_vector(start)
-    std = args.start_scale * np.array([START_STD[k] for k in TETRIS_TERMS]
-                                      + [START_STD["high_stack"]])
+    names = terms(args.surface)
+    mean = to_vector(start, args.surface)
+    for item in args.set:
+        key, _, value = item.partition("=")
+        if key not in names:
+            ap.error(f"--set {item}: {key!r} is not one of {', '.join(names)}")
+        mean[names.index(key)] = float(value)
+    std = args.start_scale * np.array([START_STD[k] for k in names])
     extra0 = args.noise * std
     n_elite = max(2, int(round(args.elite * args.population)))
     history = []
@@ -272,7 +302,7 @@ def main(argv: list[str] | None = None) -> int:
             "command": "python benchmarks/tune_teacher.py " + " ".join(sys.argv[1:] if argv is None
                                                                        else argv),
             "config": vars(args) | {"out": os.path.relpath(args.out, OUT.parent.parent.parent)},
-            "start": start, "start_std": START_STD, "terms": list(TETRIS_TERMS) + ["high_stack"],
+            "start": start, "start_std": START_STD, "terms": names,
             "final": {"chosen": choice, "fitness_mean": float(fit[0]),
                       "fitness_best": float(fit[1])},
             "seconds": round(seconds, 1), "cpu_count": os.cpu_count(),

@@ -327,3 +327,56 @@ def tetris_board_features(board: list[list[bool]], well: int) -> list[int]:
     return [row_transitions(masked), column_transitions(masked), holes(masked),
             cumulative_wells(masked), sum(row[well] for row in board),
             max(h for c, h in enumerate(heights) if c != well)]
+
+
+def clean_fit(board: list[list[bool]], piece: int, r: int, x: int) -> bool:
+    """Dropped from above the board (so the spawn rows do not matter), does the piece come
+    to rest with the cell below each of its columns' lowest cells filled (or the floor)?"""
+    mask = rotation_mask(piece, r)
+    hgt, wid = len(mask), len(mask[0])
+
+    def filled(i: int, j: int) -> bool:
+        return i >= ROWS or (i >= 0 and board[i][j])
+
+    y = -hgt
+    while not any(mask[i][j] and filled(y + 1 + i, x + j)
+                  for i in range(hgt) for j in range(wid)):
+        y += 1
+    for j in range(wid):
+        low = max(i for i in range(hgt) if mask[i][j])
+        if not filled(y + low + 1, x + j):
+            return False
+    return True
+
+
+def surface_features(board: list[list[bool]], well: int) -> list[int]:
+    """The ``tetris`` evaluation's six optional surface terms one cell at a time (see
+    ``expert.SURFACE_TERMS``)."""
+    misfits = 0
+    for piece in range(1, 7):  # J L O S Z T
+        fits = False
+        for r in range(n_rotations(piece)):
+            wid = len(rotation_mask(piece, r)[0])
+            for x in range(COLS - wid + 1):
+                if x <= well < x + wid:
+                    continue
+                fits = fits or clean_fit(board, piece, r, x)
+        misfits += not fits
+    heights = column_heights(board)
+    outside = [c for c in range(COLS) if c != well]
+    bump = sum(abs(heights[a] - heights[b]) for a, b in zip(outside, outside[1:]))
+    excess = max(heights[c] for c in outside) - 8
+    run = []  # the rows of the well's open run, top down
+    for i in range(ROWS):
+        if board[i][well]:
+            break
+        run.append(i)
+    garbage = sum(any(not board[i][c] and any(board[k][c] for k in range(i)) for c in outside)
+                  for i in run)
+    ready = 0
+    for i in reversed(run):
+        if not all(board[i][c] for c in outside):
+            break
+        ready += 1
+    return [misfits, bump, excess * excess if excess > 0 else 0, garbage, max(0, 4 - ready),
+            ready]

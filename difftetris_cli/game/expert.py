@@ -135,6 +135,14 @@ board with the well column counted as filled, so the open well costs nothing; ``
 is the game's points over the plan, ``well_cells`` the filled cells of the well column,
 ``small_clear`` 1 when any placement of the plan clears 1-3 lines, ``max_height`` the
 tallest column outside the well."""
+SURFACE_TERMS = ("misfits", "bumpiness", "height_excess_sq", "well_garbage", "ready_deficit",
+                 "ready_rows")
+"""Optional low-stack terms of the last board (``kernels.surface_features``): the pieces of
+J, L, O, S, Z, T with no clean fit outside the well, bumpiness outside the well, the squared
+excess of the tallest column over 8 rows, the rows of the well's open run holding a covered
+hole, the rows a vertical I in the well would leave uncleared (4 minus the ready rows) and
+the rows ready for a tetris. They are added (left to right, after the ten terms' sum) only
+where a weights file gives them (``surface_weights``); the shipped file gives none."""
 TETRIS_WEIGHTS_FILE = "tetris_weights.json"
 
 
@@ -147,17 +155,31 @@ class TetrisParams:
     well_column: int = T.COLS - 1
     death: float = 1.0e4  # added to the caller's death penalty
     expectimax_plans: int = 0  # >0: best N two-piece plans continued over the 7 third pieces
+    surface: tuple[float, ...] = ()  # SURFACE_TERMS weights; () for none
 
     @classmethod
     def from_dict(cls, d: dict) -> TetrisParams:
         w = d["weights"]
+        sw = d.get("surface_weights") or {}
+        unknown = sorted(set(sw) - set(SURFACE_TERMS))
+        if unknown:
+            raise KeyError(f"unknown surface terms {unknown}")
+        surface = tuple(float(sw.get(k, 0.0)) for k in SURFACE_TERMS)
         return cls(tuple(float(w[k]) for k in TETRIS_TERMS), int(d["high_stack"]),
-                   int(d["well_column"]), float(d["death"]), int(d["expectimax_plans"]))
+                   int(d["well_column"]), float(d["death"]), int(d["expectimax_plans"]),
+                   surface if any(surface) else ())
 
     def to_dict(self) -> dict:
-        return {"weights": dict(zip(TETRIS_TERMS, self.weights, strict=True)),
-                "high_stack": self.high_stack, "well_column": self.well_column,
-                "death": self.death, "expectimax_plans": self.expectimax_plans}
+        d = {"weights": dict(zip(TETRIS_TERMS, self.weights, strict=True)),
+             "high_stack": self.high_stack, "well_column": self.well_column,
+             "death": self.death, "expectimax_plans": self.expectimax_plans}
+        if self.surface:
+            d["surface_weights"] = dict(zip(SURFACE_TERMS, self.surface, strict=True))
+        return d
+
+    def surface_row(self) -> np.ndarray:
+        """The surface weights as a ``(6,)`` array (zeros for none)."""
+        return np.array(self.surface if self.surface else (0.0,) * len(SURFACE_TERMS))
 
 
 _TETRIS_PARAMS: TetrisParams | None = None
@@ -221,6 +243,16 @@ def tetris_board_features(rows: np.ndarray, well_column: int) -> np.ndarray:
     return K.tetris_features(np.asarray(rows), int(well_column)).astype(np.float64)
 
 
+def surface_values(rows: np.ndarray, well_column: int, surface: np.ndarray) -> np.ndarray:
+    """The weighted surface terms of each board, ``(B,)``: ``surface (B, 6)`` per board,
+    summed left to right as ``kernels.children_best`` sums them."""
+    f = K.surface_features(np.asarray(rows), int(well_column)).astype(np.float64)
+    v = f[:, 0] * surface[:, 0]
+    for k in range(1, f.shape[1]):
+        v = v + f[:, k] * surface[:, k]
+    return v
+
+
 def stack_height(rows: np.ndarray, well_column: int) -> np.ndarray:
     """Tallest column outside the well, ``(B,)``."""
     return ((_heights_above(rows) & ~(1 << well_column)) != 0).sum(axis=1)
@@ -281,21 +313,25 @@ class _Plans:
         return i, a, child
 
     def children_best(self, pieces: np.ndarray, weights: np.ndarray, low: np.ndarray,
-                      well_column: int, death: np.ndarray) -> np.ndarray:
+                      well_column: int, death: np.ndarray,
+                      surface: np.ndarray | None = None) -> np.ndarray:
         """``max`` of ``values`` over ``children(pieces)`` per plan, ``(n,)`` (-inf where a
         plan has no child), without building the children (``kernels.children_best``)."""
+        surface, has = _surface_args(surface, low.shape[0])
         return K.children_best(
             np.asarray(self.rows), np.asarray(pieces, dtype=np.int64),
             np.asarray(self.over, dtype=bool), np.asarray(self.landing, dtype=np.float64),
             np.asarray(self.eroded, dtype=np.float64), np.asarray(self.points, dtype=np.float64),
             np.asarray(self.small, dtype=bool), np.asarray(self.root, dtype=np.int64),
             np.ascontiguousarray(weights, dtype=np.float64), np.asarray(low, dtype=bool),
-            np.asarray(death, dtype=np.float64), int(well_column), _ELTETRIS_VECTOR)
+            np.asarray(death, dtype=np.float64), int(well_column), _ELTETRIS_VECTOR,
+            surface, has)
 
     def values(self, weights: np.ndarray, low: np.ndarray, well_column: int,
-               death: np.ndarray) -> np.ndarray:
+               death: np.ndarray, surface: np.ndarray | None = None) -> np.ndarray:
         """The evaluation of each plan: the low-stack terms with its root's ``weights``
-        where ``low[root]``, El-Tetris elsewhere; minus ``death[root]`` for a dead plan."""
+        where ``low[root]`` (plus its root's ``surface (G, 6)`` terms where they are not all
+        zero), El-Tetris elsewhere; minus ``death[root]`` for a dead plan."""
         v = np.empty(self.root.size)
         lo = low[self.root]
         if lo.any():
@@ -303,12 +339,27 @@ class _Plans:
             feats = np.column_stack([self.landing[lo], self.eroded[lo], b[:, :4],
                                      self.points[lo], b[:, 4], self.small[lo], b[:, 5]])
             v[lo] = (feats * weights[self.root[lo]]).sum(axis=1)
+            if surface is not None:
+                surface, has = _surface_args(surface, low.shape[0])
+                on = np.flatnonzero(lo)[has[self.root[lo]]]
+                if on.size:
+                    v[on] = v[on] + surface_values(self.rows[on], well_column,
+                                                   surface[self.root[on]])
         hi = ~lo
         if hi.any():
             w = ELTETRIS_WEIGHTS
             v[hi] = (w["landing_height"] * self.landing[hi] + w["eroded_cells"] * self.eroded[hi]
                      + eltetris_board_terms(self.rows[hi]))
         return v - death[self.root] * self.over
+
+
+def _surface_args(surface: np.ndarray | None, g_n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(surface (G, 6) float64, has (G,) bool)``: each root's surface weights and whether
+    any is non-zero (``None``: none for every root)."""
+    if surface is None:
+        return np.zeros((g_n, len(SURFACE_TERMS))), np.zeros(g_n, dtype=bool)
+    surface = np.ascontiguousarray(surface, dtype=np.float64).reshape(g_n, len(SURFACE_TERMS))
+    return surface, (surface != 0.0).any(axis=1)
 
 
 def _group_max(keys: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
@@ -321,12 +372,12 @@ def _group_max(keys: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
 def tetris_scores_batch(
     rows: np.ndarray, pieces: np.ndarray, next_pieces: np.ndarray, weights: np.ndarray,
     high_stack: np.ndarray, death: np.ndarray, *, well_column: int = T.COLS - 1,
-    expectimax_plans: int = 0,
+    expectimax_plans: int = 0, surface: np.ndarray | None = None,
 ) -> np.ndarray:
     """Scores of the 40 first actions on G boards at once, ``(G, 40)`` (-inf infeasible).
 
-    ``weights (G, len(TETRIS_TERMS))``, ``high_stack (G,)`` and ``death (G,)`` are per
-    board, so one call can play games of different weight vectors (the tuner does).
+    ``weights (G, len(TETRIS_TERMS))``, ``high_stack (G,)``, ``death (G,)`` and
+    ``surface (G, len(SURFACE_TERMS))`` (None: no surface terms) are per board, so one call can play games of different weight vectors (the tuner does).
     A first action's score is its best two-piece plan's value; with ``expectimax_plans``
     N > 0, each board's best N plans are continued by every feasible placement of each of
     the 7 possible third pieces, the best placement per piece is averaged over the 7
@@ -338,13 +389,13 @@ def tetris_scores_batch(
     low = stack_height(rows, well_column) < high_stack
     p1 = _Plans.start(rows, pieces)
     i1, p2 = p1.children(next_pieces[p1.root])
-    v2 = p2.values(weights, low, well_column, death)
+    v2 = p2.values(weights, low, well_column, death, surface)
     # a first placement with no second (row 0 filled, or no feasible placement of the next
     # piece: the game ends) is a plan of its own, dead
     ends = np.ones(p1.root.size, bool)
     ends[i1] = False
     p1.over = ends
-    v1 = p1.values(weights, low, well_column, death)
+    v1 = p1.values(weights, low, well_column, death, surface)
     root = np.concatenate([p2.root, p1.root[ends]])
     first = np.concatenate([p2.first, p1.first[ends]])
     value = np.concatenate([v2, v1[ends]])
@@ -366,7 +417,7 @@ def tetris_scores_batch(
         # each alive plan once per possible third piece, plan-major
         each = np.repeat(alive, T.N_PIECES)
         third = np.tile(np.arange(T.N_PIECES), alive.size)
-        best = p2.take(each).children_best(third, weights, low, well_column, death)
+        best = p2.take(each).children_best(third, weights, low, well_column, death, surface)
         blocked = ~np.isfinite(best)  # no placement of this piece: the game ends
         best[blocked] = value[each[blocked]] - death[p2.root[each[blocked]]]
         expect[is_alive] = best.reshape(alive.size, T.N_PIECES).mean(axis=1)
@@ -389,7 +440,8 @@ def tetris_scores(rows: np.ndarray, piece: int, next_piece: int, death_penalty: 
     return tetris_scores_batch(
         rows, np.array([piece]), np.array([next_piece]), np.array([p.weights]),
         np.array([p.high_stack]), np.array([p.death + death_penalty]),
-        well_column=p.well_column, expectimax_plans=p.expectimax_plans)[0]
+        well_column=p.well_column, expectimax_plans=p.expectimax_plans,
+        surface=p.surface_row()[None] if p.surface else None)[0]
 
 
 def tetris_scores_among(rows: np.ndarray, pieces: np.ndarray, next_pieces: np.ndarray,
@@ -425,17 +477,18 @@ def tetris_scores_among(rows: np.ndarray, pieces: np.ndarray, next_pieces: np.nd
     weights = np.repeat(np.array([p.weights]), r_n, axis=0)
     low = stack_height(rows, p.well_column) < p.high_stack
     death = np.full(r_n, p.death + death_penalty)
+    surface = np.repeat(p.surface_row()[None], r_n, axis=0) if p.surface else None
     known = next_pieces[root] >= 0
     ends = ~known  # unknown next piece: the one-placement plan is the plan
     best = np.full(cand.size, -np.inf)
     if known.any():  # each plan's best second placement (none: the game ends there)
         sub = np.flatnonzero(known)
         best[sub] = p1.take(sub).children_best(next_pieces[root[sub]], weights, low,
-                                               p.well_column, death)
+                                               p.well_column, death, surface)
         ends |= known & ~np.isfinite(best)
     if ends.any():
         one = p1.take(np.flatnonzero(ends))
         one.over = one.over | known[ends]  # a blocked next piece is a death
-        best[ends] = one.values(weights, low, p.well_column, death)
+        best[ends] = one.values(weights, low, p.well_column, death, surface)
     out[cand] = best
     return out.reshape(r_n, n)

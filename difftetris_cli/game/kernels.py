@@ -10,6 +10,9 @@ per-cell rules):
   drop, lock and clear of ``engine.place_rows``, the landing height and eroded cells;
 * ``tetris_features`` / ``eltetris_features``: the integer board features of the
   ``tetris`` (well counted as filled) and El-Tetris evaluations;
+* ``surface_features``: the optional surface terms of the ``tetris`` evaluation (pieces
+  without a clean fit, bumpiness, tall-stack excess, rows with a covered hole in the well's
+  run, rows short of a tetris, rows ready for one);
 * ``children_best``: a plan's best continuation by one placement of a given piece under
   the ``tetris`` evaluation (the expectimax ply's inner max), with the evaluation's float
   arithmetic done in numpy's own order: the 10 low-stack products summed as numpy's
@@ -220,6 +223,136 @@ def _eltetris_features(board, out, levels):
     out[3] = _wells(board, 0, start, levels)
 
 
+def _bottom_gaps():
+    """Per (piece, action, column): how far above the bounding box's bottom the piece's
+    lowest cell in that column is (-1: the piece has no cell there)."""
+    gaps = np.full((T.N_PIECES, T.N_ACTIONS, _COLS), -1, dtype=np.int64)
+    for p in range(T.N_PIECES):
+        for a in range(T.N_ACTIONS):
+            if not _STATIC[p, a]:
+                continue
+            for c in range(_COLS):
+                ks = [k for k in range(4) if (_PIECE_ROWS[p, a, k] >> c) & 1]
+                if ks:
+                    gaps[p, a, c] = _HEIGHTS[p, a] - 1 - max(ks)
+    return gaps
+
+
+_GAPS = _bottom_gaps()
+N_SURFACE = 6
+
+
+@njit(cache=True, nogil=True)
+def _surface(board, well_column, h, out):
+    """The six surface terms of one board into ``out`` (``expert.SURFACE_TERMS``):
+
+    0. the pieces J, L, O, S, Z, T without a clean fit: no placement outside the well column
+       whose every column's lowest cell lands on that column's top (no hole made);
+    1. bumpiness outside the well: the sum of |h_c - h_c'| over neighbouring columns, the
+       well column skipped;
+    2. the squared excess of the tallest column outside the well over 8 rows;
+    3. the rows of the well's open run (the well column empty from the top down) that hold
+       a covered hole outside the well: each takes a vertical I's cell without clearing;
+    4. the rows a vertical I in the well would leave uncleared: 4 minus the rows ready;
+    5. the rows ready for a tetris: full outside the well, consecutive upwards from the
+       bottom of the well's run.
+    """
+    for c in range(_COLS):
+        h[c] = 0
+    for r in range(_ROWS - 1, -1, -1):
+        row = board[r]
+        for c in range(_COLS):
+            if (row >> c) & 1:
+                h[c] = _ROWS - r
+    misfits = 0
+    for p in range(1, T.N_PIECES):
+        fit = False
+        for a in range(T.N_ACTIONS):
+            if not _STATIC[p, a]:
+                continue
+            ok = True
+            level = -1
+            first = True
+            for c in range(_COLS):
+                g = _GAPS[p, a, c]
+                if g < 0:
+                    continue
+                if c == well_column:
+                    ok = False
+                    break
+                v = h[c] - g
+                if first:
+                    level = v
+                    first = False
+                elif v != level:
+                    ok = False
+                    break
+            if ok and level >= 0:
+                fit = True
+                break
+        if not fit:
+            misfits += 1
+    bump = 0
+    tallest = 0
+    prev = -1
+    for c in range(_COLS):
+        if c == well_column:
+            continue
+        if prev >= 0:
+            bump += abs(h[c] - h[prev])
+        prev = c
+        if h[c] > tallest:
+            tallest = h[c]
+    excess = tallest - 8
+    bit = 1 << well_column
+    outside = _FULL & ~bit
+    covered = 0
+    garbage = 0
+    bottom = -1
+    for r in range(_ROWS):
+        row = board[r]
+        if row & bit:
+            break
+        if covered & ~row & outside:
+            garbage += 1
+        covered |= row & outside
+        bottom = r
+    ready = 0
+    r = bottom
+    while r >= 0 and board[r] == outside:
+        ready += 1
+        r -= 1
+    out[0] = misfits
+    out[1] = bump
+    out[2] = excess * excess if excess > 0 else 0
+    out[3] = garbage
+    out[4] = 4 - ready if ready < 4 else 0
+    out[5] = ready
+
+
+@njit(cache=True, nogil=True)
+def _surface_value(board, well_column, w, h, f):
+    """The surface terms weighted by ``w`` (6,), summed left to right."""
+    _surface(board, well_column, h, f)
+    v = np.float64(f[0]) * w[0]
+    for k in range(1, N_SURFACE):
+        v = v + np.float64(f[k]) * w[k]
+    return v
+
+
+@njit(cache=True, nogil=True)
+def surface_features(rows, well_column):
+    """``(B, 20)`` row masks -> ``(B, 6)`` int64: ``_surface``'s terms of each board."""
+    out = np.empty((rows.shape[0], N_SURFACE), dtype=np.int64)
+    board = np.empty(_ROWS, dtype=np.int64)
+    h = np.empty(_COLS, dtype=np.int64)
+    for b in range(rows.shape[0]):
+        for r in range(_ROWS):
+            board[r] = rows[b, r]
+        _surface(board, well_column, h, out[b])
+    return out
+
+
 @njit(cache=True, nogil=True)
 def tetris_features(rows, well_column):
     """``(B, 20)`` row masks -> ``(B, 6)`` int64: ``expert.tetris_board_features``."""
@@ -282,14 +415,15 @@ def expand(rows, pieces, over):
 
 @njit(cache=True, nogil=True)
 def children_best(rows, pieces, over, landing, eroded, points, small, root, weights, low,
-                  death, well_column, elt):
+                  death, well_column, elt, surface, has_surface):
     """Per plan i, the best ``tetris`` value over every feasible placement of
     ``pieces[i]`` after it, ``(n,)`` float64 (-inf: none, or the plan's game is over).
 
     A child's value is ``expert._Plans.values``' of the plan extended by that placement,
     with its root's ``weights[root[i]]`` (10, TETRIS_TERMS order), ``low[root[i]]`` and
     ``death[root[i]]``; ``elt``: El-Tetris' six weights (landing height, eroded cells,
-    row transitions, column transitions, holes, wells)."""
+    row transitions, column transitions, holes, wells); ``surface[root[i]]`` (6,): the
+    surface terms' weights, added after the low-stack sum where ``has_surface[root[i]]``."""
     n_plans = rows.shape[0]
     best = np.full(n_plans, -np.inf)
     board = np.empty(_ROWS, dtype=np.int64)
@@ -297,6 +431,8 @@ def children_best(rows, pieces, over, landing, eroded, points, small, root, weig
     f = np.empty(6, dtype=np.int64)
     levels = np.empty(_ROWS, dtype=np.int64)
     p_ = np.empty(10, dtype=np.float64)
+    h = np.empty(_COLS, dtype=np.int64)
+    sf = np.empty(N_SURFACE, dtype=np.int64)
     for i in range(n_plans):
         if over[i]:
             continue
@@ -326,6 +462,8 @@ def children_best(rows, pieces, over, landing, eroded, points, small, root, weig
                 # numpy's pairwise sum of a row of 10
                 v = (((p_[0] + p_[1]) + (p_[2] + p_[3])) + ((p_[4] + p_[5]) + (p_[6] + p_[7])))
                 v = (v + p_[8]) + p_[9]
+                if has_surface[g]:
+                    v = v + _surface_value(out, well_column, surface[g], h, sf)
             else:
                 _eltetris_features(out, f, levels)
                 board_terms = (((elt[2] * np.float64(f[0]) + elt[3] * np.float64(f[1]))

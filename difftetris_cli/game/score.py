@@ -43,7 +43,8 @@ def _params_arrays(rows: np.ndarray, p: TetrisParams, death_penalty: float):
     """``_Plans.values``' per-root arguments for the one root board ``rows``."""
     root = np.asarray(rows, dtype=np.int32).reshape(1, T.ROWS)
     low = stack_height(root, p.well_column) < p.high_stack
-    return np.array([p.weights]), low, np.array([p.death + death_penalty])
+    surface = p.surface_row()[None] if p.surface else None
+    return np.array([p.weights]), low, np.array([p.death + death_penalty]), surface
 
 
 def plan_values(rows: np.ndarray, actions: np.ndarray, pieces: np.ndarray, dead: np.ndarray,
@@ -60,8 +61,8 @@ def plan_values(rows: np.ndarray, actions: np.ndarray, pieces: np.ndarray, dead:
     p = tetris_params() if params is None else params
     plans = _replayed(rows, actions, pieces)
     plans.over = np.asarray(dead, dtype=bool)
-    weights, low, death = _params_arrays(rows, p, death_penalty)
-    return plans.values(weights, low, p.well_column, death)
+    weights, low, death, surface = _params_arrays(rows, p, death_penalty)
+    return plans.values(weights, low, p.well_column, death, surface)
 
 
 def expectimax_values(rows: np.ndarray, prefix: np.ndarray, pieces: np.ndarray,
@@ -82,8 +83,8 @@ def expectimax_values(rows: np.ndarray, prefix: np.ndarray, pieces: np.ndarray,
     # the two-placement values (``plan_values``), from one replay that the ply reuses
     replayed = _replayed(rows, prefix, pieces)
     replayed.over = np.asarray(dead, dtype=bool)
-    weights, low, death = _params_arrays(rows, p, death_penalty)
-    two = replayed.values(weights, low, p.well_column, death)
+    weights, low, death, surface = _params_arrays(rows, p, death_penalty)
+    two = replayed.values(weights, low, p.well_column, death, surface)
     n = two.shape[0]
     if top <= 0 or n == 0:
         return two
@@ -96,7 +97,7 @@ def expectimax_values(rows: np.ndarray, prefix: np.ndarray, pieces: np.ndarray,
     plans.over = np.zeros(keep.size, dtype=bool)
     each = np.repeat(np.arange(keep.size), T.N_PIECES)
     third = np.tile(np.arange(T.N_PIECES), keep.size)
-    best = plans.take(each).children_best(third, weights, low, p.well_column, death)
+    best = plans.take(each).children_best(third, weights, low, p.well_column, death, surface)
     blocked = ~np.isfinite(best)
     best[blocked] = two[keep][each[blocked]] - death[0]
     expect = best.reshape(keep.size, T.N_PIECES).mean(axis=1)

@@ -128,8 +128,49 @@ def test_the_compiled_ply_has_no_fused_multiply_add():
     z = np.zeros(2)
     f(np.zeros((2, T.ROWS), np.int32), np.zeros(2, np.int64), np.zeros(2, bool), z, z, z,
       np.zeros(2, bool), np.zeros(2, np.int64), np.ones((1, 10)), np.ones(1, bool),
-      np.ones(1), 9, np.ones(6))
+      np.ones(1), 9, np.ones(6), np.ones((1, 6)), np.ones(1, bool))
     (sig,) = f.signatures
     asm = f.inspect_asm(sig)
     assert "vmulsd" in asm or "mulsd" in asm  # the products are there, as scalar ops
     assert not any(op in asm for op in ("vfmadd", "vfmsub", "vfnmadd", "vfnmsub"))
+
+
+@pytest.mark.parametrize("well", [9, 0, 4])
+def test_surface_features_match_the_per_cell_reference(well):
+    got = K.surface_features(BOARDS, well)
+    for b, g in zip(BOARDS, got, strict=True):
+        assert g.tolist() == ref.surface_features(ref.to_lists(T.unpack_rows(b[None])[0]), well)
+    assert len({tuple(g) for g in got[:, [0, 3, 5]]}) > 10  # the terms vary
+    assert (got[:, 0] > 0).any() and (got[:, 3] > 0).any() and (got[:, 5] >= 4).any()
+
+
+def test_children_best_with_surface_terms_is_the_numpy_values_bit_for_bit():
+    """Surface weights on some roots: the fused ply adds their terms after the ten-term sum,
+    as ``values`` does; roots with all-zero surface weights keep the plain values."""
+    rng = np.random.default_rng(4)
+    n_roots = BOARDS.shape[0]
+    roots = X._Plans.start(BOARDS, rng.integers(0, T.N_PIECES, n_roots))
+    plans = roots.take(rng.choice(roots.root.size, 400, replace=False))
+    pieces = rng.integers(0, T.N_PIECES, plans.root.size)
+    weights = np.array(X.tetris_params().weights) * rng.uniform(0.3, 3.0, (n_roots, 10))
+    low = rng.random(n_roots) < 0.8
+    death = rng.uniform(100, 20000, n_roots)
+    surface = rng.normal(0, 5, (n_roots, 6)) * (rng.random((n_roots, 1)) < 0.7)
+    got = plans.children_best(pieces, weights, low, 9, death, surface)
+    i, child = plans.children(pieces)
+    want = X._group_max(i, child.values(weights, low, 9, death, surface), plans.root.size)
+    assert got.tobytes() == want.tobytes()
+    plain = plans.children_best(pieces, weights, low, 9, death)
+    off = ~(surface != 0).any(axis=1)[plans.root]
+    on = ~off & low[plans.root] & np.isfinite(plain)
+    assert plain[off].tobytes() == got[off].tobytes() and (plain[on] != got[on]).mean() > 0.5
+
+
+def test_surface_weights_round_trip_and_the_shipped_file_has_none():
+    p = X.tetris_params()
+    assert p.surface == () and "surface_weights" not in p.to_dict()
+    q = X.TetrisParams.from_dict(p.to_dict() | {"surface_weights": {"misfits": -3.0}})
+    assert q.surface == (-3.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    assert X.TetrisParams.from_dict(q.to_dict()) == q
+    with pytest.raises(KeyError):
+        X.TetrisParams.from_dict(p.to_dict() | {"surface_weights": {"misfit": -3.0}})
