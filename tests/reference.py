@@ -364,7 +364,7 @@ def surface_features(board: list[list[bool]], well: int) -> list[int]:
         misfits += not fits
     heights = column_heights(board)
     outside = [c for c in range(COLS) if c != well]
-    bump = sum(abs(heights[a] - heights[b]) for a, b in zip(outside, outside[1:]))
+    bump = sum(abs(heights[a] - heights[b]) for a, b in zip(outside, outside[1:], strict=False))
     excess = max(heights[c] for c in outside) - 8
     run = []  # the rows of the well's open run, top down
     for i in range(ROWS):

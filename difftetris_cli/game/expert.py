@@ -377,7 +377,8 @@ def tetris_scores_batch(
     """Scores of the 40 first actions on G boards at once, ``(G, 40)`` (-inf infeasible).
 
     ``weights (G, len(TETRIS_TERMS))``, ``high_stack (G,)``, ``death (G,)`` and
-    ``surface (G, len(SURFACE_TERMS))`` (None: no surface terms) are per board, so one call can play games of different weight vectors (the tuner does).
+    ``surface (G, len(SURFACE_TERMS))`` (None: no surface terms) are per board, so one
+    call can play games of different weight vectors (the tuner does).
     A first action's score is its best two-piece plan's value; with ``expectimax_plans``
     N > 0, each board's best N plans are continued by every feasible placement of each of
     the 7 possible third pieces, the best placement per piece is averaged over the 7
