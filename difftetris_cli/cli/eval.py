@@ -64,10 +64,11 @@ def eval_cmd(
     denoiser: str = typer.Option(_E.denoiser, help="Denoiser checkpoint: a shipped name (v1, "
                                  "v2) or a path (default: the shipped default)."),
     dqn: str = typer.Option(_E.dqn, help="Critic checkpoint: a path (default: the shipped one)."),
-    tetris_weights: str = typer.Option(_E.tetris_weights, help="Another tetris evaluation's "
-                                       "weights file (a JSON like the shipped "
-                                       "tetris_weights.json) for --expert-eval tetris and "
-                                       "--rerank score (default: the shipped one)."),
+    tetris_weights: str = typer.Option(_E.tetris_weights, help="Another tetris evaluation "
+                                       "for --expert-eval tetris and --rerank score: surface "
+                                       "(shipped: ready rows paid, holes dearer, survival "
+                                       "from 13 rows) or a weights file like the shipped "
+                                       "tetris_weights.json (default: that file)."),
     value: str = typer.Option(_E.value, help="causal (v2) only, --rerank value: the learned "
                               "value of the future, a shipped name (value) or a checkpoint "
                               "of `difftetris train-value` (default: the shipped one)."),

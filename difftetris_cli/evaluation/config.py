@@ -91,9 +91,10 @@ class EvalConfig(PlannerOptions, ArchitectureOptions):
     arch: str | None = None
     """The denoiser's architecture (``planning.architectures``), from its checkpoint."""
     tetris_weights: str | None = None
-    """``--tetris-weights``: another ``tetris`` evaluation's weights file (a JSON like the
-    shipped tetris_weights.json, e.g. from ``benchmarks/tune_teacher.py --out``) for every
-    part of the run that plays by that evaluation; None: the shipped one."""
+    """``--tetris-weights``: another ``tetris`` evaluation, a shipped name (``surface``:
+    ``game.expert.SHIPPED_TETRIS_WEIGHTS``) or a weights file (a JSON like the shipped
+    tetris_weights.json, e.g. from ``benchmarks/tune_teacher.py --out``), for every part of
+    the run that plays by that evaluation; None: tetris_weights.json."""
     teacher_sha256: str | None = None
     """The sha256 of the ``tetris`` evaluation's weights file where the run plays by it
     (``--expert-eval tetris``, ``--rerank score``): the weights change play as a checkpoint
@@ -229,9 +230,9 @@ def check_tetris_weights(cfg: EvalConfig) -> None:
     if not plays_tetris_evaluation(cfg):
         raise OptionError("tetris_weights", "goes with --planner expert --expert-eval tetris "
                           "or --rerank score (nothing else plays by the tetris evaluation)")
-    from ..game.expert import parse_tetris_weights
+    from ..game.expert import parse_tetris_weights, tetris_weights_file
 
-    p = Path(cfg.tetris_weights)
+    p = Path(tetris_weights_file(cfg.tetris_weights))
     if not p.is_file():
         raise UserError(f"tetris evaluation weights {cfg.tetris_weights} "
                         f"{'is a directory' if p.is_dir() else 'does not exist'}")
@@ -246,9 +247,10 @@ def teacher_weights_sha256(cfg: EvalConfig) -> str | None:
     file) where ``cfg`` plays by them, else None."""
     if not plays_tetris_evaluation(cfg):
         return None
+    from ..game.expert import tetris_weights_file, tetris_weights_path
+
     if cfg.tetris_weights is not None:
-        return weights.sha256(Path(cfg.tetris_weights))
-    from ..game.expert import tetris_weights_path
+        return weights.sha256(Path(tetris_weights_file(cfg.tetris_weights)))
 
     return weights.sha256(Path(str(tetris_weights_path())))
 
@@ -298,8 +300,10 @@ def _resume_checkpoint(run_id: str, kind: str, recorded: str, digest: str | None
 def _resume_tetris_weights(run_id: str, stored: EvalConfig, given: EvalConfig) -> None:
     """The resumed run's ``--tetris-weights``: its recorded file, or the one given, with the
     sha256 the run started with, else refuse."""
+    from ..game.expert import tetris_weights_file
+
     path = given.tetris_weights or stored.tetris_weights
-    p = Path(path)
+    p = Path(tetris_weights_file(path))
     now = weights.sha256(p) if p.is_file() else None
     if now != stored.teacher_sha256:
         state = "does not exist" if now is None else f"has sha256 {now[:12]}"

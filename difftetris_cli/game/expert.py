@@ -217,8 +217,24 @@ def parse_tetris_weights(text: str) -> TetrisParams:
     return params
 
 
+SHIPPED_TETRIS_WEIGHTS = {"surface": "tetris_surface_weights.json"}
+"""Other evaluations shipped beside tetris_weights.json, by the name ``--tetris-weights``
+takes: ``surface`` is the shipped weights with the surface terms' ready rows paid, holes
+costing more and the survival mode from 13 rows (docs/horizon.md section 9)."""
+
+
+def tetris_weights_file(name_or_path: str) -> str:
+    """The file of a shipped evaluation's name (``SHIPPED_TETRIS_WEIGHTS``) or a path."""
+    if name_or_path in SHIPPED_TETRIS_WEIGHTS:
+        from importlib import resources
+
+        return str(resources.files(__package__).joinpath(SHIPPED_TETRIS_WEIGHTS[name_or_path]))
+    return name_or_path
+
+
 def use_tetris_weights(path: str | None) -> TetrisParams:
-    """Make ``path``'s evaluation (None: the shipped one) the process' ``tetris`` evaluation,
+    """Make ``path``'s evaluation (a file, a ``SHIPPED_TETRIS_WEIGHTS`` name, or None for
+    tetris_weights.json) the process' ``tetris`` evaluation,
     the one the teacher, ``--rerank score`` and the rollout tail play by; returns it."""
     global _TETRIS_PARAMS
     if path is None:
@@ -226,7 +242,7 @@ def use_tetris_weights(path: str | None) -> TetrisParams:
         return tetris_params()
     from pathlib import Path
 
-    _TETRIS_PARAMS = parse_tetris_weights(Path(path).read_text())
+    _TETRIS_PARAMS = parse_tetris_weights(Path(tetris_weights_file(path)).read_text())
     return _TETRIS_PARAMS
 
 
