@@ -327,9 +327,22 @@ row-rollout-h8: install
 row-rollout-h16-m4: install
 	$(ROW_SCORE) --denoiser tetris --K 64 --futures 4 --rerank score --tail teacher --H 16 \
 		--label "Rollout (H=16, M=4)"
+# The surface evaluation (docs/horizon.md §9: --tetris-weights surface, the shipped weights
+# with the rows ready for a tetris paid, holes dearer and the survival mode from 13 rows):
+# the teacher, the score planner and the rollout at H=4, M=4 playing by it.
+row-surface-teacher: install
+	$(ROW_SCORE) --planner expert --expert-eval tetris --tetris-weights surface \
+		--label "Teacher (surface)"
+row-surface-h2: install
+	$(ROW_SCORE) --denoiser tetris --K 64 --H 2 --rerank score --tail expectimax \
+		--tetris-weights surface --label "Score (H=2, expectimax), surface"
+row-surface-rollout-h4: install
+	$(ROW_SCORE) --denoiser tetris --K 64 --H 4 --futures 4 --rerank score --tail teacher \
+		--tetris-weights surface --label "Rollout (H=4, M=4), surface"
 ROWS_VALUE := row-value-h1 row-value-h2 row-value-h4 row-value-h8 row-value-h4-tail \
 	row-value-h8-tail row-value-h4-m4 row-value-h4-tail-m4 row-score-h1 row-score-h4-expectimax \
-	row-rollout-h4 row-rollout-h8 row-rollout-h16-m4
+	row-rollout-h4 row-rollout-h8 row-rollout-h16-m4 row-surface-teacher row-surface-h2 \
+	row-surface-rollout-h4
 
 .PHONY: value-data value improve table-value $(ROWS_VALUE)
 table-value: $(ROWS_VALUE) row-score-teacher row-score-h2-expectimax row-score-eltetris

@@ -136,3 +136,25 @@ def test_build_planner_sets_the_evaluation_each_time(tmp_path):
     assert (w["points"], w["holes"]) == (0.0, -80.0)
     build_planner(EvalConfig(planner="expert", expert_eval="tetris"))
     assert tetris_params() == shipped
+
+
+def test_the_shipped_surface_evaluation_by_name(tmp_path, capsys):
+    """``--tetris-weights surface`` is the package's tetris_surface_weights.json: recorded
+    under its name with that file's sha256, its surface terms in play, and the command the
+    registry writes for the run replays its config hash."""
+    from difftetris_cli.evaluation.config import eval_command
+    from difftetris_cli.game.expert import tetris_weights_file
+
+    path = tetris_weights_file("surface")
+    assert path.endswith("tetris_surface_weights.json")
+    params = use_tetris_weights("surface")
+    assert params.surface and params != use_tetris_weights(None)
+    db = tmp_path / "runs.db"
+    run_id = run(capsys, db, "--tetris-weights", "surface")
+    cfg, digest = stored(db, run_id)
+    assert cfg["tetris_weights"] == "surface" and cfg["teacher_sha256"] == sha256_file(path)
+    command = eval_command(EvalConfig.from_dict(cfg))
+    assert "--tetris-weights surface" in command
+    code, out, err = run_cli([*command.split()[1:], "--db", db, "--format", "json"], capsys)
+    assert code == 0, err
+    assert stored(db, json.loads(out)["run_id"])[1] == digest
