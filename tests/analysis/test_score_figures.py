@@ -25,9 +25,12 @@ def db(tmp_path_factory):
         ["--denoiser", "v2", "--K", "4", "--H", "3", "--rerank", "eltetris",
          "--label", "same label"],  # another series with one H: not drawn
         ["--planner", "expert", "--expert-eval", "tetris"],
+        ["--planner", "expert", "--expert-eval", "tetris", "--tetris-weights", "surface"],
         ["--denoiser", "v2", "--K", "4", "--H", "2", "--rerank", "mpc"],
         ["--denoiser", "v2", "--K", "4", "--H", "3", "--rerank", "mpc", "--gamma", "0.8"],
         ["--denoiser", "v2", "--K", "4", "--H", "4", "--rerank", "mpc"],
+        ["--denoiser", "v2", "--K", "4", "--H", "3", "--rerank", "score", "--tail", "leaf",
+         "--tetris-weights", "surface"],  # other weights: its own series, one H, not drawn
     ]
     for argv in runs:
         from difftetris_cli.cli import main
@@ -47,9 +50,13 @@ def test_series_are_grouped_by_config_not_label(db):
     assert len(series) == 2
     score = next(v for k, v in series.items() if "score" in k and "causal" in k)
     assert [r["H"] for r in score] == [2, 3]
+    assert all("weights" not in k for k in series)
+    assert [r["label"] for r in score] == ["same label", "same label"]  # not the surface run
     mpc = next(k for k in series if "mpc" in k)
     assert "critic dqn" in mpc and [r["H"] for r in series[mpc]] == [2, 4]
-    assert [t["name"] for t in teachers] == ["expert (tetris), seed 0, 2 episodes"]
+    assert [t["name"] for t in teachers] == ["expert (tetris), seed 0, 2 episodes",
+                                             "expert (tetris, weights surface), seed 0, "
+                                             "2 episodes"]
 
 
 def test_the_figure_is_written_by_report(db, tmp_path, capsys):

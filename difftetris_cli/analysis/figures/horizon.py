@@ -31,9 +31,16 @@ from .common import (
 
 HORIZON_FIGURE = "score_horizon.png"
 SERIES_KEYS = ("denoiser", "rerank", "futures", "tail", "K", "constraint", "seed", "max_steps",
-               "dqn_sha256", "gamma", "value_sha256")
-"""What a series of runs shares (everything but H): a critic rerank's critic and a value
-rerank's value model included."""
+               "dqn_sha256", "gamma", "value_sha256", "teacher_sha256")
+"""What a series of runs shares (everything but H): a critic rerank's critic, a value
+rerank's value model and the ``tetris`` evaluation's weights included."""
+
+
+def _weights_name(cfg: dict[str, Any]) -> str:
+    """``, weights NAME`` for a run played by ``--tetris-weights`` (a shipped name or the
+    file's stem), else nothing."""
+    given = cfg.get("tetris_weights")
+    return f", weights {Path(str(given)).stem}" if given else ""
 
 
 def _series_name(cfg: dict[str, Any], arch: str | None) -> str:
@@ -44,7 +51,7 @@ def _series_name(cfg: dict[str, Any], arch: str | None) -> str:
     if cfg.get("value_sha256"):  # a learned value took part: name it by file and digest
         extra += f", V {Path(str(cfg.get('value'))).stem} ({cfg['value_sha256'][:8]})"
     return (f"{cfg.get('denoiser')} ({arch or arch_name(arch)}), {cfg.get('rerank')},"
-            f" tail {cfg.get('tail')}, K={cfg.get('K')}{extra}")
+            f" tail {cfg.get('tail')}, K={cfg.get('K')}{extra}{_weights_name(cfg)}")
 
 
 def horizon_series(registry: Registry, runs: Sequence[dict[str, Any]],
@@ -60,8 +67,8 @@ def horizon_series(registry: Registry, runs: Sequence[dict[str, Any]],
         cfg = run_config(run)
         row["H"] = cfg.get("H")
         if cfg.get("planner") == "expert":
-            row["name"] = (f"expert ({cfg.get('expert_eval')}), seed {cfg.get('seed')}, "
-                           f"{row.get('episodes')} episodes")
+            row["name"] = (f"expert ({cfg.get('expert_eval')}{_weights_name(cfg)}), seed "
+                           f"{cfg.get('seed')}, {row.get('episodes')} episodes")
             teachers.append(row)
             continue
         if cfg.get("planner", "diffusion") != "diffusion" or row["H"] is None:
