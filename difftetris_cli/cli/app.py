@@ -18,7 +18,7 @@ except ImportError:  # pragma: no cover - older typer
 
 from ..errors import OptionError, UserError
 from ..planning.device import DEVICES
-from ..runs.lifecycle import MARKED_INTERRUPTED
+from ..runs.lifecycle import MARKED_INTERRUPTED, signal_behind
 from ..runs.registry import DEFAULT_DB  # noqa: F401  (the --db default of every command)
 
 app = typer.Typer(
@@ -104,6 +104,11 @@ def main(argv: list[str] | None = None) -> None:
         print("Error: aborted", file=sys.stderr)
         sys.exit(130)
     except KeyboardInterrupt:
+        print(_interrupted(marked_before), file=sys.stderr)
+        sys.exit(130)
+    except SystemError as exc:  # a signal inside C code that called back into Python
+        if signal_behind(exc) is None:
+            raise
         print(_interrupted(marked_before), file=sys.stderr)
         sys.exit(130)
     except typer.Exit as exc:

@@ -36,6 +36,24 @@ def _raise_terminated(signum, frame):  # pragma: no cover - signal handler
     raise Terminated()
 
 
+def signal_behind(exc: BaseException) -> KeyboardInterrupt | None:
+    """The Ctrl-C or SIGTERM an exception was raised from, if any: a signal that lands
+    inside C code which calls back into Python (numba loading a compiled kernel does) comes
+    out as that code's own error (a ``SystemError``) with the ``KeyboardInterrupt`` as its
+    cause or context."""
+    seen: set[int] = set()
+    stack: list[BaseException | None] = [exc]
+    while stack:
+        e = stack.pop()
+        if e is None or id(e) in seen:
+            continue
+        seen.add(id(e))
+        if isinstance(e, KeyboardInterrupt):
+            return e
+        stack += [e.__cause__, e.__context__]
+    return None
+
+
 @contextlib.contextmanager
 def shielded() -> Iterator[None]:
     """Ignore SIGINT and SIGTERM inside (the main thread only; elsewhere a no-op)."""
@@ -113,6 +131,10 @@ def run_lifecycle(registry: Registry, run: str | Callable[[], str],
     except BaseException as exc:
         if run_id is None:
             raise
+        if signal_behind(exc) is not None:  # a signal that came out as another error
+            close("interrupted")
+            MARKED_INTERRUPTED.append((run_id, str(registry.path)))
+            raise KeyboardInterrupt from None
         close("failed", f"{type(exc).__name__}: {exc}")
         raise
     finally:

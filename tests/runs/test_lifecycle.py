@@ -51,6 +51,27 @@ def test_run_lifecycle_statuses(tmp_path, ending, expected):
     reg.close()
 
 
+def test_a_signal_that_comes_out_as_another_error_is_an_interruption(tmp_path):
+    """A SIGTERM landing inside numba's loading of a compiled kernel surfaces as a
+    ``SystemError`` whose cause is ``Terminated`` (seen in CI): still ``interrupted``,
+    re-raised as ``KeyboardInterrupt`` (the CLI's one line), not ``failed``."""
+    from difftetris_cli.runs.lifecycle import Terminated
+
+    reg = Registry(tmp_path / "r.db")
+    run_id = reg.start_run("gen-data", {})
+    with pytest.raises(KeyboardInterrupt), run_lifecycle(reg, run_id):
+        try:
+            raise Terminated()
+        except Terminated as inner:
+            raise SystemError("returned a result with an exception set") from inner
+    assert status(tmp_path / "r.db", run_id) == "interrupted"
+    run_id = reg.start_run("gen-data", {})
+    with pytest.raises(SystemError), run_lifecycle(reg, run_id):
+        raise SystemError("no signal behind this one")
+    assert status(tmp_path / "r.db", run_id) == "failed"
+    reg.close()
+
+
 def test_failed_run_records_the_error(tmp_path):
     reg = Registry(tmp_path / "r.db")
     run_id = reg.start_run("train-dqn", {})
