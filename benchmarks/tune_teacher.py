@@ -80,9 +80,8 @@ def to_vector(d: dict, surface: bool = False) -> np.ndarray:
 
 def to_params(v: np.ndarray, death: float, expectimax: int) -> TetrisParams:
     n = len(TETRIS_TERMS)
-    surface = tuple(float(x) for x in v[n:-1])
     return TetrisParams(tuple(float(x) for x in v[:n]), int(round(v[-1])), T.COLS - 1,
-                        death, expectimax, surface if any(surface) else ())
+                        death, expectimax, tuple(float(x) for x in v[n:-1]))
 
 
 def clip_high_stack(v: np.ndarray) -> np.ndarray:

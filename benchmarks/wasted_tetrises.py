@@ -31,6 +31,7 @@ import numpy as np
 
 from difftetris_cli.analysis.compare import resolve_label
 from difftetris_cli.game import engine as T
+from difftetris_cli.game.expert import tetris_board_features
 from difftetris_cli.runs.registry import Registry
 
 WELL = T.COLS - 1
@@ -38,11 +39,9 @@ WELL_I = 1 * 10 + WELL  # the vertical I (rotation 1) at the well column
 
 
 def holes(rows: np.ndarray) -> np.ndarray:
-    """Holes outside the well column, ``(B,)``: empty cells with a filled cell above."""
-    other = rows & ~(1 << WELL)
-    covered = np.bitwise_or.accumulate(other, axis=1)
-    empty_covered = covered & ~other & T.FULL_ROW & ~(1 << WELL)
-    return T._POPCOUNT[empty_covered].sum(axis=1)
+    """Holes outside the well column, ``(B,)``: the ``tetris`` evaluation's holes (the well
+    counted as filled)."""
+    return tetris_board_features(rows, WELL)[:, 2]
 
 
 def hole_rows(rows: np.ndarray) -> np.ndarray:

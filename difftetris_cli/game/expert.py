@@ -155,7 +155,11 @@ class TetrisParams:
     well_column: int = T.COLS - 1
     death: float = 1.0e4  # added to the caller's death penalty
     expectimax_plans: int = 0  # >0: best N two-piece plans continued over the 7 third pieces
-    surface: tuple[float, ...] = ()  # SURFACE_TERMS weights; () for none
+    surface: tuple[float, ...] = ()  # SURFACE_TERMS weights; () for none (all zero: none)
+
+    def __post_init__(self):
+        if not any(self.surface):
+            object.__setattr__(self, "surface", ())
 
     @classmethod
     def from_dict(cls, d: dict) -> TetrisParams:
@@ -164,10 +168,9 @@ class TetrisParams:
         unknown = sorted(set(sw) - set(SURFACE_TERMS))
         if unknown:
             raise KeyError(f"unknown surface terms {unknown}")
-        surface = tuple(float(sw.get(k, 0.0)) for k in SURFACE_TERMS)
         return cls(tuple(float(w[k]) for k in TETRIS_TERMS), int(d["high_stack"]),
                    int(d["well_column"]), float(d["death"]), int(d["expectimax_plans"]),
-                   surface if any(surface) else ())
+                   tuple(float(sw.get(k, 0.0)) for k in SURFACE_TERMS))
 
     def to_dict(self) -> dict:
         d = {"weights": dict(zip(TETRIS_TERMS, self.weights, strict=True)),
@@ -177,9 +180,10 @@ class TetrisParams:
             d["surface_weights"] = dict(zip(SURFACE_TERMS, self.surface, strict=True))
         return d
 
-    def surface_row(self) -> np.ndarray:
-        """The surface weights as a ``(6,)`` array (zeros for none)."""
-        return np.array(self.surface if self.surface else (0.0,) * len(SURFACE_TERMS))
+    def surface_rows(self, n: int) -> np.ndarray | None:
+        """The surface weights once per root, ``(n, 6)``; None where there are none (the
+        evaluation's surface argument)."""
+        return np.repeat(np.array([self.surface]), n, axis=0) if self.surface else None
 
 
 _TETRIS_PARAMS: TetrisParams | None = None
@@ -458,7 +462,7 @@ def tetris_scores(rows: np.ndarray, piece: int, next_piece: int, death_penalty: 
         rows, np.array([piece]), np.array([next_piece]), np.array([p.weights]),
         np.array([p.high_stack]), np.array([p.death + death_penalty]),
         well_column=p.well_column, expectimax_plans=p.expectimax_plans,
-        surface=p.surface_row()[None] if p.surface else None)[0]
+        surface=p.surface_rows(1))[0]
 
 
 def tetris_scores_among(rows: np.ndarray, pieces: np.ndarray, next_pieces: np.ndarray,
@@ -494,7 +498,7 @@ def tetris_scores_among(rows: np.ndarray, pieces: np.ndarray, next_pieces: np.nd
     weights = np.repeat(np.array([p.weights]), r_n, axis=0)
     low = stack_height(rows, p.well_column) < p.high_stack
     death = np.full(r_n, p.death + death_penalty)
-    surface = np.repeat(p.surface_row()[None], r_n, axis=0) if p.surface else None
+    surface = p.surface_rows(r_n)
     known = next_pieces[root] >= 0
     ends = ~known  # unknown next piece: the one-placement plan is the plan
     best = np.full(cand.size, -np.inf)

@@ -43,8 +43,7 @@ def _params_arrays(rows: np.ndarray, p: TetrisParams, death_penalty: float):
     """``_Plans.values``' per-root arguments for the one root board ``rows``."""
     root = np.asarray(rows, dtype=np.int32).reshape(1, T.ROWS)
     low = stack_height(root, p.well_column) < p.high_stack
-    surface = p.surface_row()[None] if p.surface else None
-    return np.array([p.weights]), low, np.array([p.death + death_penalty]), surface
+    return np.array([p.weights]), low, np.array([p.death + death_penalty]), p.surface_rows(1)
 
 
 def plan_values(rows: np.ndarray, actions: np.ndarray, pieces: np.ndarray, dead: np.ndarray,

@@ -122,16 +122,10 @@ def run_lifecycle(registry: Registry, run: str | Callable[[], str],
         else:
             run_id = run
         yield run_id
-    except KeyboardInterrupt:
-        if run_id is None:  # stopped before the run was registered
-            raise
-        close("interrupted")
-        MARKED_INTERRUPTED.append((run_id, str(registry.path)))
-        raise KeyboardInterrupt from None
     except BaseException as exc:
-        if run_id is None:
+        if run_id is None:  # stopped or failed before the run was registered
             raise
-        if signal_behind(exc) is not None:  # a signal that came out as another error
+        if signal_behind(exc) is not None:  # Ctrl-C, SIGTERM, or one behind another error
             close("interrupted")
             MARKED_INTERRUPTED.append((run_id, str(registry.path)))
             raise KeyboardInterrupt from None
