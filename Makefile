@@ -339,10 +339,16 @@ row-surface-h2: install
 row-surface-rollout-h4: install
 	$(ROW_SCORE) --denoiser tetris --K 64 --H 4 --futures 4 --rerank score --tail teacher \
 		--tetris-weights surface --label "Rollout (H=4, M=4), surface"
+row-search-h4: install
+	$(ROW_SCORE) --denoiser tetris --K 64 --H 4 --rerank score --tail search \
+		--tetris-weights surface --label "Search (H=4), surface"
+row-search-h2: install
+	$(ROW_SCORE) --denoiser tetris --K 64 --H 2 --rerank score --tail search \
+		--tetris-weights surface --label "Search (H=2), surface"
 ROWS_VALUE := row-value-h1 row-value-h2 row-value-h4 row-value-h8 row-value-h4-tail \
 	row-value-h8-tail row-value-h4-m4 row-value-h4-tail-m4 row-score-h1 row-score-h4-expectimax \
 	row-rollout-h4 row-rollout-h8 row-rollout-h16-m4 row-surface-teacher row-surface-h2 \
-	row-surface-rollout-h4
+	row-surface-rollout-h4 row-search-h2 row-search-h4
 
 .PHONY: value-data value improve table-value $(ROWS_VALUE)
 table-value: $(ROWS_VALUE) row-score-teacher row-score-h2-expectimax row-score-eltetris

@@ -88,7 +88,9 @@ def eval_cmd(
     tail: str = typer.Option(_E.tail, help=f"causal (v2) only: {_one_of(TAILS)}: the known "
                              "prefix scored "
                              "exactly, minus the death penalty x the share of imagined futures "
-                             "whose tail dies; or the board at the end of the tail scored."),
+                             "whose tail dies; or the board at the end of the tail scored "
+                             "(the others: docs/design.md; search: the H - 2 unknown pieces "
+                             "enumerated, nothing imagined)."),
     label: str = typer.Option(_E.label, help="Label of the run (the report's Configuration)."),
     workers: int = typer.Option(_E.workers, help="Episode processes (0 = all cores; with "
                                 "--backend ray: Ray workers, 0 = all the cluster's CPUs)."),

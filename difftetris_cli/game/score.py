@@ -64,9 +64,50 @@ def plan_values(rows: np.ndarray, actions: np.ndarray, pieces: np.ndarray, dead:
     return plans.values(weights, low, p.well_column, death, surface)
 
 
+def _top_per_group(groups: np.ndarray, values: np.ndarray, width: int) -> np.ndarray:
+    """Indices of the ``width`` highest ``values`` of each group (``groups`` ascending, as
+    ``_Plans.children`` gives them), ties in index order; grouped, best first."""
+    order = np.lexsort((-values, groups))
+    g = groups[order]
+    start = np.searchsorted(g, g, side="left")
+    return order[np.arange(order.size) - start < width]
+
+
+def _ply(plans: _Plans, depth: int, width: int, fallback: np.ndarray, weights, low,
+         well_column: int, death: np.ndarray, surface) -> np.ndarray:
+    """Each plan's value in expectation over the 7 pieces that may come next, ``(n,)``: the
+    mean over the pieces of the best placement's value. ``depth`` 1: the best by the
+    evaluation of the plan one placement longer (the teacher's ply); ``depth`` d > 1: each
+    piece's ``width`` best placements by that evaluation are each valued ``_ply(d - 1)``
+    and the best of those counts. A piece with no feasible placement costs the death:
+    ``fallback`` (the plan's own value) minus the death cost."""
+    n = plans.root.size
+    each = np.repeat(np.arange(n), T.N_PIECES)
+    piece = np.tile(np.arange(T.N_PIECES), n)
+    parents = plans.take(each)
+    if depth == 1:
+        best = parents.children_best(piece, weights, low, well_column, death, surface)
+    else:
+        parent, child = parents.children(piece)
+        v = child.values(weights, low, well_column, death, surface)
+        sel = _top_per_group(parent, v, width)
+        sub = child.take(sel)
+        e = v[sel].copy()
+        alive = ~sub.over  # a placement that ends the game is worth its own value
+        if alive.any():
+            e[alive] = _ply(sub.take(np.flatnonzero(alive)), depth - 1, width, v[sel][alive],
+                            weights, low, well_column, death, surface)
+        best = np.full(each.size, -np.inf)
+        np.maximum.at(best, parent[sel], e)
+    blocked = ~np.isfinite(best)
+    best[blocked] = fallback[each[blocked]] - death[plans.root[each[blocked]]]
+    return best.reshape(n, T.N_PIECES).mean(axis=1)
+
+
 def expectimax_values(rows: np.ndarray, prefix: np.ndarray, pieces: np.ndarray,
                       dead: np.ndarray, death_penalty: float, top: int,
-                      params: TetrisParams | None = None) -> np.ndarray:
+                      params: TetrisParams | None = None, depth: int = 1,
+                      width: int = 2) -> np.ndarray:
     """The teacher's expectimax ply over the unknown third piece, for given two-placement
     prefixes: ``(N,)`` float64.
 
@@ -77,6 +118,11 @@ def expectimax_values(rows: np.ndarray, prefix: np.ndarray, pieces: np.ndarray,
     the 7 (a piece with no feasible placement costs the death), as the teacher does over
     its own best plans. The other prefixes keep their two-placement order below all of
     those expectations. ``top`` <= 0: the two-placement values.
+
+    ``depth`` > 1 searches that many unknown pieces (``_ply``): each of the first d - 1
+    unknown pieces' ``width`` best placements (by the evaluation of the plan they make) is
+    valued in expectation over the next piece, down to the teacher's ply at the last.
+    ``depth`` 1 is the teacher's ply (``width`` unused).
     """
     p = tetris_params() if params is None else params
     # the two-placement values (``plan_values``), from one replay that the ply reuses
@@ -94,12 +140,7 @@ def expectimax_values(rows: np.ndarray, prefix: np.ndarray, pieces: np.ndarray,
         return two
     plans = replayed.take(keep)  # each plan's replay is its own: the same as replaying these
     plans.over = np.zeros(keep.size, dtype=bool)
-    each = np.repeat(np.arange(keep.size), T.N_PIECES)
-    third = np.tile(np.arange(T.N_PIECES), keep.size)
-    best = plans.take(each).children_best(third, weights, low, p.well_column, death, surface)
-    blocked = ~np.isfinite(best)
-    best[blocked] = two[keep][each[blocked]] - death[0]
-    expect = best.reshape(keep.size, T.N_PIECES).mean(axis=1)
+    expect = _ply(plans, depth, width, two[keep], weights, low, p.well_column, death, surface)
     out = two.copy()
     rest = np.setdiff1d(np.flatnonzero(np.isfinite(two)), keep)
     if rest.size:  # below every expectation, in their two-placement order

@@ -44,21 +44,26 @@ class PlanningError(UserError):
 
 
 ROLLOUT_TAIL = "teacher"
+SEARCH_TAIL = "search"
+PREFIX_TAILS = (ROLLOUT_TAIL, SEARCH_TAIL)
+"""The tails whose plan model decodes only the two known placements: the rollout's fixed
+policy plays the rest, the search enumerates it."""
 """The tail played by the fixed rollout policy (``game.rollout``), not by the plan model."""
 
 
 def decoded_horizon(H: int, tail: str | None = None) -> int:
     """The positions the plan model itself decodes for a plan of horizon ``H``: all H,
-    but the two known placements only with the rollout tail (the fixed policy plays the
-    rest)."""
-    return min(H, 2) if tail == ROLLOUT_TAIL else H
+    but the two known placements only with the rollout and search tails
+    (``PREFIX_TAILS``)."""
+    return min(H, 2) if tail in PREFIX_TAILS else H
 
 
 def check_horizon(H: int, trained: int, tail: str | None = None) -> None:
     """Refuse a plan horizon ``H`` above the plan model's trained horizon ``trained``
     (its ``cfg.horizon``: positions it has no embedding for) as an ``OptionError`` on
     ``H``. Every planner and the bench call this before sampling. Only what the model
-    decodes counts (``decoded_horizon``): with the rollout tail any H is allowed."""
+    decodes counts (``decoded_horizon``): with the rollout and search tails any H is
+    allowed (the search tail bounds its own, ``SEARCH_MAX_H``)."""
     if decoded_horizon(H, tail) > trained:
         raise OptionError("H", f"{H} exceeds the denoiser's trained horizon {trained}; "
                                f"use at most {trained}")

@@ -61,6 +61,8 @@ from .spec import (
     DEFAULT_TAIL,
     RERANKS,
     ROLLOUT_TOP,
+    SEARCH_MAX_H,
+    SEARCH_WIDTH,
     TAILS,
     VALUE_RERANKS,
     VALUE_TAIL_TOP,
@@ -105,8 +107,13 @@ class PlannerV2:
             raise OptionError("tail", f"teacher goes with --rerank score (got {rerank})")
         if tail == "expectimax" and rerank != "score":
             raise OptionError("tail", f"expectimax goes with --rerank score (got {rerank})")
-        if tail in ("expectimax", "teacher") and H < 2:
+        if tail == "search" and rerank != "score":
+            raise OptionError("tail", f"search goes with --rerank score (got {rerank})")
+        if tail in ("expectimax", "teacher", "search") and H < 2:
             raise OptionError("tail", f"{tail} values two known placements: it needs H >= 2")
+        if tail == "search" and H > SEARCH_MAX_H:
+            raise OptionError("H", f"{H} is too long for --tail search (7 pieces a placement "
+                                   f"searched); use at most {SEARCH_MAX_H}")
         self.tail = tail
         self.rng = np.random.default_rng(0)
         self.timer: NullTimer | StageTimer = NO_TIMER
@@ -120,6 +127,8 @@ class PlannerV2:
     def _futures(self, state: PlanState) -> np.ndarray:
         """``(M, F)`` imagined pieces after n: F = H (the tail, then two after the plan)."""
         F = self.H if self.H >= 2 else 1
+        if self.tail == "search":  # none is used: drawn as at H = 2, so H = 3 is expectimax's
+            F = 2
         if self.oracle:
             return state.true_future(F)[None, :]
         return self.rng.integers(T.N_PIECES, size=(self.M, F))
@@ -130,6 +139,8 @@ class PlannerV2:
         futures = self._futures(state)
         if self.tail == "teacher":
             return self._plan_rollout(state, futures, t0)
+        if self.tail == "search":
+            return self._plan_search(state, futures, t0)
         plans = sample_plans_v2(self.model, state.rows, state.piece, state.next_piece,
                                 self.K, self.H, self.tau, self.rng, futures,
                                 masked=self.constraint == "mask",
@@ -196,6 +207,34 @@ class PlannerV2:
             chosen = int(np.argmax(rollout))
         # its plan: the prefix, then its rollout under future 0 (-1 if not rolled out)
         return self._decision(state, plans, futures, actions[chosen], chosen, rollout, None, t0)
+
+    def _plan_search(self, state: PlanState, futures: np.ndarray, t0: float) -> Decision:
+        """``--tail search``: the K prefixes over the known pieces, each valued in exact
+        expectation over the H - 2 unknown pieces after them (``expectimax_values`` at
+        depth H - 2: the teacher's evaluation of the H-placement plan, the best
+        continuation of each piece sequence searched, ``SEARCH_WIDTH`` placements a piece).
+        Only the teacher's ``expectimax_plans`` best prefixes by their two-placement value
+        are searched; the others keep that order below them. H = 2: the two placements'
+        value. No future is imagined; the recorded plan is the prefix alone."""
+        L = 2
+        plans = sample_plans_v2(self.model, state.rows, state.piece, state.next_piece,
+                                self.K, L, self.tau, self.rng, futures,
+                                masked=self.constraint == "mask", timer=self.timer)
+        with self.timer.part("expectimax"):
+            known = np.array([state.piece, state.next_piece])
+            if self.H == L:
+                base = plan_values(state.rows, plans.actions, known, plans.prefix_dead,
+                                   self.death_penalty)
+            else:
+                base = expectimax_values(state.rows, plans.actions, known, plans.prefix_dead,
+                                         self.death_penalty, tetris_params().expectimax_plans,
+                                         depth=self.H - L, width=SEARCH_WIDTH)
+        with self.timer.part("scoring"):
+            rollout = np.where(plans.usable, base, -np.inf)
+            chosen = int(np.argmax(rollout))
+        actions = np.full(self.H, -1, dtype=np.int64)
+        actions[:L] = plans.actions[chosen]
+        return self._decision(state, plans, futures, actions, chosen, rollout, None, t0)
 
     # ------------------------------------------------------------------ scoring
     def _score(self, state: PlanState, plans, futures: np.ndarray

@@ -13,7 +13,7 @@ the plan's real points plus the learned value of the future at its end (``--valu
 VALUE_RERANKS = ("value",)
 """The reranks whose leaf is the learned value of the future (``planning.value``): they
 need ``--value``."""
-TAILS = ("survival", "leaf", "expectimax", "value", "teacher")
+TAILS = ("survival", "leaf", "expectimax", "value", "teacher", "search")
 """How the imagined tail enters a candidate's value. ``survival`` (the default): the value
 is the known prefix's leaf score minus the death penalty times the share of futures in
 which the greedy tail dies; ``leaf``: the score of the board at the end of the tail;
@@ -26,7 +26,18 @@ model's greedy guess; ``teacher`` (``--rerank score`` only): a rollout, the pref
 valued with the teacher's ply as under ``expectimax``, the best ``ROLLOUT_TOP`` of them
 each played on for H - 2 placements by a fixed cheap policy (``game.rollout``: the
 teacher's two-piece search without its ply) under the M common futures, and charged the
-death cost times the share of futures in which the rollout dies."""
+death cost times the share of futures in which the rollout dies; ``search`` (``--rerank
+score`` only): no imagined tail at all, the H - 2 placements after the two known ones are
+searched over every piece that may come (expectimax: the mean over the 7 pieces of the
+best continuation, each unknown piece's ``SEARCH_WIDTH`` best placements searched on, the
+last one's best), so the plan's value looks H placements ahead in exact expectation; H = 3
+is ``expectimax`` at H = 2 and H = 2 the two placements' own value."""
+SEARCH_WIDTH = 2
+"""``--tail search``: the placements of each unknown piece (but the last) searched on,
+best first by the evaluation of the plan they make."""
+SEARCH_MAX_H = 5
+"""``--tail search``: the longest plan searched (H = 5 is three unknown pieces: 7^3 piece
+sequences per prefix)."""
 VALUE_TAIL_TOP = 4
 """``--tail value``: each tail placement is the best, by its points plus the learned value
 of the board it leaves, of the model's this many most likely feasible proposals."""

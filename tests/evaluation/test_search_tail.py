@@ -1,0 +1,60 @@
+"""``eval --tail search``: the plan's value looks H placements ahead, the unknown ones
+enumerated over the 7 pieces instead of imagined.
+
+* H = 3 plays the shipped score planner (``--H 2 --tail expectimax``: the teacher's ply is
+  one searched piece) decision for decision, the same actions, slots and values;
+* H = 4 searches one more piece and plays otherwise; its recorded plan is the two known
+  placements, then -1 (nothing imagined);
+* the tail is refused, one line and exit 2, with another rerank, below H = 2 and above
+  ``SEARCH_MAX_H``.
+"""
+
+from __future__ import annotations
+
+import json
+
+from helpers import connect, run_cli
+
+from difftetris_cli.planning.causal.spec import SEARCH_MAX_H
+
+COMMON = ["eval", "--denoiser", "tetris", "--K", "16", "--rerank", "score", "--episodes", "1",
+          "--max-steps", "25", "--seed", "4", "--workers", "1", "--format", "json"]
+
+
+def run(capsys, db, *extra):
+    code, out, err = run_cli([*COMMON, "--db", db, *extra], capsys)
+    assert code == 0, err
+    return json.loads(out)["run_id"]
+
+
+def decisions(db, run_id):
+    con = connect(db)
+    rows = con.execute("SELECT action, chosen, rollout_scores, plan FROM decisions "
+                       "WHERE run_id = ? ORDER BY episode, step", [run_id]).fetchall()
+    con.close()
+    return rows
+
+
+def test_h3_search_is_the_shipped_expectimax_and_h4_looks_further(tmp_path, capsys):
+    db = tmp_path / "runs.db"
+    ply = decisions(db, run(capsys, db, "--H", "2", "--tail", "expectimax"))
+    h3 = decisions(db, run(capsys, db, "--H", "3", "--tail", "search"))
+    h4 = decisions(db, run(capsys, db, "--H", "4", "--tail", "search"))
+    assert len(ply) == len(h3) == 25
+    assert [r[:3] for r in ply] == [r[:3] for r in h3]
+    assert [r[2] for r in h4] != [r[2] for r in h3]
+    for action, _, _, plan in h4:
+        recorded = json.loads(plan)
+        assert recorded["actions"][0] == action and recorded["actions"][2:] == [-1, -1]
+        assert len(recorded["pieces"]) == 4
+
+
+def test_search_is_refused_where_it_cannot_play(tmp_path, capsys):
+    db = tmp_path / "runs.db"
+    for extra, word in ((["--H", "4", "--tail", "search", "--rerank", "heuristic"], "--tail"),
+                        (["--H", "1", "--tail", "search"], "--tail"),
+                        (["--H", str(SEARCH_MAX_H + 1), "--tail", "search"], "--H")):
+        code, out, err = run_cli([*COMMON, "--db", db, *extra], capsys)
+        lines = err.strip().splitlines()
+        assert code == 2 and len(lines) == 1 and word in lines[0], err
+        assert "Traceback" not in err

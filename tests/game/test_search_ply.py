@@ -1,0 +1,123 @@
+"""``score.expectimax_values`` at depth > 1 (``--tail search``) against a slow, obvious
+reference: every piece sequence enumerated one placement at a time with the engine, every
+plan valued by ``plan_values`` (the teacher's evaluation of a plan of any length), the
+``width`` best placements of each unknown piece but the last searched on, the best of the
+last one's, and the mean over the 7 pieces at each unknown position."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from difftetris_cli.game import engine as T
+from difftetris_cli.game import expert as X
+from difftetris_cli.game.score import _top_per_group, expectimax_values, plan_values
+from difftetris_cli.game.states import realistic_states
+
+from .test_score import two_piece_plans
+
+PENALTY = 100.0
+
+
+def surface_params(high: bool = False) -> X.TetrisParams:
+    p = X.use_tetris_weights(X.tetris_weights_file("surface"))
+    X.use_tetris_weights(None)
+    return replace(p, high_stack=0) if high else p
+
+
+def _continue(rows, acts, pieces, piece, params):
+    """Every feasible placement of ``piece`` after the plan ``acts``: ``(actions, plan
+    values, dead)`` in the mask's order (empty: none is feasible)."""
+    board = rows.copy()
+    for a, p in zip(acts, pieces, strict=True):
+        board = T.place_rows(board, np.array([p]), np.array([a]))[0]
+    feasible = np.flatnonzero(T.valid_mask_rows(board, np.array([piece]))[0])
+    if feasible.size == 0:
+        return feasible, np.zeros(0), np.zeros(0, bool)
+    over = T.place_rows(np.repeat(board, feasible.size, axis=0),
+                        np.full(feasible.size, piece), feasible)[2]
+    plans = np.array([[*acts, a] for a in feasible])
+    v = plan_values(rows, plans, np.array([*pieces, piece]), over, PENALTY, params)
+    return feasible, v, over
+
+
+def reference(rows, acts, pieces, own, depth, width, params):
+    """The value of the alive plan ``acts`` (worth ``own``) over ``depth`` unknown pieces."""
+    death = params.death + PENALTY
+    out = []
+    for piece in range(T.N_PIECES):
+        feasible, v, over = _continue(rows, acts, pieces, piece, params)
+        if feasible.size == 0:
+            out.append(own - death)
+            continue
+        if depth == 1:
+            out.append(v.max())
+            continue
+        order = sorted(range(feasible.size), key=lambda j: (-v[j], j))[:width]
+        best = -np.inf
+        for j in order:
+            e = v[j] if over[j] else reference(rows, [*acts, feasible[j]], [*pieces, piece],
+                                               v[j], depth - 1, width, params)
+            best = max(best, e)
+        out.append(best)
+    return float(np.mean(out))
+
+
+STATES = realistic_states(6, seed=11)
+
+
+@pytest.mark.parametrize("i", range(len(STATES)))
+@pytest.mark.parametrize(("depth", "width", "high"), [(2, 2, False), (2, 3, False),
+                                                       (2, 2, True)])
+def test_the_search_is_the_enumerated_expectation(i, depth, width, high):
+    rows, piece, nxt = STATES[i]
+    params = surface_params(high)
+    prefix, dead = two_piece_plans(rows, piece, nxt)
+    top = 3
+    got = expectimax_values(rows, prefix, np.array([piece, nxt]), dead, PENALTY, top, params,
+                            depth=depth, width=width)
+    two = plan_values(rows, prefix, np.array([piece, nxt]), dead, PENALTY, params)
+    kept = np.argsort(-two, kind="stable")[:top]
+    kept = kept[~dead[kept]]
+    assert kept.size
+    for k in kept:
+        want = reference(rows, list(prefix[k]), [piece, nxt], two[k], depth, width, params)
+        assert got[k] == pytest.approx(want, rel=1e-12, abs=1e-9)
+    # the other prefixes rank below every searched one, in their two-placement order
+    rest = np.setdiff1d(np.flatnonzero(np.isfinite(two)), kept)
+    assert (got[rest] < got[kept].min()).all()
+    assert (np.argsort(-got[rest], kind="stable") == np.argsort(-two[rest], kind="stable")).all()
+
+
+def test_depth_one_is_the_teachers_ply_whatever_the_width():
+    rows, piece, nxt = STATES[0]
+    params = surface_params()
+    prefix, dead = two_piece_plans(rows, piece, nxt)
+    one = expectimax_values(rows, prefix, np.array([piece, nxt]), dead, PENALTY, 16, params)
+    for width in (1, 5):
+        again = expectimax_values(rows, prefix, np.array([piece, nxt]), dead, PENALTY, 16,
+                                  params, depth=1, width=width)
+        assert one.tobytes() == again.tobytes()
+
+
+def test_a_wider_search_is_never_worth_less():
+    """Searching more placements of the third piece can only find a better continuation."""
+    rows, piece, nxt = STATES[2]
+    params = surface_params()
+    prefix, dead = two_piece_plans(rows, piece, nxt)
+    args = (rows, prefix, np.array([piece, nxt]), dead, PENALTY, 4, params)
+    narrow = expectimax_values(*args, depth=2, width=1)
+    wide = expectimax_values(*args, depth=2, width=4)
+    two = plan_values(rows, prefix, np.array([piece, nxt]), dead, PENALTY, params)
+    kept = np.argsort(-two, kind="stable")[:4]
+    kept = kept[~dead[kept]]
+    assert (wide[kept] >= narrow[kept] - 1e-9).all() and (wide[kept] > narrow[kept]).any()
+
+
+def test_top_per_group_takes_the_best_of_each_group_ties_in_order():
+    groups = np.array([0, 0, 0, 1, 1, 3, 3, 3])
+    values = np.array([1.0, 5.0, 5.0, 2.0, 7.0, 0.0, -1.0, 3.0])
+    assert _top_per_group(groups, values, 2).tolist() == [1, 2, 4, 3, 7, 5]
+    assert _top_per_group(groups, values, 1).tolist() == [1, 4, 7]
