@@ -4,7 +4,7 @@ enumerated over the 7 pieces instead of imagined.
 * H = 3 plays the shipped score planner (``--H 2 --tail expectimax``: the teacher's ply is
   one searched piece) decision for decision, the same actions, slots and values;
 * H = 4 searches one more piece and plays otherwise; its recorded plan is the two known
-  placements, then -1 (nothing imagined);
+  placements and their pieces (nothing is imagined);
 * the tail is refused, one line and exit 2, with another rerank, below H = 2 and above
   ``SEARCH_MAX_H``.
 """
@@ -40,13 +40,15 @@ def test_h3_search_is_the_shipped_expectimax_and_h4_looks_further(tmp_path, caps
     ply = decisions(db, run(capsys, db, "--H", "2", "--tail", "expectimax"))
     h3 = decisions(db, run(capsys, db, "--H", "3", "--tail", "search"))
     h4 = decisions(db, run(capsys, db, "--H", "4", "--tail", "search"))
+    h5 = decisions(db, run(capsys, db, "--H", "5", "--tail", "search", "--max-steps", "3"))
+    assert len(h5) == 3
     assert len(ply) == len(h3) == 25
     assert [r[:3] for r in ply] == [r[:3] for r in h3]
     assert [r[2] for r in h4] != [r[2] for r in h3]
     for action, _, _, plan in h4:
         recorded = json.loads(plan)
-        assert recorded["actions"][0] == action and recorded["actions"][2:] == [-1, -1]
-        assert len(recorded["pieces"]) == 4
+        assert recorded["actions"][0] == action and len(recorded["actions"]) == 2
+        assert len(recorded["pieces"]) == 2
 
 
 def test_search_is_refused_where_it_cannot_play(tmp_path, capsys):

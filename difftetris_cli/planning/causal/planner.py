@@ -215,7 +215,8 @@ class PlannerV2:
         continuation of each piece sequence searched, ``SEARCH_WIDTH`` placements a piece).
         Only the teacher's ``expectimax_plans`` best prefixes by their two-placement value
         are searched; the others keep that order below them. H = 2: the two placements'
-        value. No future is imagined; the recorded plan is the prefix alone."""
+        value. No future is imagined; the recorded plan is the known prefix alone (its
+        two placements and pieces)."""
         L = 2
         plans = sample_plans_v2(self.model, state.rows, state.piece, state.next_piece,
                                 self.K, L, self.tau, self.rng, futures,
@@ -232,9 +233,9 @@ class PlannerV2:
         with self.timer.part("scoring"):
             rollout = np.where(plans.usable, base, -np.inf)
             chosen = int(np.argmax(rollout))
-        actions = np.full(self.H, -1, dtype=np.int64)
-        actions[:L] = plans.actions[chosen]
-        return self._decision(state, plans, futures, actions, chosen, rollout, None, t0)
+        # its plan: the two known placements (the searched pieces are every piece)
+        return self._decision(state, plans, futures, plans.actions[chosen], chosen, rollout,
+                              None, t0)
 
     # ------------------------------------------------------------------ scoring
     def _score(self, state: PlanState, plans, futures: np.ndarray
