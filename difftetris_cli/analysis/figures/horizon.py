@@ -108,18 +108,21 @@ def horizon_figure(series: dict[str, list[dict[str, Any]]], teachers: list[dict[
     top = max(means_all) if means_all else 0.0
     colors = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b"]
     for i, (name, rows) in enumerate(sorted(series.items())):
+        # past the sixth series a colour comes back, with another marker and line
         c = colors[i % len(colors)]
+        m, ls = ("o", "-") if i < len(colors) else ("s", "--")
         hs = [r["H"] for r in rows]
         means = [r["mean"] for r in rows]
         err = [[max(0.0, r["mean"] - r["ci_low"]) if r["ci_low"] is not None else 0.0
                 for r in rows],
                [max(0.0, r["ci_high"] - r["mean"]) if r["ci_high"] is not None else 0.0
                 for r in rows]]
-        ax_s.errorbar(hs, means, yerr=err, color=c, marker="o", capsize=4, label=name)
+        ax_s.errorbar(hs, means, yerr=err, color=c, marker=m, linestyle=ls, capsize=4,
+                      label=name)
         if ax_z is not None and max(means) >= 0.5 * top:
-            ax_z.errorbar(hs, means, yerr=err, color=c, marker="o", capsize=4)
-        ax_t.plot(hs, [100.0 * r["tetris_share"] for r in rows], color=c, marker="o",
-                  label=name)
+            ax_z.errorbar(hs, means, yerr=err, color=c, marker=m, linestyle=ls, capsize=4)
+        ax_t.plot(hs, [100.0 * r["tetris_share"] for r in rows], color=c, marker=m,
+                  linestyle=ls, label=name)
     for j, t in enumerate(teachers):
         style = dict(color="0.35", linewidth=1.2,
                      linestyle=["--", ":", "-.", (0, (5, 1, 1, 1, 1, 1))][j % 4])
