@@ -71,7 +71,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..errors import check_choice, check_float, check_int
+from ..errors import OptionError, UserError, check_choice, check_float, check_int
 from ..game import engine as T
 from ..game import seeds
 from ..game.states import realistic_states as game_states
@@ -138,6 +138,10 @@ class BenchConfig(PlannerOptions, ArchitectureOptions):
     speed ratio measured in one run (e.g. ``--denoiser v2 --baseline v1``)."""
     device: str = DEFAULT_DEVICE
     """Where the networks run (``planning.device.DEVICES``); the record names it."""
+    tetris_weights: str | None = None
+    """``--rerank score`` only: another ``tetris`` evaluation (a shipped name such as
+    ``surface``, or a weights file), as ``eval --tetris-weights`` plays it; the record
+    names it and its sha256 (``teacher_sha256``). None: tetris_weights.json."""
 
     def validate(self) -> None:
         """One ``OptionError`` per bad option (the device's availability: ``run_bench``)."""
@@ -154,6 +158,8 @@ class BenchConfig(PlannerOptions, ArchitectureOptions):
         check_float("tau", self.tau, 0.0, lo_open=True)
         check_float("death_penalty", self.death_penalty, 0.0)
         check_choice("device", self.device, DEVICES)
+        if self.tetris_weights is not None and self.rerank != "score":
+            raise OptionError("tetris_weights", f"goes with --rerank score (got {self.rerank})")
 
 
 def _note(msg: str) -> None:
@@ -288,6 +294,7 @@ def run_bench(cfg: BenchConfig, model: Any = None, critic: Any = None,
     if states is None:
         states = realistic_states(cfg.decisions, cfg.seed)
     states = states[: cfg.decisions]
+    teacher = _use_tetris_weights(cfg.tetris_weights)
     old_threads = torch.get_num_threads()
     torch.set_num_threads(cfg.threads)
     try:
@@ -297,9 +304,35 @@ def run_bench(cfg: BenchConfig, model: Any = None, critic: Any = None,
             base_cfg = BenchConfig(**{**asdict(cfg), "denoiser": cfg.baseline, "baseline": None,
                                       "sequential": False})
             result |= _baseline(base_cfg, result, states, critic, progress)
-        return result | {"device": str(device)} | _checkpoint_digests(cfg, critic_source)
+        return (result | {"device": str(device), "tetris_weights": cfg.tetris_weights,
+                          "teacher_sha256": teacher}
+                | _checkpoint_digests(cfg, critic_source))
     finally:
         torch.set_num_threads(old_threads)
+        if cfg.tetris_weights is not None:
+            from ..game.expert import use_tetris_weights
+
+            use_tetris_weights(None)
+
+
+def _use_tetris_weights(name_or_path: str | None) -> str | None:
+    """Make ``--tetris-weights`` the process' evaluation; its file's sha256 (None: the
+    shipped one is left as it is). A missing or unreadable file is a one-line
+    ``UserError``."""
+    if name_or_path is None:
+        return None
+    from .. import weights
+    from ..game.expert import parse_tetris_weights, tetris_weights_file, use_tetris_weights
+
+    path = Path(tetris_weights_file(name_or_path))
+    if not path.is_file():
+        raise UserError(f"tetris evaluation weights {name_or_path} not found")
+    try:
+        parse_tetris_weights(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as e:
+        raise UserError(f"tetris evaluation weights {name_or_path}: {e}") from None
+    use_tetris_weights(str(path))
+    return weights.sha256(path)
 
 
 def _checkpoint_digests(cfg: BenchConfig, critic_source: str | None) -> dict[str, str | None]:

@@ -54,6 +54,9 @@ def bench_cmd(
                             "the shipped one)."),
     value: str = typer.Option(_B.value, help="Value model for --rerank value (default: the "
                               "shipped one)."),
+    tetris_weights: str = typer.Option(_B.tetris_weights, help="--rerank score only: "
+                                       "another tetris evaluation, a shipped name (surface, "
+                                       "surface-tall) or a weights file (eval --help)."),
     precision: str = typer.Option(_B.precision, help=f"The plan model's "
                                   f"denoiser arithmetic ({', '.join(PRECISIONS)}): fp32 "
                                   "(the reference, "
@@ -77,7 +80,8 @@ def bench_cmd(
                       decisions=decisions, sequential_decisions=sequential_decisions,
                       sequential=sequential, threads=threads, seed=seed, denoiser=denoiser,
                       dqn=dqn, value=value, precision=precision, compile=compile, baseline=baseline,
-                      futures=futures, gamma=gamma, tail=tail, device=device)
+                      futures=futures, gamma=gamma, tail=tail, device=device,
+                      tetris_weights=tetris_weights)
     cfg.validate()
     results = run_grid(cfg) if grid else [run_bench(cfg)]
     if json_out:
