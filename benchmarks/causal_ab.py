@@ -63,6 +63,9 @@ def main() -> None:
     ap.add_argument("--futures", type=int, default=1)
     ap.add_argument("--states", type=int, default=30)
     ap.add_argument("--reps", type=int, default=1)
+    ap.add_argument("--tetris-weights", default=None,
+                    help="this tree's tetris evaluation for the whole process (a shipped name "
+                         "or a file, as eval --tetris-weights): only --rerank score uses it")
     ap.add_argument("--vs", default=None,
                     help="another configuration of this tree, interleaved with it, e.g. "
                          "'--denoiser v2 --rerank heuristic' (options it does not name are "
@@ -73,6 +76,9 @@ def main() -> None:
     if a.base:
         planners["base"] = build(_package(a.base), a, "fp32")
     mine = _package(None)
+    if a.tetris_weights:  # process-wide, as eval sets it: the planners below all read it
+        expert = sys.modules["_ab_None_difftetris_cli.game.expert"]
+        expert.use_tetris_weights(expert.tetris_weights_file(a.tetris_weights))
     planners["this"] = build(mine, a, "fp32")
     if a.bf16:
         planners["this_bf16"] = build(mine, a, "bf16")
