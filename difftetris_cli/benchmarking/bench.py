@@ -316,13 +316,16 @@ def run_bench(cfg: BenchConfig, model: Any = None, critic: Any = None,
 
 
 def _use_tetris_weights(name_or_path: str | None) -> str | None:
-    """Make ``--tetris-weights`` the process' evaluation; its file's sha256 (None: the
-    shipped one is left as it is). A missing or unreadable file is a one-line
-    ``UserError``."""
-    if name_or_path is None:
-        return None
+    """Make ``--tetris-weights`` the process' evaluation, as ``build_planner`` does for an
+    eval: each bench sets it, None the shipped tetris_weights.json (whatever an earlier
+    run in the process left). Returns the file's sha256 (None for the shipped one). A
+    missing or unreadable file is a one-line ``UserError``."""
     from .. import weights
     from ..game.expert import parse_tetris_weights, tetris_weights_file, use_tetris_weights
+
+    if name_or_path is None:
+        use_tetris_weights(None)
+        return None
 
     path = Path(tetris_weights_file(name_or_path))
     if not path.is_file():
