@@ -71,7 +71,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..errors import OptionError, UserError, check_choice, check_float, check_int
+from ..errors import OptionError, check_choice, check_float, check_int
 from ..game import engine as T
 from ..game import seeds
 from ..game.states import realistic_states as game_states
@@ -321,19 +321,12 @@ def _use_tetris_weights(name_or_path: str | None) -> str | None:
     run in the process left). Returns the file's sha256 (None for the shipped one). A
     missing or unreadable file is a one-line ``UserError``."""
     from .. import weights
-    from ..game.expert import parse_tetris_weights, tetris_weights_file, use_tetris_weights
+    from ..game.expert import checked_tetris_weights_file, use_tetris_weights
 
     if name_or_path is None:
         use_tetris_weights(None)
         return None
-
-    path = Path(tetris_weights_file(name_or_path))
-    if not path.is_file():
-        raise UserError(f"tetris evaluation weights {name_or_path} not found")
-    try:
-        parse_tetris_weights(path.read_text())
-    except (OSError, UnicodeDecodeError, ValueError) as e:
-        raise UserError(f"tetris evaluation weights {name_or_path}: {e}") from None
+    path = checked_tetris_weights_file(name_or_path)
     use_tetris_weights(str(path))
     return weights.sha256(path)
 

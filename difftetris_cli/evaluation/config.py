@@ -230,16 +230,9 @@ def check_tetris_weights(cfg: EvalConfig) -> None:
     if not plays_tetris_evaluation(cfg):
         raise OptionError("tetris_weights", "goes with --planner expert --expert-eval tetris "
                           "or --rerank score (nothing else plays by the tetris evaluation)")
-    from ..game.expert import parse_tetris_weights, tetris_weights_file
+    from ..game.expert import checked_tetris_weights_file
 
-    p = Path(tetris_weights_file(cfg.tetris_weights))
-    if not p.is_file():
-        raise UserError(f"tetris evaluation weights {cfg.tetris_weights} "
-                        f"{'is a directory' if p.is_dir() else 'does not exist'}")
-    try:
-        parse_tetris_weights(p.read_text())
-    except (ValueError, UnicodeDecodeError) as e:
-        raise UserError(f"tetris evaluation weights {cfg.tetris_weights}: {e}") from None
+    checked_tetris_weights_file(cfg.tetris_weights)
 
 
 def teacher_weights_sha256(cfg: EvalConfig) -> str | None:

@@ -239,6 +239,25 @@ def tetris_weights_file(name_or_path: str) -> str:
     return name_or_path
 
 
+def checked_tetris_weights_file(name_or_path: str):
+    """The ``Path`` of a ``--tetris-weights`` value that names a readable weights file; a
+    one-line ``UserError`` where it does not exist, is a directory or is not one (eval and
+    bench check the option with this)."""
+    from pathlib import Path
+
+    from ..errors import UserError
+
+    p = Path(tetris_weights_file(name_or_path))
+    if not p.is_file():
+        raise UserError(f"tetris evaluation weights {name_or_path} "
+                        f"{'is a directory' if p.is_dir() else 'does not exist'}")
+    try:
+        parse_tetris_weights(p.read_text())
+    except (OSError, ValueError, UnicodeDecodeError) as e:
+        raise UserError(f"tetris evaluation weights {name_or_path}: {e}") from None
+    return p
+
+
 def use_tetris_weights(path: str | None) -> TetrisParams:
     """Make ``path``'s evaluation (a file, a ``SHIPPED_TETRIS_WEIGHTS`` name, or None for
     tetris_weights.json) the process' ``tetris`` evaluation,

@@ -58,7 +58,7 @@ def test_a_bench_without_the_option_plays_the_shipped_evaluation(capsys):
 def test_the_option_is_refused_where_it_cannot_play(capsys, tmp_path):
     for extra, word in ((["--rerank", "heuristic", "--tail", "survival", "--tetris-weights",
                           "surface"], "--tetris-weights"),
-                        (["--tetris-weights", str(tmp_path / "none.json")], "not found")):
+                        (["--tetris-weights", str(tmp_path / "none.json")], "does not exist")):
         code, _, err = run_cli([*BENCH, *extra], capsys)
         lines = err.strip().splitlines()
         assert code == 2 and len(lines) == 1 and word in lines[0], err
