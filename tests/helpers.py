@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import sqlite3
 from pathlib import Path
 
@@ -60,6 +61,13 @@ def connect(db: Path) -> sqlite3.Connection:
     conn = sqlite3.connect(str(db), timeout=60)
     conn.row_factory = sqlite3.Row
     return conn
+
+
+def eval_run_id(argv: list[str], capsys) -> str:
+    """Run ``eval ... --format json`` in process; it must succeed; its run id."""
+    code, out, err = run_cli(argv, capsys)
+    assert code == 0, err
+    return json.loads(out)["run_id"]
 
 
 def records(db: Path, run_id: str) -> tuple[list[tuple], list[tuple]]:

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import json
 
-from helpers import connect, run_cli
+from helpers import connect, eval_run_id, run_cli
 
 from difftetris_cli.planning.causal.spec import SEARCH_MAX_H
 
@@ -22,9 +22,7 @@ COMMON = ["eval", "--denoiser", "tetris", "--K", "16", "--rerank", "score", "--e
 
 
 def run(capsys, db, *extra):
-    code, out, err = run_cli([*COMMON, "--db", db, *extra], capsys)
-    assert code == 0, err
-    return json.loads(out)["run_id"]
+    return eval_run_id([*COMMON, "--db", db, *extra], capsys)
 
 
 def decisions(db, run_id):

@@ -16,7 +16,7 @@ import json
 import shutil
 
 import pytest
-from helpers import COMPARED, connect, records, run_cli
+from helpers import COMPARED, connect, eval_run_id, records, run_cli
 
 from difftetris_cli.evaluation.config import EvalConfig, build_planner
 from difftetris_cli.game.expert import (
@@ -47,9 +47,7 @@ def other_weights(path):
 
 
 def run(capsys, db, *extra):
-    code, out, err = run_cli([*COMMON, "--db", db, *extra], capsys)
-    assert code == 0, err
-    return json.loads(out)["run_id"]
+    return eval_run_id([*COMMON, "--db", db, *extra], capsys)
 
 
 def stored(db, run_id):
