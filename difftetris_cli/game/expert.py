@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..errors import UserError
 from . import engine as T
 from . import kernels as K
 
@@ -239,22 +240,24 @@ def tetris_weights_file(name_or_path: str) -> str:
     return name_or_path
 
 
+class TetrisWeightsError(UserError):
+    """A ``--tetris-weights`` value that names no readable weights file."""
+
+
 def checked_tetris_weights_file(name_or_path: str):
     """The ``Path`` of a ``--tetris-weights`` value that names a readable weights file; a
-    one-line ``UserError`` where it does not exist, is a directory or is not one (eval and
+    one-line ``TetrisWeightsError`` where it does not exist, is a directory or is not one (eval and
     bench check the option with this)."""
     from pathlib import Path
 
-    from ..errors import UserError
-
     p = Path(tetris_weights_file(name_or_path))
     if not p.is_file():
-        raise UserError(f"tetris evaluation weights {name_or_path} "
+        raise TetrisWeightsError(f"tetris evaluation weights {name_or_path} "
                         f"{'is a directory' if p.is_dir() else 'does not exist'}")
     try:
         parse_tetris_weights(p.read_text())
     except (OSError, ValueError, UnicodeDecodeError) as e:
-        raise UserError(f"tetris evaluation weights {name_or_path}: {e}") from None
+        raise TetrisWeightsError(f"tetris evaluation weights {name_or_path}: {e}") from None
     return p
 
 
