@@ -46,6 +46,11 @@ EVALS = {
                                        "teacher"],
     "tetris K64 H4 value": ["--denoiser", "tetris", "--K", "64", "--H", "4", "--rerank",
                             "value"],
+    "tetris K64 H4 search surface": ["--denoiser", "tetris", "--K", "64", "--H", "4",
+                                     "--rerank", "score", "--tail", "search",
+                                     "--tetris-weights", "surface"],
+    "teacher tetris surface-tall": ["--planner", "expert", "--expert-eval", "tetris",
+                                    "--tetris-weights", "surface-tall"],
 }
 BENCHES = {
     "bench v1 K16 H4": ["--denoiser", "v1", "--K", "16", "--H", "4"],

@@ -257,6 +257,24 @@ def _surface(board, well_column, h, out):
     5. the rows ready for a tetris: full outside the well, consecutive upwards from the
        bottom of the well's run.
     """
+    _surface_terms(board, well_column, h, out, True, True)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _surface_terms(board, well_column, h, out, columns, misfit):
+    """``_surface``, where ``columns`` (terms 1 and 2, and 0) and ``misfit`` (term 0, the
+    costly one) say which terms need computing; a term not computed is left 0."""
+    out[0] = 0
+    out[1] = 0
+    out[2] = 0
+    if columns:
+        _column_terms(board, well_column, h, out, misfit)
+    _well_terms(board, well_column, out)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _column_terms(board, well_column, h, out, misfit):
+    """Terms 0 (where ``misfit``), 1 and 2 of ``_surface``: the ones of column heights."""
     for c in range(_COLS):
         h[c] = 0
     for r in range(_ROWS - 1, -1, -1):
@@ -265,7 +283,7 @@ def _surface(board, well_column, h, out):
             if (row >> c) & 1:
                 h[c] = _ROWS - r
     misfits = 0
-    for p in range(1, T.N_PIECES):
+    for p in range(1, T.N_PIECES if misfit else 1):
         fit = False
         for a in range(T.N_ACTIONS):
             if not _STATIC[p, a]:
@@ -304,6 +322,14 @@ def _surface(board, well_column, h, out):
         if h[c] > tallest:
             tallest = h[c]
     excess = tallest - 8
+    out[0] = misfits
+    out[1] = bump
+    out[2] = excess * excess if excess > 0 else 0
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _well_terms(board, well_column, out):
+    """Terms 3, 4 and 5 of ``_surface``: the ones of the well's open run."""
     bit = 1 << well_column
     outside = _FULL & ~bit
     covered = 0
@@ -322,9 +348,6 @@ def _surface(board, well_column, h, out):
     while r >= 0 and board[r] == outside:
         ready += 1
         r -= 1
-    out[0] = misfits
-    out[1] = bump
-    out[2] = excess * excess if excess > 0 else 0
     out[3] = garbage
     out[4] = 4 - ready if ready < 4 else 0
     out[5] = ready
@@ -332,11 +355,16 @@ def _surface(board, well_column, h, out):
 
 @njit(cache=True, nogil=True)
 def _surface_value(board, well_column, w, h, f):
-    """The surface terms weighted by ``w`` (6,), summed left to right."""
-    _surface(board, well_column, h, f)
-    v = np.float64(f[0]) * w[0]
+    """The surface terms weighted by ``w`` (6,), summed left to right.
+
+    A term whose weight is zero is not computed: its product would be that zero itself
+    (every term is a finite count >= 0, and ``f * +-0.0`` is ``+-0.0``), so the sum is the
+    same bit for bit."""
+    misfit = w[0] != 0.0
+    _surface_terms(board, well_column, h, f, misfit or w[1] != 0.0 or w[2] != 0.0, misfit)
+    v = np.float64(f[0]) * w[0] if w[0] != 0.0 else w[0]
     for k in range(1, N_SURFACE):
-        v = v + np.float64(f[k]) * w[k]
+        v = v + (np.float64(f[k]) * w[k] if w[k] != 0.0 else w[k])
     return v
 
 

@@ -166,6 +166,40 @@ def test_children_best_with_surface_terms_is_the_numpy_values_bit_for_bit():
     assert plain[off].tobytes() == got[off].tobytes() and (plain[on] != got[on]).mean() > 0.5
 
 
+def test_children_best_skips_only_terms_of_zero_weight():
+    """``_surface_value`` computes a term only where its weight is not zero: each root here
+    weights a different subset of the six (one term alone, all but one, none; some zeros
+    negative), and the fused ply must still be ``values`` (which computes every term) bit
+    for bit."""
+    rng = np.random.default_rng(11)
+    n_roots = BOARDS.shape[0]
+    roots = X._Plans.start(BOARDS, rng.integers(0, T.N_PIECES, n_roots))
+    plans = roots.take(rng.choice(roots.root.size, 400, replace=False))
+    pieces = rng.integers(0, T.N_PIECES, plans.root.size)
+    weights = np.repeat(np.array([X.tetris_params().weights]), n_roots, axis=0)
+    low = np.ones(n_roots, dtype=bool)
+    death = np.full(n_roots, 1.0e4)
+    masks = [np.eye(6, dtype=bool)[k % 6] for k in range(6)]  # one term alone
+    masks += [~np.eye(6, dtype=bool)[k % 6] for k in range(6)]  # all but one
+    surface = np.zeros((n_roots, 6))
+    for g in range(n_roots):
+        keep = masks[g % len(masks)]
+        surface[g] = np.where(keep, rng.normal(0, 5, 6), -0.0 if g % 2 else 0.0)
+    got = plans.children_best(pieces, weights, low, 9, death, surface)
+    i, child = plans.children(pieces)
+    want = X._group_max(i, child.values(weights, low, 9, death, surface), plans.root.size)
+    assert got.tobytes() == want.tobytes()
+    plain = plans.children_best(pieces, weights, low, 9, death)
+    finite = np.isfinite(plain)
+    assert (plain[finite] != got[finite]).mean() > 0.5
+    for k in range(5):  # each term alone moves some values (ready rows alone: too few roots)
+        alone = (np.flatnonzero(surface[:, k] != 0)[:, None]
+                 == np.flatnonzero((surface != 0).sum(axis=1) == 1)).any(axis=1)
+        roots_k = np.flatnonzero(surface[:, k] != 0)[alone]
+        on = np.isin(plans.root, roots_k) & np.isfinite(plain)
+        assert on.any() and (plain[on] != got[on]).any(), k
+
+
 def test_surface_weights_round_trip_and_the_shipped_file_has_none():
     p = X.tetris_params()
     assert p.surface == () and "surface_weights" not in p.to_dict()
