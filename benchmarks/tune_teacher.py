@@ -158,6 +158,9 @@ def validate(path: str, episodes: int, seed: int, max_steps: int, expectimax: li
     for each expectimax setting, and store the figures under ``validation`` in the file."""
     doc = json.loads(Path(path).read_text())
     p = TetrisParams.from_dict(doc["evaluation"])
+    if p.guard_stack:
+        raise SystemExit(f"{path}: a guard band is not played by the lock-step validation; "
+                         "validate it with difftetris eval --tetris-weights")
     vec = np.array([[*p.weights, *p.surface, p.high_stack]])
     seeds = [(seed, e) for e in range(episodes)]
     out = {}
@@ -239,6 +242,8 @@ def main(argv: list[str] | None = None) -> int:
     start = START
     if args.start:
         start = json.loads(Path(args.start).read_text())["evaluation"]
+        if "guard" in start:
+            ap.error(f"--start {args.start}: the search does not tune a guard band")
     names = terms(args.surface)
     mean = to_vector(start, args.surface)
     for item in args.set:

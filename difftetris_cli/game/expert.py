@@ -157,21 +157,43 @@ class TetrisParams:
     death: float = 1.0e4  # added to the caller's death penalty
     expectimax_plans: int = 0  # >0: best N two-piece plans continued over the 7 third pieces
     surface: tuple[float, ...] = ()  # SURFACE_TERMS weights; () for none (all zero: none)
+    # the guard band: from ``guard_stack`` rows (0: no band) up to ``high_stack`` the
+    # low-stack evaluation is played with these weights instead (the well kept open, the
+    # stack's risk priced), El-Tetris only from ``high_stack``
+    guard_stack: int = 0
+    guard_weights: tuple[float, ...] = ()  # TETRIS_TERMS order
+    guard_surface: tuple[float, ...] = ()  # SURFACE_TERMS order; () for none
 
     def __post_init__(self):
         if not any(self.surface):
             object.__setattr__(self, "surface", ())
+        if not any(self.guard_surface):
+            object.__setattr__(self, "guard_surface", ())
 
     @classmethod
     def from_dict(cls, d: dict) -> TetrisParams:
         w = d["weights"]
         sw = d.get("surface_weights") or {}
-        unknown = sorted(set(sw) - set(SURFACE_TERMS))
-        if unknown:
-            raise KeyError(f"unknown surface terms {unknown}")
-        return cls(tuple(float(w[k]) for k in TETRIS_TERMS), int(d["high_stack"]),
-                   int(d["well_column"]), float(d["death"]), int(d["expectimax_plans"]),
-                   tuple(float(sw.get(k, 0.0)) for k in SURFACE_TERMS))
+        _known(sw, SURFACE_TERMS, "surface terms")
+        weights = tuple(float(w[k]) for k in TETRIS_TERMS)
+        surface = tuple(float(sw.get(k, 0.0)) for k in SURFACE_TERMS)
+        guard = d.get("guard")
+        band = {}
+        if guard is not None:
+            # the band's weights are the low-stack ones with the file's changes
+            gw, gs = guard.get("weights") or {}, guard.get("surface_weights") or {}
+            _known(gw, TETRIS_TERMS, "guard terms")
+            _known(gs, SURFACE_TERMS, "guard surface terms")
+            base = dict(zip(TETRIS_TERMS, weights, strict=True))
+            base_s = dict(zip(SURFACE_TERMS, surface, strict=True))
+            band = {"guard_stack": int(guard["stack"]),
+                    "guard_weights": tuple(float(gw.get(k, base[k])) for k in TETRIS_TERMS),
+                    "guard_surface": tuple(float(gs.get(k, base_s[k])) for k in SURFACE_TERMS)}
+            if not 0 < band["guard_stack"] < int(d["high_stack"]):
+                raise ValueError(f"guard stack {band['guard_stack']} is not between 1 and "
+                                 f"high_stack - 1 ({int(d['high_stack']) - 1})")
+        return cls(weights, int(d["high_stack"]), int(d["well_column"]), float(d["death"]),
+                   int(d["expectimax_plans"]), surface, **band)
 
     def to_dict(self) -> dict:
         d = {"weights": dict(zip(TETRIS_TERMS, self.weights, strict=True)),
@@ -179,12 +201,44 @@ class TetrisParams:
              "death": self.death, "expectimax_plans": self.expectimax_plans}
         if self.surface:
             d["surface_weights"] = dict(zip(SURFACE_TERMS, self.surface, strict=True))
+        if self.guard_stack:
+            d["guard"] = {"stack": self.guard_stack,
+                          "weights": dict(zip(TETRIS_TERMS, self.guard_weights, strict=True))}
+            if self.guard_surface:
+                d["guard"]["surface_weights"] = dict(zip(SURFACE_TERMS, self.guard_surface,
+                                                         strict=True))
         return d
 
     def surface_rows(self, n: int) -> np.ndarray | None:
         """The surface weights once per root, ``(n, 6)``; None where there are none (the
         evaluation's surface argument)."""
         return np.repeat(np.array([self.surface]), n, axis=0) if self.surface else None
+
+    def root_arrays(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """``_Plans.values``' per-root ``(weights (G, 10), low (G,), surface (G, 6) or
+        None)`` for the root boards ``rows (G, 20)``: the mode is read on each root's stack
+        height (outside the well), the guard band's roots get its weights."""
+        rows = np.asarray(rows).reshape(-1, T.ROWS)
+        g_n = rows.shape[0]
+        stack = stack_height(rows, self.well_column)
+        low = stack < self.high_stack
+        weights = np.repeat(np.array([self.weights]), g_n, axis=0)
+        surface = self.surface_rows(g_n)
+        if self.guard_stack:
+            band = low & (stack >= self.guard_stack)
+            weights[band] = self.guard_weights
+            if self.guard_surface and surface is None:
+                surface = np.zeros((g_n, len(SURFACE_TERMS)))
+            if surface is not None:
+                surface[band] = self.guard_surface or 0.0
+        return weights, low, surface
+
+
+def _known(given: dict, terms: tuple[str, ...], what: str) -> None:
+    """``KeyError`` naming the keys of ``given`` that are not ``terms``."""
+    unknown = sorted(set(given) - set(terms))
+    if unknown:
+        raise KeyError(f"unknown {what} {unknown}")
 
 
 _TETRIS_PARAMS: TetrisParams | None = None
@@ -483,11 +537,12 @@ def tetris_scores(rows: np.ndarray, piece: int, next_piece: int, death_penalty: 
                   params: TetrisParams | None = None) -> np.ndarray:
     """The ``tetris`` evaluation's 40 first-action scores on one board (``rows (1, 20)``)."""
     p = tetris_params() if params is None else params
+    weights, _, surface = p.root_arrays(rows)
     return tetris_scores_batch(
-        rows, np.array([piece]), np.array([next_piece]), np.array([p.weights]),
+        rows, np.array([piece]), np.array([next_piece]), weights,
         np.array([p.high_stack]), np.array([p.death + death_penalty]),
         well_column=p.well_column, expectimax_plans=p.expectimax_plans,
-        surface=p.surface_rows(1))[0]
+        surface=surface)[0]
 
 
 def tetris_scores_among(rows: np.ndarray, pieces: np.ndarray, next_pieces: np.ndarray,
@@ -520,10 +575,8 @@ def tetris_scores_among(rows: np.ndarray, pieces: np.ndarray, next_pieces: np.nd
     start = _Plans(root, flat[cand], rows[root], empty, empty, empty,
                    np.zeros(cand.size, bool), np.zeros(cand.size, bool))
     p1 = start.extend(np.arange(cand.size), pieces[root], flat[cand])
-    weights = np.repeat(np.array([p.weights]), r_n, axis=0)
-    low = stack_height(rows, p.well_column) < p.high_stack
+    weights, low, surface = p.root_arrays(rows)
     death = np.full(r_n, p.death + death_penalty)
-    surface = p.surface_rows(r_n)
     known = next_pieces[root] >= 0
     ends = ~known  # unknown next piece: the one-placement plan is the plan
     best = np.full(cand.size, -np.inf)

@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import engine as T
-from .expert import TetrisParams, _Plans, stack_height, tetris_params
+from .expert import TetrisParams, _Plans, tetris_params
 
 
 def _replayed(rows: np.ndarray, actions: np.ndarray, pieces: np.ndarray) -> _Plans:
@@ -41,9 +41,8 @@ def _replayed(rows: np.ndarray, actions: np.ndarray, pieces: np.ndarray) -> _Pla
 
 def _params_arrays(rows: np.ndarray, p: TetrisParams, death_penalty: float):
     """``_Plans.values``' per-root arguments for the one root board ``rows``."""
-    root = np.asarray(rows, dtype=np.int32).reshape(1, T.ROWS)
-    low = stack_height(root, p.well_column) < p.high_stack
-    return np.array([p.weights]), low, np.array([p.death + death_penalty]), p.surface_rows(1)
+    weights, low, surface = p.root_arrays(np.asarray(rows, dtype=np.int32).reshape(1, T.ROWS))
+    return weights, low, np.array([p.death + death_penalty]), surface
 
 
 def plan_values(rows: np.ndarray, actions: np.ndarray, pieces: np.ndarray, dead: np.ndarray,
