@@ -344,12 +344,10 @@ def tetris_board_features(rows: np.ndarray, well_column: int) -> np.ndarray:
 
 def surface_values(rows: np.ndarray, well_column: int, surface: np.ndarray) -> np.ndarray:
     """The weighted surface terms of each board, ``(B,)``: ``surface (B, 6)`` per board,
-    summed left to right as ``kernels.children_best`` sums them."""
-    f = K.surface_features(np.asarray(rows), int(well_column)).astype(np.float64)
-    v = f[:, 0] * surface[:, 0]
-    for k in range(1, f.shape[1]):
-        v = v + f[:, k] * surface[:, k]
-    return v
+    summed left to right as ``kernels.children_best`` sums them (``kernels.surface_weighted``:
+    a term of zero weight is not computed, the sum is the same bit for bit)."""
+    return K.surface_weighted(np.asarray(rows), int(well_column),
+                              np.ascontiguousarray(surface, dtype=np.float64))
 
 
 def stack_height(rows: np.ndarray, well_column: int) -> np.ndarray:

@@ -382,6 +382,21 @@ def surface_features(rows, well_column):
 
 
 @njit(cache=True, nogil=True)
+def surface_weighted(rows, well_column, surface):
+    """``(B, 20)`` row masks and ``surface (B, 6)`` weights -> ``(B,)`` float64: each
+    board's ``_surface_value`` (the terms of zero weight not computed)."""
+    out = np.empty(rows.shape[0], dtype=np.float64)
+    board = np.empty(_ROWS, dtype=np.int64)
+    h = np.empty(_COLS, dtype=np.int64)
+    f = np.empty(N_SURFACE, dtype=np.int64)
+    for b in range(rows.shape[0]):
+        for r in range(_ROWS):
+            board[r] = rows[b, r]
+        out[b] = _surface_value(board, well_column, surface[b], h, f)
+    return out
+
+
+@njit(cache=True, nogil=True)
 def tetris_features(rows, well_column):
     """``(B, 20)`` row masks -> ``(B, 6)`` int64: ``expert.tetris_board_features``."""
     out = np.empty((rows.shape[0], 6), dtype=np.int64)

@@ -166,6 +166,25 @@ def test_children_best_with_surface_terms_is_the_numpy_values_bit_for_bit():
     assert plain[off].tobytes() == got[off].tobytes() and (plain[on] != got[on]).mean() > 0.5
 
 
+def test_surface_values_are_every_weighted_term_bit_for_bit():
+    """``expert.surface_values`` (``kernels.surface_weighted``, which skips the terms of zero
+    weight) against the sum of all six features times their weights, left to right, in
+    numpy: every subset of terms weighted somewhere, zeros of both signs."""
+    rng = np.random.default_rng(12)
+    boards = np.concatenate([BOARDS, T.place_rows(BOARDS, rng.integers(0, 7, BOARDS.shape[0]),
+                                                  rng.integers(0, 10, BOARDS.shape[0]))[0]])
+    keep = rng.random((boards.shape[0], 6)) < 0.5
+    zeros = np.where(rng.random((boards.shape[0], 6)) < 0.5, -0.0, 0.0)
+    surface = np.where(keep, rng.normal(0, 5, (boards.shape[0], 6)), zeros)
+    f = K.surface_features(boards, 9).astype(np.float64)
+    want = f[:, 0] * surface[:, 0]
+    for k in range(1, 6):
+        want = want + f[:, k] * surface[:, k]
+    got = X.surface_values(boards, 9, surface)
+    assert got.tobytes() == want.tobytes()
+    assert len(set(got.tolist())) > boards.shape[0] // 2  # the terms vary
+
+
 def test_children_best_skips_only_terms_of_zero_weight():
     """``_surface_value`` computes a term only where its weight is not zero: each root here
     weights a different subset of the six (one term alone, all but one, none; some zeros
