@@ -40,6 +40,14 @@ def _package(path: str | None):
     return bench
 
 
+def _use_tetris_weights(path: str | None, name: str | None) -> None:
+    """``--tetris-weights`` as the evaluation of the package at ``path`` (None: this tree),
+    process-wide as eval sets it: that package's planners all read it."""
+    if name:
+        expert = sys.modules[f"_ab_{path}_difftetris_cli.game.expert"]
+        expert.use_tetris_weights(expert.tetris_weights_file(name))
+
+
 def build(bench, a, precision: str):
     cfg = bench.BenchConfig(K=a.K, H=a.H, rerank=a.rerank, tail=a.tail, denoiser=a.denoiser,
                             dqn=a.dqn, futures=a.futures)
@@ -74,11 +82,11 @@ def main() -> None:
     torch.set_num_threads(1)
     planners = {}
     if a.base:
-        planners["base"] = build(_package(a.base), a, "fp32")
+        base = _package(a.base)
+        _use_tetris_weights(a.base, a.tetris_weights)
+        planners["base"] = build(base, a, "fp32")
     mine = _package(None)
-    if a.tetris_weights:  # process-wide, as eval sets it: the planners below all read it
-        expert = sys.modules["_ab_None_difftetris_cli.game.expert"]
-        expert.use_tetris_weights(expert.tetris_weights_file(a.tetris_weights))
+    _use_tetris_weights(None, a.tetris_weights)
     planners["this"] = build(mine, a, "fp32")
     if a.bf16:
         planners["this_bf16"] = build(mine, a, "bf16")
