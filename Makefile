@@ -345,10 +345,14 @@ row-search-h4: install
 row-search-h2: install
 	$(ROW_SCORE) --denoiser tetris --K 64 --H 2 --rerank score --tail search \
 		--tetris-weights surface --label "Search (H=2), surface"
+# three unknown pieces searched (SEARCH_MAX_H): about 12x H=4's decision (docs/horizon.md §11)
+row-search-h5: install
+	$(ROW_SCORE) --denoiser tetris --K 64 --H 5 --rerank score --tail search \
+		--tetris-weights surface --label "Search (H=5), surface"
 ROWS_VALUE := row-value-h1 row-value-h2 row-value-h4 row-value-h8 row-value-h4-tail \
 	row-value-h8-tail row-value-h4-m4 row-value-h4-tail-m4 row-score-h1 row-score-h4-expectimax \
 	row-rollout-h4 row-rollout-h8 row-rollout-h16-m4 row-surface-teacher row-surface-h2 \
-	row-surface-rollout-h4 row-search-h2 row-search-h4
+	row-surface-rollout-h4 row-search-h2 row-search-h4 row-search-h5
 
 .PHONY: value-data value improve table-value $(ROWS_VALUE)
 table-value: $(ROWS_VALUE) row-score-teacher row-score-h2-expectimax row-score-eltetris
