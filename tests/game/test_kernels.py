@@ -212,9 +212,7 @@ def test_children_best_skips_only_terms_of_zero_weight():
     finite = np.isfinite(plain)
     assert (plain[finite] != got[finite]).mean() > 0.5
     for k in range(5):  # each term alone moves some values (ready rows alone: too few roots)
-        alone = (np.flatnonzero(surface[:, k] != 0)[:, None]
-                 == np.flatnonzero((surface != 0).sum(axis=1) == 1)).any(axis=1)
-        roots_k = np.flatnonzero(surface[:, k] != 0)[alone]
+        roots_k = np.flatnonzero((surface[:, k] != 0) & ((surface != 0).sum(axis=1) == 1))
         on = np.isin(plans.root, roots_k) & np.isfinite(plain)
         assert on.any() and (plain[on] != got[on]).any(), k
 
