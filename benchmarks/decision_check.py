@@ -106,10 +106,16 @@ def use_source(src: str) -> None:
     DT[:] = [sys.executable, "-c", code]
 
 
+USAGE = "usage: decision_check.py [--src DIR] record|compare FILE.json [eval options...]"
+
+
 def main(argv: list[str]) -> int:
-    if argv[0] == "--src":
+    if argv[:1] == ["--src"] and len(argv) >= 2:
         use_source(argv[1])
         argv = argv[2:]
+    if len(argv) < 2 or argv[0] not in ("record", "compare"):
+        print(USAGE, file=sys.stderr)
+        return 2
     mode, path, extra = argv[0], Path(argv[1]), argv[2:]
     now = collect(extra)
     if mode == "record":

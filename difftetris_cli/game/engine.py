@@ -27,57 +27,22 @@ from typing import Any
 
 import numpy as np
 
-from . import seeds
-
-ROWS, COLS = 20, 10
-N_PIECES = 7
-N_ACTIONS = 40
-PIECE_NAMES = "IJLOSZT"
-FULL_ROW = (1 << COLS) - 1
-POINTS = np.array([0, 2, 5, 15, 60], dtype=np.int64)
-"""Points of a placement by the number of lines it clears (0..4)."""
-
-_SHAPES: dict[str, list[str]] = {
-    "I": ["1111", "1/1/1/1"],
-    "J": ["100/111", "11/10/10", "111/001", "01/01/11"],
-    "L": ["001/111", "10/10/11", "111/100", "11/01/01"],
-    "O": ["11/11"],
-    "S": ["011/110", "10/11/01"],
-    "Z": ["110/011", "01/11/10"],
-    "T": ["010/111", "10/11/10", "111/010", "01/11/01"],
-}
-
-ROTATIONS: list[list[np.ndarray]] = [
-    [np.array([[ch == "1" for ch in row] for row in shape.split("/")], dtype=bool)
-     for shape in _SHAPES[name]]
-    for name in PIECE_NAMES
-]
-"""``ROTATIONS[piece][r]`` is the bounding-box mask, top row first."""
-
-
-def _build_tables() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Per (piece, action): row masks shifted to x, height, cell count, static legality."""
-    row_masks = np.zeros((N_PIECES, N_ACTIONS, 4), dtype=np.int32)
-    heights = np.ones((N_PIECES, N_ACTIONS), dtype=np.int64)
-    static_ok = np.zeros((N_PIECES, N_ACTIONS), dtype=bool)
-    for p, rots in enumerate(ROTATIONS):
-        for r, shape in enumerate(rots):
-            h, w = shape.shape
-            for x in range(COLS - w + 1):
-                a = r * COLS + x
-                static_ok[p, a] = True
-                heights[p, a] = h
-                for i in range(h):
-                    bits = sum(1 << (x + j) for j in range(w) if shape[i, j])
-                    row_masks[p, a, i] = bits
-    return row_masks, heights, static_ok, np.arange(N_ACTIONS)
-
-
-PIECE_ROWS, PIECE_HEIGHTS, STATIC_FEASIBLE, _ALL_ACTIONS = _build_tables()
-"""``PIECE_ROWS[p, a, i]``: row ``i`` of piece ``p`` placed by action ``a`` (0 past its height)."""
-
-_BIT = (1 << np.arange(COLS)).astype(np.int32)
-_POPCOUNT = np.array([bin(i).count("1") for i in range(1 << COLS)], dtype=np.int64)
+from . import kernels, seeds
+from .pieces import (  # noqa: F401  (the engine's API: re-exported)
+    _BIT,
+    _POPCOUNT,
+    COLS,
+    FULL_ROW,
+    N_ACTIONS,
+    N_PIECES,
+    PIECE_HEIGHTS,
+    PIECE_NAMES,
+    PIECE_ROWS,
+    POINTS,
+    ROTATIONS,
+    ROWS,
+    STATIC_FEASIBLE,
+)
 
 
 # --------------------------------------------------------------------------- conversions
@@ -104,15 +69,13 @@ def unpack_board_bytes(blob: bytes) -> np.ndarray:
 
 # --------------------------------------------------------------------------- row-mask core
 def valid_mask_rows(rows: np.ndarray, pieces: np.ndarray) -> np.ndarray:
-    """Feasible actions, ``(B, 20)`` row masks and ``(B,)`` pieces -> ``(B, 40)`` bool."""
-    pieces = np.asarray(pieces, dtype=np.int64)
-    shapes = PIECE_ROWS[pieces]  # (B, 40, 4)
-    top = rows[:, None, :4]  # (B, 1, 4)
-    collide = np.any(shapes & top, axis=-1)
-    return STATIC_FEASIBLE[pieces] & ~collide
+    """Feasible actions, ``(B, 20)`` row masks and ``(B,)`` pieces -> ``(B, 40)`` bool
+    (compiled: ``kernels.valid_masks``)."""
+    return kernels.valid_masks(np.asarray(rows), np.asarray(pieces, dtype=np.int64))
 
 
 _DROP_OFFSETS = np.arange(ROWS + 1)[:, None] + np.arange(4)[None, :]  # (21, 4)
+_NO_PIECES = np.zeros(0, dtype=np.int64)
 
 
 def place_rows(
@@ -121,28 +84,13 @@ def place_rows(
     """Hard-drop, lock and clear, on row masks. The actions must be feasible.
 
     Returns ``(rows_after (B,20), lines (B,), game_over (B,))`` where
-    ``game_over`` is the row-0 rule (any cell of row 0 filled after clearing).
+    ``game_over`` is the row-0 rule (any cell of row 0 filled after clearing). Compiled
+    (``kernels.place_masks``); the rows keep their integer type.
     """
-    pieces = np.asarray(pieces, dtype=np.int64)
-    actions = np.asarray(actions, dtype=np.int64)
-    b = rows.shape[0]
-    shapes = PIECE_ROWS[pieces, actions]  # (B, 4)
-    padded = np.concatenate([rows, np.full((b, 4), FULL_ROW, dtype=rows.dtype)], axis=1)
-    windows = padded[:, _DROP_OFFSETS]  # (B, 21, 4): rows y..y+3 for every offset y
-    collide = np.any(windows & shapes[:, None, :], axis=-1)  # (B, 21)
-    collide[:, ROWS] = True  # the floor always stops the piece
-    landing = np.argmax(collide[:, 1:], axis=1)  # first colliding y (>= 1), minus one
-    ar = np.arange(b)
-    for i in range(4):
-        padded[ar, landing + i] |= shapes[:, i]
-    out = padded[:, :ROWS]
-    full = out == FULL_ROW
-    lines = full.sum(axis=1)
-    if lines.any():
-        order = np.argsort(~full, axis=1, kind="stable")  # full rows first, order kept
-        out = np.take_along_axis(out, order, axis=1)
-        out[np.arange(ROWS)[None, :] < lines[:, None]] = 0
-    return out, lines.astype(np.int64), out[:, 0] != 0
+    new, lines, over, _ = kernels.place_masks(
+        np.asarray(rows), np.asarray(pieces, dtype=np.int64),
+        np.asarray(actions, dtype=np.int64), _NO_PIECES, False)
+    return new, lines, over
 
 
 def landing_rows(rows: np.ndarray, pieces: np.ndarray, actions: np.ndarray) -> np.ndarray:
@@ -362,6 +310,12 @@ def _place_feasible(rows: np.ndarray, pieces: np.ndarray, actions: np.ndarray,
                                np.ndarray | None]:
     """The core of ``play_step`` on boards whose actions are all feasible: ``(rows, lines,
     game_over, next_mask or None, terms or None)``."""
+    if place is None and timer is _NO_TIMER:  # the placement and the next mask in one pass
+        with_next = next_pieces is not None
+        new, lines, over, next_mask = kernels.place_masks(
+            rows, np.asarray(pieces, dtype=np.int64), np.asarray(actions, dtype=np.int64),
+            next_pieces if with_next else _NO_PIECES, with_next)
+        return new, lines, over, next_mask if with_next else None, None
     with timer.stage("simulation"):
         if place is None:
             new, lines, over = place_rows(rows, pieces, actions)

@@ -20,6 +20,11 @@ per-cell rules):
   work is exact anywhere; the float operations are the same IEEE operations in the same
   order (no fast-math, no reassociation), so the values do not depend on the CPU.
 
+* ``valid_masks`` / ``place_masks``: the engine's own row-mask core (``engine.valid_mask_rows``,
+  ``engine.place_rows`` and the next piece's mask of ``engine.play_step``), integer work
+  only, so every caller of the engine (the planners' prefixes and plan replays, the games)
+  gets the same bits for a fraction of numpy's per-call cost.
+
 Every kernel runs on one thread; numba caches the compiled code beside this file
 (``cache=True``), so a process pays the compile once per machine (a few seconds).
 """
@@ -29,7 +34,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from . import engine as T
+from . import pieces as T
 
 _ROWS = T.ROWS
 _COLS = T.COLS
@@ -531,3 +536,49 @@ def place(rows, pieces, actions):
             board[r] = rows[i, r]
         _store(i, board, pieces[i], actions[i], after, lines, dead, landing, eroded, out)
     return after, lines, dead, landing, eroded
+
+
+# ---------------------------------------------------------------------------- the engine's core
+@njit(cache=True, nogil=True)
+def _mask_into(board, piece, out):
+    """Write the feasible actions of ``piece`` on ``board`` into ``out (40,)``; returns
+    whether any is."""
+    found = False
+    for a in range(T.N_ACTIONS):
+        f = _feasible(board, piece, a)
+        out[a] = f
+        found |= f
+    return found
+
+
+@njit(cache=True, nogil=True)
+def valid_masks(rows, pieces):
+    """``engine.valid_mask_rows``: ``(B, 20)`` row masks, ``(B,)`` pieces -> ``(B, 40)``
+    bool feasibility."""
+    out = np.empty((rows.shape[0], T.N_ACTIONS), dtype=np.bool_)
+    for i in range(rows.shape[0]):
+        _mask_into(rows[i], pieces[i], out[i])
+    return out
+
+
+@njit(cache=True, nogil=True)
+def place_masks(rows, pieces, actions, next_pieces, with_next):
+    """``engine.place_rows`` (drop, lock, clear; the actions must be feasible) on each
+    board, and with ``with_next`` the feasible actions of ``next_pieces[i]`` on the board
+    after it, a board where there is none being game over (``engine.play_step``).
+
+    Returns ``(after (B, 20) rows.dtype, lines int64, game_over, next_mask (B, 40) bool)``;
+    without ``with_next`` the mask is ``(0, 40)`` and only the row-0 rule ends a game."""
+    b_n = rows.shape[0]
+    after = np.empty((b_n, _ROWS), dtype=rows.dtype)
+    lines = np.empty(b_n, dtype=np.int64)
+    over = np.empty(b_n, dtype=np.bool_)
+    masks = np.empty((b_n if with_next else 0, T.N_ACTIONS), dtype=np.bool_)
+    for i in range(b_n):
+        cl, _, _ = _place(rows[i], pieces[i], actions[i], after[i])
+        lines[i] = cl
+        dead = after[i, 0] != 0
+        if with_next:
+            dead |= not _mask_into(after[i], next_pieces[i], masks[i])
+        over[i] = dead
+    return after, lines, over, masks
