@@ -12,43 +12,70 @@ ratios to the first planner are printed as one JSON line. One torch thread.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import shlex
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
 
 
-def _package(path: str | None):
-    """``(bench module, package root)`` of the package at ``path`` (None: this tree), each
-    imported under its own module names so that both can live in one process."""
-    for k in [k for k in sys.modules if k.startswith("difftetris_cli")]:
-        sys.modules[f"_ab_pre_{k}"] = sys.modules.pop(k)
-    if path is not None:
-        sys.path.insert(0, path)
-    import difftetris_cli.benchmarking.bench as bench
+class Package:
+    """One copy of the package (``path``: a snapshot; None: this tree) in this process.
 
-    if path is not None:
-        assert bench.__file__.startswith(path), bench.__file__
-        sys.path.remove(path)
-    mods = {k: sys.modules.pop(k) for k in [k for k in sys.modules
-                                            if k.startswith("difftetris_cli")]}
-    for k, m in mods.items():
-        sys.modules[f"_ab_{path}_{k}"] = m
-    return bench
+    Its modules live in ``mods`` under their real names and are put back into
+    ``sys.modules`` (and the snapshot onto ``sys.path``) by ``active()`` whenever its
+    planners are built or run: the package imports some modules lazily (an architecture's
+    model and planner, at build time), and such an import must find that copy's modules,
+    never the other's."""
+
+    def __init__(self, path: str | None):
+        self.path, self.mods = path, {}
+        with self.active():
+            import difftetris_cli.benchmarking.bench as bench
+        if path is not None:
+            assert bench.__file__.startswith(path), bench.__file__
+        self.bench = bench
+
+    @contextlib.contextmanager
+    def active(self):
+        others = {k: sys.modules.pop(k) for k in [k for k in sys.modules
+                                                  if k.startswith("difftetris_cli")]}
+        sys.modules.update(self.mods)
+        if self.path is not None:
+            sys.path.insert(0, self.path)
+        try:
+            yield
+        finally:
+            if self.path is not None:
+                sys.path.remove(self.path)
+            self.mods = {k: sys.modules.pop(k) for k in [k for k in sys.modules
+                                                         if k.startswith("difftetris_cli")]}
+            sys.modules.update(others)
 
 
-def _use_tetris_weights(path: str | None, name: str | None) -> None:
-    """``--tetris-weights`` as the evaluation of the package at ``path`` (None: this tree),
-    process-wide as eval sets it: that package's planners all read it."""
+def _use_tetris_weights(pkg: Package, name: str | None) -> None:
+    """``--tetris-weights`` as the evaluation of ``pkg``, process-wide as eval sets it:
+    that package's planners all read it."""
     if name:
-        expert = sys.modules[f"_ab_{path}_difftetris_cli.game.expert"]
-        expert.use_tetris_weights(expert.tetris_weights_file(name))
+        with pkg.active():
+            from difftetris_cli.game import expert
+            expert.use_tetris_weights(expert.tetris_weights_file(name))
 
 
-def build(bench, a, precision: str):
+def build(pkg: Package, a, precision: str):
+    with pkg.active():
+        planner, states = _build(pkg.bench, a, precision)
+        where = sys.modules[type(planner).__module__].__file__
+    if pkg.path is not None:  # the planner is the snapshot's own, lazy imports included
+        assert where.startswith(pkg.path), where
+    return pkg, planner, states
+
+
+def _build(bench, a, precision: str):
     cfg = bench.BenchConfig(K=a.K, H=a.H, rerank=a.rerank, tail=a.tail, denoiser=a.denoiser,
                             dqn=a.dqn, futures=a.futures)
     if precision != "fp32":
@@ -82,11 +109,11 @@ def main() -> None:
     torch.set_num_threads(1)
     planners = {}
     if a.base:
-        base = _package(a.base)
-        _use_tetris_weights(a.base, a.tetris_weights)
+        base = Package(a.base)
+        _use_tetris_weights(base, a.tetris_weights)
         planners["base"] = build(base, a, "fp32")
-    mine = _package(None)
-    _use_tetris_weights(None, a.tetris_weights)
+    mine = Package(None)
+    _use_tetris_weights(mine, a.tetris_weights)
     planners["this"] = build(mine, a, "fp32")
     if a.bf16:
         planners["this_bf16"] = build(mine, a, "bf16")
@@ -97,24 +124,28 @@ def main() -> None:
     actions = {k: [] for k in planners}
     names = list(planners)
     for name in names:  # warm-up
-        p, states = planners[name]
-        for i in range(2):
-            p.start_episode(0, i)
-            p.plan(states[i])
+        pkg, p, states = planners[name]
+        with pkg.active():
+            for i in range(2):
+                p.start_episode(0, i)
+                p.plan(states[i])
     for r in range(a.reps):
         for i in range(a.states):
             order = names[(i + r) % len(names):] + names[:(i + r) % len(names)]
             for name in order:
-                p, states = planners[name]
-                p.start_episode(0, i)
-                c0, t0 = time.process_time(), time.perf_counter()
-                d = p.plan(states[i])
-                wall[name].append((time.perf_counter() - t0) * 1e3)
-                cpu[name].append((time.process_time() - c0) * 1e3)
+                pkg, p, states = planners[name]
+                with pkg.active():  # outside the timed call
+                    p.start_episode(0, i)
+                    c0, t0 = time.process_time(), time.perf_counter()
+                    d = p.plan(states[i])
+                    wall[name].append((time.perf_counter() - t0) * 1e3)
+                    cpu[name].append((time.process_time() - c0) * 1e3)
                 if r == 0:
                     actions[name].append((d.action, d.chosen))
     first = names[0]
-    out = {"config": vars(a), "cpu": open("/proc/cpuinfo").read().split("model name")[1]
+    out = {"config": vars(a), "sources": {k: str(Path(v[0].bench.__file__).parents[2])
+                                          for k, v in planners.items()},
+           "cpu": open("/proc/cpuinfo").read().split("model name")[1]
            .split(":")[1].split("\n")[0].strip()}
     for name in names:
         out[name] = {"wall_ms": round(float(np.median(wall[name])), 3),
