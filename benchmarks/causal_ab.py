@@ -145,8 +145,7 @@ def main() -> None:
     first = names[0]
     out = {"config": vars(a), "sources": {k: str(Path(v[0].bench.__file__).parents[2])
                                           for k, v in planners.items()},
-           "cpu": open("/proc/cpuinfo").read().split("model name")[1]
-           .split(":")[1].split("\n")[0].strip()}
+           "cpu": mine.bench.cpu_fields()["cpu_label"]}
     for name in names:
         out[name] = {"wall_ms": round(float(np.median(wall[name])), 3),
                      "cpu_ms": round(float(np.median(cpu[name])), 3),

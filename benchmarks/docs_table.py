@@ -35,21 +35,11 @@ from difftetris_cli.analysis import table as TB
 from difftetris_cli.errors import UserError
 from difftetris_cli.evaluation.config import EvalConfig, resolve_checkpoints, validate
 from difftetris_cli.evaluation.config import eval_command as config_command
+from difftetris_cli.runs.machine import cpu_label
 from difftetris_cli.runs.registry import Registry, config_hash, git_commit
 
 RUNS_HEADERS = ("Configuration", "Run", "Status", "Started (UTC)", "Finished (UTC)", "Commit",
                 "Command", "Config hash")
-
-
-def cpu_model() -> str:
-    """The CPU's model name (Linux ``/proc/cpuinfo``), else ``platform.processor()``."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.lower().startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def eval_command(run: dict) -> str:
@@ -185,7 +175,7 @@ def render(db: str, argv: list[str], out: Path | None = None) -> str:
         "# Table 1, measured",
         "",
         f"- Generated: {now}",
-        f"- Machine (that regenerated this file): {platform.platform()}, {cpu_model()}, "
+        f"- Machine (that regenerated this file): {platform.platform()}, {cpu_label()}, "
         f"{os.cpu_count()} CPU cores, Python {platform.python_version()}",
         f"- Commit of the checkout: `{git_commit() or 'unknown'}` (each run's own commit is "
         "in the runs table below)",

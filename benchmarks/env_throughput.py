@@ -44,21 +44,10 @@ import numpy as np
 
 import difftetris_cli  # noqa: F401  (registers DiffTetris-v0)
 from difftetris_cli.game.env import DiffTetrisVectorEnv
+from difftetris_cli.runs.machine import cpu_label
 
 TETRIS_GYMNASIUM_ID = "tetris_gymnasium/Tetris"
 INSTALL_HINT = "pip install tetris-gymnasium==0.3.1"
-
-
-def cpu_name() -> str:
-    """The CPU's model name from /proc/cpuinfo (Linux), else what ``platform`` knows."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def timed(run: Callable[[float], tuple[int, int]], seconds: float) -> dict:
@@ -180,7 +169,7 @@ def main() -> None:
         timed(run, min(0.3, args.seconds))  # warm-up
         rows[name] = timed(run, args.seconds)
 
-    result = {"cpu": cpu_name(), "python": platform.python_version(), "numpy": np.__version__,
+    result = {"cpu": cpu_label(), "python": platform.python_version(), "numpy": np.__version__,
               "gymnasium": gym.__version__, "seconds_per_env": args.seconds, "envs": rows}
     if args.json:
         print(json.dumps(result))

@@ -98,6 +98,7 @@ from ..planning.maskgit import planner as D
 from ..planning.maskgit.inference import DenoiserRunner
 from ..planning.maskgit.model import ROT_MASK, X_MASK
 from ..planning.timing import NO_TIMER, StageTimer
+from ..runs.machine import cpu_info, cpu_label
 from ..weights import BENCH_DENOISER
 from ..weights import resolve as checkpoint_path
 from . import floor as F
@@ -467,7 +468,7 @@ def _measure_planner(cfg: BenchConfig, arch: Architecture, model: Any, critic: A
         "batched_p90_ms": _round(float(np.percentile(batched, 90))),
         "row_hours": _round(estimate_table_hours({"row": batched_ms}, workers=2), 2),
         "threads": cfg.threads, "torch": torch.__version__, "cpu_count": os.cpu_count(),
-        "cpu": cpu_name(), "denoiser": source, "critic": critic_source,
+        "cpu": cpu_name(), **cpu_fields(), "denoiser": source, "critic": critic_source,
     }
     mean_rows = {t: v / max(n, 1) for t, v in rows.items()}
     result |= causal_floor(model, mean_rows, getattr(cfg, "precision", "fp32"), batched_ms)
@@ -522,13 +523,15 @@ def _floor_record(shapes: F.Shapes, passes: list[tuple[float, float]], precision
 
 def cpu_name() -> str | None:
     """The CPU's model name (``/proc/cpuinfo``), for speed figures that name their CPU."""
-    try:
-        for line in open("/proc/cpuinfo", encoding="utf-8"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        return None
-    return None
+    return cpu_info()["cpu"]
+
+
+def cpu_fields() -> dict[str, Any]:
+    """What tells this CPU from another that has the same model name: ``cpu_label`` (family,
+    model and vector extensions in one line), ``cpu_isa`` and the ISA torch's kernels run."""
+    info = cpu_info()
+    return {"cpu_label": cpu_label(info), "cpu_isa": info["isa"],
+            "torch_cpu_capability": torch.backends.cpu.get_cpu_capability()}
 
 
 def _measure(cfg: BenchConfig, arch: Architecture, model: Any, critic: Any,
@@ -664,7 +667,7 @@ def _measure(cfg: BenchConfig, arch: Architecture, model: Any, critic: Any,
         "batched_p90_ms": _round(float(np.percentile(batched, 90))),
         "row_hours": _round(estimate_table_hours({"row": batched_ms}, workers=2), 2),
         "S": cfg.S, "threads": cfg.threads, "torch": torch.__version__,
-        "cpu_count": os.cpu_count(), "cpu": cpu_name(), "denoiser": source,
+        "cpu_count": os.cpu_count(), "cpu": cpu_name(), **cpu_fields(), "denoiser": source,
         "critic": critic_source,
     }
     if passes:
@@ -726,7 +729,9 @@ def render_table(results: Sequence[dict[str, Any]]):
         return "-" if v is None else f"{v:.{nd}f}"
 
     causal = bool(results) and all("breakdown_ms" in r for r in results if not r.get("skipped"))
-    table = Table(title="difftetris bench (median ms per decision; parts: mean ms)")
+    labels = sorted({r["cpu_label"] for r in results if r.get("cpu_label")})
+    table = Table(title="difftetris bench (median ms per decision; parts: mean ms)",
+                  caption=f"CPU: {'; '.join(labels)}" if labels else None)
     if causal:
         cols = ("config", "ms", "p90", "floor", "x floor", *PLANNER_PARTS, "sum", "sum/mean",
                 "row h")

@@ -26,6 +26,7 @@ from ..planning.denoiser_training import DenoiserTrainConfig, TrainHooks
 from ..planning.device import resolve_device
 from ..weights import resolve as checkpoint_path
 from .lifecycle import run_lifecycle
+from .machine import cpu_info, cpu_label
 from .progress import make_progress
 from .registry import Registry, check_db_path, sha256_file
 from .workers import resolve_workers
@@ -38,19 +39,6 @@ def hash_config(config: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in config.items() if k != "device"}
 
 
-def cpu_model() -> str:
-    """The CPU's model name (``/proc/cpuinfo``'s first ``model name``), else what
-    ``platform`` says."""
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine() or "unknown"
-
-
 def machine_record() -> dict[str, Any]:
     """Where a training ran, for its sidecar (docs/reproduction.md, "Retraining"): the CPU,
     torch's thread count as the training left it, the vector ISA torch's kernels use, and
@@ -58,7 +46,10 @@ def machine_record() -> dict[str, Any]:
     import numpy
     import torch
 
-    return {"cpu": cpu_model(), "cpu_count": os.cpu_count(), "machine": platform.machine(),
+    cpu = cpu_info()
+    return {"cpu": cpu["cpu"], "cpu_label": cpu_label(cpu), "cpu_family": cpu["family"],
+            "cpu_model_number": cpu["model"], "cpu_isa": cpu["isa"],
+            "cpu_count": os.cpu_count(), "machine": platform.machine(),
             "torch_threads": torch.get_num_threads(),
             "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(),
             "torch": torch.__version__, "numpy": numpy.__version__,

@@ -20,6 +20,7 @@ from difftetris_cli.game.states import HEIGHT_BINS, max_height
 from difftetris_cli.planning.maskgit import planner as D
 from difftetris_cli.planning.maskgit.model import DenoiserConfig, PlanDenoiser, save_denoiser
 from difftetris_cli.planning.timing import NO_TIMER, StageTimer
+from difftetris_cli.runs import machine as MC
 
 KEYS = {"K", "H", "constraint", "rerank", "batched_ms", "sequential_ms", "forward_ms",
         "speedup", "overhead", "breakdown", "decisions", "threads", "torch", "cpu_count"}
@@ -52,6 +53,9 @@ def check_record(rec: dict, K: int, H: int, constraint: str, rerank: str) -> Non
     # the breakdown is a split of batched_ms (an identity of the accounting, not a timing)
     assert sum(rec["breakdown"].values()) == pytest.approx(rec["batched_ms"], abs=0.01)
     assert rec["torch"] == torch.__version__ and rec["cpu_count"] >= 1
+    # the CPU told apart from others of its model name: family, model, vector extensions
+    assert rec["cpu_label"].startswith(rec["cpu"]) and isinstance(rec["cpu_isa"], list)
+    assert rec["torch_cpu_capability"] == torch.backends.cpu.get_cpu_capability()
 
 
 def test_bench_json_has_every_key(tiny_path, capsys):
@@ -88,6 +92,7 @@ def test_bench_table_output(tiny_path, capsys):
                               "--decisions", "1", "--no-sequential"], capsys)
     assert code == 0, err
     assert "batched" in out and "K=4 H=2" in out
+    assert "CPU: " + MC.cpu_label() in " ".join(out.split())  # the caption names the CPU
 
 
 def test_sequential_reference_only_feasible_actions(tiny_model):

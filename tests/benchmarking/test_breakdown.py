@@ -70,6 +70,7 @@ def test_causal_bench_breakdown_adds_up(causal_path, capsys):
     assert rec["rows_per_step"]["0"] == rec["rows_per_step"]["1"] == 1.0
     assert rec["floor_ms"] == rec["fp32_floor_ms"] > 0 and rec["bf16_floor_ms"] > 0
     assert rec["ms_per_floor"] == pytest.approx(rec["batched_ms"] / rec["floor_ms"], rel=0.01)
+    assert rec["cpu_label"].startswith(rec["cpu"]) and "cpu_isa" in rec
     code, out, err = run_cli(["bench", "--denoiser", causal_path, "--K", "8", "--H", "4",
                               "--decisions", "2"], capsys)
     assert code == 0, err
