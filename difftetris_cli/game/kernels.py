@@ -186,6 +186,11 @@ def _tetris_features(board, well_column, out, levels):
     well_cells = 0
     max_h = 0
     cov = 0
+    # the cumulative wells in the same pass (``_wells`` from ``start``), unless a bare well
+    # column next to a wall (columns 1 and 8) makes wells in the empty rows above it too
+    fused = _well_bits(bit) == 0
+    wells = 0
+    n_levels = 0
     for r in range(start, _ROWS):
         m = board[r] | bit
         row_t += ROW_TRANSITIONS[m]
@@ -197,11 +202,21 @@ def _tetris_features(board, well_column, out, levels):
         well_cells += (board[r] >> well_column) & 1
         if cov & ~bit:
             max_h += 1
+        if fused:  # _wells' step for this row
+            well = _well_bits(m)
+            carry = well
+            k = 0
+            while carry:
+                old = levels[k] if k < n_levels else 0
+                levels[k] = carry
+                wells += _POPCOUNT[carry >> 1]
+                carry = old & well
+                k += 1
+            n_levels = k
     out[0] = row_t
     out[1] = col_t
     out[2] = covered_cells - filled
-    # a bare well column next to a wall (columns 1 and 8) makes wells in empty rows
-    out[3] = _wells(board, bit, 0 if _well_bits(bit) else start, levels)
+    out[3] = wells if fused else _wells(board, bit, 0, levels)
     out[4] = well_cells
     out[5] = max_h
 
@@ -339,8 +354,9 @@ def _well_terms(board, well_column, out):
     outside = _FULL & ~bit
     covered = 0
     garbage = 0
-    bottom = -1
-    for r in range(_ROWS):
+    top = _top(board)  # the empty rows above the stack change nothing but the run's bottom
+    bottom = top - 1
+    for r in range(top, _ROWS):
         row = board[r]
         if row & bit:
             break

@@ -135,6 +135,33 @@ def test_the_compiled_ply_has_no_fused_multiply_add():
     assert not any(op in asm for op in ("vfmadd", "vfmsub", "vfnmadd", "vfnmsub"))
 
 
+def _edge_boards(well: int) -> np.ndarray:
+    """Boards at the kernels' loop bounds: empty; the stack's first row holding the well
+    cell; a tower in the well column only; the well's run down to the floor under a full
+    stack; one cell in row 0; rows ready for a tetris right under an empty top."""
+    bit, outside = 1 << well, T.FULL_ROW & ~(1 << well)
+    out = np.zeros((7, T.ROWS), dtype=np.int32)
+    out[1, 12:] = outside
+    out[1, 12] |= bit  # the first filled row holds the well cell: the run is empty
+    out[2, 5:] = bit  # a tower in the well
+    out[3, 1:] = outside  # a full stack, the well open to the floor
+    out[4, 0] = 1 << ((well + 3) % T.COLS)  # one cell in row 0
+    out[5, 16:] = outside  # four rows ready
+    out[6, 16:] = outside
+    out[6, 15] = bit | 1 << ((well + 5) % T.COLS)  # ... under a covered well cell
+    return out
+
+
+@pytest.mark.parametrize("well", range(T.COLS))
+def test_features_at_the_loops_bounds_match_the_per_cell_reference(well):
+    edges = _edge_boards(well)
+    for b, s, t in zip(edges, K.surface_features(edges, well), K.tetris_features(edges, well),
+                       strict=True):
+        board = ref.to_lists(T.unpack_rows(b[None])[0])
+        assert s.tolist() == ref.surface_features(board, well)
+        assert t.tolist() == ref.tetris_board_features(board, well)
+
+
 @pytest.mark.parametrize("well", [9, 0, 4])
 def test_surface_features_match_the_per_cell_reference(well):
     got = K.surface_features(BOARDS, well)
