@@ -132,3 +132,18 @@ def test_row_types_layouts_and_empty_batches():
     before = rows.copy()
     T.play_step(rows, pieces, actions, nexts)
     np.testing.assert_array_equal(rows, before)  # inputs are never written
+
+
+def test_a_full_row_already_on_the_board_clears_as_numpy_cleared_it():
+    """Off the rules' path (a board in play never holds a full row), the kernels still do
+    what the numpy code did: such a row clears with the placement's own."""
+    rows, pieces, actions, _ = _cases(7, 30)
+    rng = np.random.default_rng(7)
+    rows = rows.copy()
+    rows[np.arange(rows.shape[0]), rng.integers(8, T.ROWS, rows.shape[0])] = T.FULL_ROW
+    ok = numpy_valid_mask(rows, pieces)[np.arange(pieces.size), actions]
+    rows, pieces, actions = rows[ok], pieces[ok], actions[ok]
+    want = numpy_place(rows, pieces, actions)
+    assert (want[1] >= 2).any()  # the placement's own lines clear beside the full row
+    for g, w in zip(T.place_rows(rows, pieces, actions), want, strict=True):
+        np.testing.assert_array_equal(g, w)
