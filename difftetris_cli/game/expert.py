@@ -409,20 +409,39 @@ class _Plans:
                        self.small[i] | ((lines > 0) & (lines < 4)), self.over[i] | over)
         return i, a, child
 
+    def _kernel_args(self, pieces, weights, low, well_column, death, surface) -> tuple:
+        """The arguments of ``kernels.children_best`` / ``children_top`` for these plans."""
+        surface, has = _surface_args(surface, low.shape[0])
+        return (np.asarray(self.rows), np.asarray(pieces, dtype=np.int64),
+                np.asarray(self.over, dtype=bool), np.asarray(self.landing, dtype=np.float64),
+                np.asarray(self.eroded, dtype=np.float64),
+                np.asarray(self.points, dtype=np.float64), np.asarray(self.small, dtype=bool),
+                np.asarray(self.root, dtype=np.int64),
+                np.ascontiguousarray(weights, dtype=np.float64), np.asarray(low, dtype=bool),
+                np.asarray(death, dtype=np.float64), int(well_column), _ELTETRIS_VECTOR,
+                surface, has)
+
     def children_best(self, pieces: np.ndarray, weights: np.ndarray, low: np.ndarray,
                       well_column: int, death: np.ndarray,
                       surface: np.ndarray | None = None) -> np.ndarray:
         """``max`` of ``values`` over ``children(pieces)`` per plan, ``(n,)`` (-inf where a
         plan has no child), without building the children (``kernels.children_best``)."""
-        surface, has = _surface_args(surface, low.shape[0])
-        return K.children_best(
-            np.asarray(self.rows), np.asarray(pieces, dtype=np.int64),
-            np.asarray(self.over, dtype=bool), np.asarray(self.landing, dtype=np.float64),
-            np.asarray(self.eroded, dtype=np.float64), np.asarray(self.points, dtype=np.float64),
-            np.asarray(self.small, dtype=bool), np.asarray(self.root, dtype=np.int64),
-            np.ascontiguousarray(weights, dtype=np.float64), np.asarray(low, dtype=bool),
-            np.asarray(death, dtype=np.float64), int(well_column), _ELTETRIS_VECTOR,
-            surface, has)
+        return K.children_best(*self._kernel_args(pieces, weights, low, well_column, death,
+                                                  surface))
+
+    def children_top(self, pieces: np.ndarray, width: int, weights: np.ndarray,
+                     low: np.ndarray, well_column: int, death: np.ndarray,
+                     surface: np.ndarray | None = None
+                     ) -> tuple[np.ndarray, _Plans, np.ndarray]:
+        """``(parent, child plans, values)`` of each plan's ``width`` best children by
+        ``values``, grouped by plan, best first, ties to the lower action: the children
+        ``children(pieces)`` would build, valued, then ``score._top_per_group``'s pick
+        (``kernels.children_top``; only the kept children are built)."""
+        i, _, after, land, ero, pts, small, over, v = K.children_top(
+            *self._kernel_args(pieces, weights, low, well_column, death, surface), int(width))
+        child = _Plans(self.root[i], self.first[i], after.astype(self.rows.dtype, copy=False),
+                       land, ero, pts, small, self.over[i] | over)
+        return i, child, v
 
     def values(self, weights: np.ndarray, low: np.ndarray, well_column: int,
                death: np.ndarray, surface: np.ndarray | None = None) -> np.ndarray:

@@ -478,18 +478,22 @@ def expand(rows, pieces, over):
 
 
 @njit(cache=True, nogil=True)
-def children_best(rows, pieces, over, landing, eroded, points, small, root, weights, low,
-                  death, well_column, elt, surface, has_surface):
-    """Per plan i, the best ``tetris`` value over every feasible placement of
-    ``pieces[i]`` after it, ``(n,)`` float64 (-inf: none, or the plan's game is over).
-
-    A child's value is ``expert._Plans.values``' of the plan extended by that placement,
-    with its root's ``weights[root[i]]`` (10, TETRIS_TERMS order), ``low[root[i]]`` and
-    ``death[root[i]]``; ``elt``: El-Tetris' six weights (landing height, eroded cells,
-    row transitions, column transitions, holes, wells); ``surface[root[i]]`` (6,): the
-    surface terms' weights, added after the low-stack sum where ``has_surface[root[i]]``."""
+def _scan(rows, pieces, over, landing, eroded, points, small, root, weights, low, death,
+          well_column, elt, surface, has_surface, width, store):
+    """The children's values of ``children_best`` and ``children_top`` in one loop: per plan
+    its best value (``best``), and with ``store`` its ``width`` best children's records."""
     n_plans = rows.shape[0]
     best = np.full(n_plans, -np.inf)
+    cap = n_plans * width if store else 0
+    parent = np.empty(cap, dtype=np.int64)
+    action = np.empty(cap, dtype=np.int64)
+    after = np.empty((cap, _ROWS), dtype=np.int32)
+    c_land = np.empty(cap, dtype=np.float64)
+    c_ero = np.empty(cap, dtype=np.float64)
+    c_pts = np.empty(cap, dtype=np.float64)
+    c_small = np.empty(cap, dtype=np.bool_)
+    c_over = np.empty(cap, dtype=np.bool_)
+    value = np.empty(cap, dtype=np.float64)
     board = np.empty(_ROWS, dtype=np.int64)
     out = np.empty(_ROWS, dtype=np.int64)
     f = np.empty(6, dtype=np.int64)
@@ -497,6 +501,7 @@ def children_best(rows, pieces, over, landing, eroded, points, small, root, weig
     p_ = np.empty(10, dtype=np.float64)
     h = np.empty(_COLS, dtype=np.int64)
     sf = np.empty(N_SURFACE, dtype=np.int64)
+    m = 0
     for i in range(n_plans):
         if over[i]:
             continue
@@ -504,15 +509,16 @@ def children_best(rows, pieces, over, landing, eroded, points, small, root, weig
             board[r] = rows[i, r]
         g = root[i]
         piece = pieces[i]
+        k = 0  # children kept so far (``store``), in slots m .. m + k - 1, best first
         for a in range(T.N_ACTIONS):
             if not _feasible(board, piece, a):
                 continue
             cl, y, er = _place(board, piece, a, out)
             lh = landing[i] + _landing_height(y, piece, a)
             ero = eroded[i] + er
+            sm = small[i] or (cl > 0 and cl < 4)
             if low[g]:
                 _tetris_features(out, well_column, f, levels)
-                sm = small[i] or (cl > 0 and cl < 4)
                 p_[0] = lh * weights[g, 0]
                 p_[1] = ero * weights[g, 1]
                 p_[2] = np.float64(f[0]) * weights[g, 2]
@@ -536,7 +542,62 @@ def children_best(rows, pieces, over, landing, eroded, points, small, root, weig
             v = v - death[g] * (1.0 if out[0] != 0 else 0.0)
             if v > best[i]:
                 best[i] = v
-    return best
+            if not store:
+                continue
+            # its place among the kept: after every kept value >= v (earlier actions win ties)
+            j = k
+            while j > 0 and value[m + j - 1] < v:
+                j -= 1
+            if j >= width:
+                continue
+            for t in range(k if k < width else width - 1, j, -1):  # shift the worse down
+                s_, d_ = m + t - 1, m + t
+                action[d_] = action[s_]
+                for r in range(_ROWS):
+                    after[d_, r] = after[s_, r]
+                c_land[d_], c_ero[d_], c_pts[d_] = c_land[s_], c_ero[s_], c_pts[s_]
+                c_small[d_], c_over[d_], value[d_] = c_small[s_], c_over[s_], value[s_]
+            d_ = m + j
+            action[d_] = a
+            for r in range(_ROWS):
+                after[d_, r] = out[r]
+            c_land[d_], c_ero[d_], c_pts[d_] = lh, ero, points[i] + _POINTS[cl]
+            c_small[d_], c_over[d_], value[d_] = sm, out[0] != 0, v
+            if k < width:
+                k += 1
+        for t in range(k):
+            parent[m + t] = i
+        m += k
+    return best, (parent[:m], action[:m], after[:m], c_land[:m], c_ero[:m], c_pts[:m],
+                  c_small[:m], c_over[:m], value[:m])
+
+
+@njit(cache=True, nogil=True)
+def children_best(rows, pieces, over, landing, eroded, points, small, root, weights, low,
+                  death, well_column, elt, surface, has_surface):
+    """Per plan i, the best ``tetris`` value over every feasible placement of
+    ``pieces[i]`` after it, ``(n,)`` float64 (-inf: none, or the plan's game is over).
+
+    A child's value is ``expert._Plans.values``' of the plan extended by that placement,
+    with its root's ``weights[root[i]]`` (10, TETRIS_TERMS order), ``low[root[i]]`` and
+    ``death[root[i]]``; ``elt``: El-Tetris' six weights (landing height, eroded cells,
+    row transitions, column transitions, holes, wells); ``surface[root[i]]`` (6,): the
+    surface terms' weights, added after the low-stack sum where ``has_surface[root[i]]``."""
+    return _scan(rows, pieces, over, landing, eroded, points, small, root, weights, low,
+                 death, well_column, elt, surface, has_surface, 1, False)[0]
+
+
+@njit(cache=True, nogil=True)
+def children_top(rows, pieces, over, landing, eroded, points, small, root, weights, low,
+                 death, well_column, elt, surface, has_surface, width):
+    """Per plan i, its ``width`` best children by ``children_best``'s values, best first,
+    ties to the lower action: what ``expert._Plans.children``, their ``values`` and
+    ``score._top_per_group`` select, without building the other children.
+
+    Returns ``(parent, action, after (m, 20) int32, landing, eroded, points, small, over,
+    value)`` of the m selected children, grouped by plan in increasing order."""
+    return _scan(rows, pieces, over, landing, eroded, points, small, root, weights, low,
+                 death, well_column, elt, surface, has_surface, width, True)[1]
 
 
 @njit(cache=True, nogil=True)

@@ -63,15 +63,6 @@ def plan_values(rows: np.ndarray, actions: np.ndarray, pieces: np.ndarray, dead:
     return plans.values(weights, low, p.well_column, death, surface)
 
 
-def _top_per_group(groups: np.ndarray, values: np.ndarray, width: int) -> np.ndarray:
-    """Indices of the ``width`` highest ``values`` of each group (``groups`` ascending, as
-    ``_Plans.children`` gives them), ties in index order; grouped, best first."""
-    order = np.lexsort((-values, groups))
-    g = groups[order]
-    start = np.searchsorted(g, g, side="left")
-    return order[np.arange(order.size) - start < width]
-
-
 def _ply(plans: _Plans, depth: int, width: int, fallback: np.ndarray, weights, low,
          well_column: int, death: np.ndarray, surface) -> np.ndarray:
     """Each plan's value in expectation over the 7 pieces that may come next, ``(n,)``: the
@@ -87,17 +78,17 @@ def _ply(plans: _Plans, depth: int, width: int, fallback: np.ndarray, weights, l
     if depth == 1:
         best = parents.children_best(piece, weights, low, well_column, death, surface)
     else:
-        parent, child = parents.children(piece)
-        v = child.values(weights, low, well_column, death, surface)
-        sel = _top_per_group(parent, v, width)
-        sub = child.take(sel)
-        e = v[sel].copy()
+        # each piece's ``width`` best placements by the evaluation, ties to the lower
+        # action, from the compiled scan that builds only those (``kernels.children_top``)
+        parent, sub, v = parents.children_top(piece, width, weights, low, well_column, death,
+                                              surface)
+        e = v.copy()
         alive = ~sub.over  # a placement that ends the game is worth its own value
         if alive.any():
-            e[alive] = _ply(sub.take(np.flatnonzero(alive)), depth - 1, width, v[sel][alive],
+            e[alive] = _ply(sub.take(np.flatnonzero(alive)), depth - 1, width, v[alive],
                             weights, low, well_column, death, surface)
         best = np.full(each.size, -np.inf)
-        np.maximum.at(best, parent[sel], e)
+        np.maximum.at(best, parent, e)
     blocked = ~np.isfinite(best)
     best[blocked] = fallback[each[blocked]] - death[plans.root[each[blocked]]]
     return best.reshape(n, T.N_PIECES).mean(axis=1)

@@ -13,7 +13,7 @@ import pytest
 
 from difftetris_cli.game import engine as T
 from difftetris_cli.game import expert as X
-from difftetris_cli.game.score import _top_per_group, expectimax_values, plan_values
+from difftetris_cli.game.score import _params_arrays, expectimax_values, plan_values
 from difftetris_cli.game.states import realistic_states
 
 from .test_score import two_piece_plans
@@ -116,8 +116,53 @@ def test_a_wider_search_is_never_worth_less():
     assert (wide[kept] >= narrow[kept] - 1e-9).all() and (wide[kept] > narrow[kept]).any()
 
 
-def test_top_per_group_takes_the_best_of_each_group_ties_in_order():
+def top_per_group(groups: np.ndarray, values: np.ndarray, width: int) -> np.ndarray:
+    """Indices of the ``width`` highest ``values`` of each group (``groups`` ascending),
+    ties in index order; grouped, best first (numpy: the reference of ``children_top``)."""
+    order = np.lexsort((-values, groups))
+    g = groups[order]
+    start = np.searchsorted(g, g, side="left")
+    return order[np.arange(order.size) - start < width]
+
+
+def test_the_reference_pick_takes_the_best_of_each_group_ties_in_order():
     groups = np.array([0, 0, 0, 1, 1, 3, 3, 3])
     values = np.array([1.0, 5.0, 5.0, 2.0, 7.0, 0.0, -1.0, 3.0])
-    assert _top_per_group(groups, values, 2).tolist() == [1, 2, 4, 3, 7, 5]
-    assert _top_per_group(groups, values, 1).tolist() == [1, 4, 7]
+    assert top_per_group(groups, values, 2).tolist() == [1, 2, 4, 3, 7, 5]
+    assert top_per_group(groups, values, 1).tolist() == [1, 4, 7]
+
+
+@pytest.mark.parametrize("width", [1, 2, 3])
+@pytest.mark.parametrize("high", [False, True])
+def test_children_top_is_every_child_valued_then_the_best_picked(width, high):
+    """``_Plans.children_top`` (compiled, building the kept children only) against every
+    child built (``children``), valued in numpy (``values``) and picked by the reference:
+    the same parents, actions' boards, sums and values, bit for bit."""
+    params = surface_params(high)
+    ties = 0
+    for rows, c, n in STATES:
+        acts, _ = two_piece_plans(rows, c, n)
+        plans = X._Plans(np.zeros(len(acts), dtype=np.int64), acts[:, 0],
+                         np.repeat(rows, len(acts), axis=0), np.zeros(len(acts)),
+                         np.zeros(len(acts)), np.zeros(len(acts)),
+                         np.zeros(len(acts), dtype=bool), np.zeros(len(acts), dtype=bool))
+        plans = plans.extend(np.arange(len(acts)), np.full(len(acts), c), acts[:, 0])
+        plans.over = np.zeros(len(acts), dtype=bool)
+        each = np.repeat(np.arange(min(len(acts), 12)), T.N_PIECES)
+        parents = plans.take(each)
+        piece = np.tile(np.arange(T.N_PIECES), each.size // T.N_PIECES)
+        weights, low, death, surface = _params_arrays(rows, params, PENALTY)
+        parent, child = parents.children(piece)
+        v = child.values(weights, low, params.well_column, death, surface)
+        sel = top_per_group(parent, v, width)
+        want = child.take(sel)
+        got_parent, got, got_v = parents.children_top(piece, width, weights, low,
+                                                      params.well_column, death, surface)
+        np.testing.assert_array_equal(got_parent, parent[sel])
+        assert got_v.tobytes() == v[sel].tobytes()
+        for name in ("root", "first", "rows", "landing", "eroded", "points", "small", "over"):
+            a, b = getattr(got, name), getattr(want, name)
+            assert a.dtype == b.dtype and a.tobytes() == b.tobytes(), name
+        ties += int(sum(len(g) - len(np.unique(g)) for g in np.split(v, np.unique(parent,
+                                                                     return_index=True)[1][1:])))
+    assert ties > 0  # equal values occur, so the tie rule is exercised
