@@ -160,17 +160,25 @@ def _wells(board, mask, start, levels):
     total = 0
     n_levels = 0
     for r in range(start, _ROWS):
-        well = _well_bits(board[r] | mask)
-        carry = well
-        k = 0
-        while carry:
-            old = levels[k] if k < n_levels else 0
-            levels[k] = carry
-            total += _POPCOUNT[carry >> 1]
-            carry = old & well
-            k += 1
-        n_levels = k
+        cells, n_levels = _wells_row(_well_bits(board[r] | mask), levels, n_levels)
+        total += cells
     return total
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _wells_row(well, levels, n_levels):
+    """One row of ``_wells``: the row's well cells ``well`` deepen the runs in ``levels``
+    (``n_levels`` deep so far); returns (the cost they add, the new depth)."""
+    total = 0
+    carry = well
+    k = 0
+    while carry:
+        old = levels[k] if k < n_levels else 0
+        levels[k] = carry
+        total += _POPCOUNT[carry >> 1]
+        carry = old & well
+        k += 1
+    return total, k
 
 
 @njit(cache=True, nogil=True)
@@ -202,17 +210,9 @@ def _tetris_features(board, well_column, out, levels):
         well_cells += (board[r] >> well_column) & 1
         if cov & ~bit:
             max_h += 1
-        if fused:  # _wells' step for this row
-            well = _well_bits(m)
-            carry = well
-            k = 0
-            while carry:
-                old = levels[k] if k < n_levels else 0
-                levels[k] = carry
-                wells += _POPCOUNT[carry >> 1]
-                carry = old & well
-                k += 1
-            n_levels = k
+        if fused:
+            cells, n_levels = _wells_row(_well_bits(m), levels, n_levels)
+            wells += cells
     out[0] = row_t
     out[1] = col_t
     out[2] = covered_cells - filled
