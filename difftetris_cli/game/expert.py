@@ -435,7 +435,7 @@ class _Plans:
                      ) -> tuple[np.ndarray, _Plans, np.ndarray]:
         """``(parent, child plans, values)`` of each plan's ``width`` best children by
         ``values``, grouped by plan, best first, ties to the lower action: the children
-        ``children(pieces)`` would build, valued, then ``score._top_per_group``'s pick
+        ``children(pieces)`` would build, valued, then the ``width`` best of each plan picked
         (``kernels.children_top``; only the kept children are built)."""
         i, _, after, land, ero, pts, small, over, v = K.children_top(
             *self._kernel_args(pieces, weights, low, well_column, death, surface), int(width))

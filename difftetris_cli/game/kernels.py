@@ -591,8 +591,9 @@ def children_best(rows, pieces, over, landing, eroded, points, small, root, weig
 def children_top(rows, pieces, over, landing, eroded, points, small, root, weights, low,
                  death, well_column, elt, surface, has_surface, width):
     """Per plan i, its ``width`` best children by ``children_best``'s values, best first,
-    ties to the lower action: what ``expert._Plans.children``, their ``values`` and
-    ``score._top_per_group`` select, without building the other children.
+    ties to the lower action: the children ``expert._Plans.children`` builds, valued by
+    ``values``, then picked (tests/game/test_search_ply.py's numpy reference), without
+    building the others.
 
     Returns ``(parent, action, after (m, 20) int32, landing, eroded, points, small, over,
     value)`` of the m selected children, grouped by plan in increasing order."""

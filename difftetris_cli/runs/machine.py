@@ -61,12 +61,6 @@ def _proc_cpuinfo() -> str:
         return ""
 
 
-def cpu_model() -> str:
-    """The CPU's model name (``/proc/cpuinfo``'s first ``model name``), else what
-    ``platform`` says."""
-    return cpu_info()["cpu"]
-
-
 def cpu_label(info: dict[str, Any] | None = None) -> str:
     """One line that tells CPUs apart, e.g. ``AMD EPYC (family 25 model 1; avx2 fma; no
     AVX-512, no AMX)``."""

@@ -49,5 +49,5 @@ def test_only_the_first_processor_is_read_and_missing_fields_are_none():
 
 def test_this_machine_has_a_label():
     label = MC.cpu_label()
-    assert label.startswith(MC.cpu_model())
+    assert label.startswith(MC.cpu_info()["cpu"])
     assert "(" in label
