@@ -18,7 +18,10 @@ per-cell rules):
   arithmetic done in numpy's own order: the 10 low-stack products summed as numpy's
   pairwise sum sums a row of 10, El-Tetris left to right as ``expert`` writes it. Integer
   work is exact anywhere; the float operations are the same IEEE operations in the same
-  order (no fast-math, no reassociation), so the values do not depend on the CPU.
+  order (no fast-math, no reassociation), so the values do not depend on the CPU. A
+  low-stack child that clears no line is counted from its plan's figures and the piece's
+  few rows (``_parent``, ``_child``) instead of placed and scanned row by row: the same
+  integers, so the same values;
 
 * ``valid_masks`` / ``place_masks``: the engine's own row-mask core (``engine.valid_mask_rows``,
   ``engine.place_rows`` and the next piece's mask of ``engine.play_step``), integer work
@@ -243,10 +246,13 @@ def _eltetris_features(board, out, levels):
     out[3] = _wells(board, 0, start, levels)
 
 
-def _bottom_gaps():
-    """Per (piece, action, column): how far above the bounding box's bottom the piece's
-    lowest cell in that column is (-1: the piece has no cell there)."""
-    gaps = np.full((T.N_PIECES, T.N_ACTIONS, _COLS), -1, dtype=np.int64)
+def _piece_columns():
+    """Per (piece, action): the columns the piece covers (``(7, 40, 4)``, the first
+    ``_N_PIECE_COLS[p, a]`` of them used) and, per column, the row offset in the bounding box
+    of the piece's lowest cell there (``(7, 40, 10)``, -1: no cell)."""
+    cols = np.zeros((T.N_PIECES, T.N_ACTIONS, 4), dtype=np.int64)
+    n = np.zeros((T.N_PIECES, T.N_ACTIONS), dtype=np.int64)
+    lowest = np.full((T.N_PIECES, T.N_ACTIONS, _COLS), -1, dtype=np.int64)
     for p in range(T.N_PIECES):
         for a in range(T.N_ACTIONS):
             if not _STATIC[p, a]:
@@ -254,12 +260,19 @@ def _bottom_gaps():
             for c in range(_COLS):
                 ks = [k for k in range(4) if (_PIECE_ROWS[p, a, k] >> c) & 1]
                 if ks:
-                    gaps[p, a, c] = _HEIGHTS[p, a] - 1 - max(ks)
-    return gaps
+                    lowest[p, a, c] = max(ks)
+                    cols[p, a, n[p, a]] = c
+                    n[p, a] += 1
+    return cols, n, lowest
 
 
-_GAPS = _bottom_gaps()
+_PIECE_COLS, _N_PIECE_COLS, _LOWEST = _piece_columns()
+_GAPS = np.where(_LOWEST >= 0, _HEIGHTS[:, :, None] - 1 - _LOWEST, -1)
+"""Per (piece, action, column): how far above the bounding box's bottom the piece's lowest
+cell in that column is (-1: the piece has no cell there)."""
 N_SURFACE = 6
+_LOWBIT = np.array([(x & -x).bit_length() - 1 for x in range(1 << T.COLS)], dtype=np.int64)
+"""The index of the lowest set bit of a row mask (-1 for 0)."""
 
 
 @njit(cache=True, nogil=True)
@@ -383,6 +396,13 @@ def _surface_value(board, well_column, w, h, f):
     same bit for bit."""
     misfit = w[0] != 0.0
     _surface_terms(board, well_column, h, f, misfit or w[1] != 0.0 or w[2] != 0.0, misfit)
+    return _surface_sum(f, w)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _surface_sum(f, w):
+    """The terms ``f`` weighted by ``w``, summed left to right, a zero weight standing for
+    its product (``_surface_value``)."""
     v = np.float64(f[0]) * w[0] if w[0] != 0.0 else w[0]
     for k in range(1, N_SURFACE):
         v = v + (np.float64(f[k]) * w[k] if w[k] != 0.0 else w[k])
@@ -477,6 +497,191 @@ def expand(rows, pieces, over):
             eroded[:n])
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _popcount20(x):
+    return _POPCOUNT[x & _FULL] + _POPCOUNT[x >> _COLS]
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _run_cost(mask):
+    """El-Tetris' cumulative wells of one column whose well cells are the bits of ``mask``
+    (bit r: row r): a run of L cells costs 1 + 2 + ... + L, the sum over j of the cells
+    with j more well cells below them in their run."""
+    total = 0
+    while mask:
+        total += _popcount20(mask)
+        mask &= mask >> 1
+    return total
+
+
+@njit(cache=True, nogil=True)
+def _parent(board, well_column, m, wb, coltop, colwell, fcol, st):
+    """What ``_child`` needs of a plan's board, once for all its children:
+
+    ``m (21,)`` the rows with the well column filled (``m[20]``: the floor), ``wb (20,)`` their
+    well cells (``_well_bits``), ``coltop (10,)`` each column's first filled row (20: none),
+    ``colwell (10,)`` each column's well cells as a mask of rows, ``fcol (10,)`` their
+    cumulative wells; ``st``: the board's row transitions, column transitions, holes
+    (outside the well), cumulative wells and cells in the well column (the integers of
+    ``_tetris_features``), the first row with a cell outside the well, the first row with
+    the well cell filled (20: none of either) and the rows holding a hole outside the well,
+    as a mask. Returns False where a row of ``board`` is full (``_place`` would clear it
+    whatever the piece does): its children are then placed and counted the plain way."""
+    bit = 1 << well_column
+    outside = _FULL & ~bit
+    full = False
+    row_t = 0
+    holes = 0
+    holerows = 0
+    well_cells = 0
+    first_out = _ROWS
+    first_well = _ROWS
+    cov = 0
+    seen = 0
+    for c in range(_COLS):
+        coltop[c] = _ROWS
+        colwell[c] = 0
+    for r in range(_ROWS):
+        row = board[r]
+        full |= row == _FULL
+        mr = row | bit
+        m[r] = mr
+        row_t += ROW_TRANSITIONS[mr]
+        hole = cov & ~row & outside
+        if hole:
+            holerows |= 1 << r
+            holes += _POPCOUNT[hole]
+        cov |= row
+        if row & bit:
+            well_cells += 1
+            if first_well == _ROWS:
+                first_well = r
+        if first_out == _ROWS and row & outside:
+            first_out = r
+        new = row & ~seen
+        while new:
+            coltop[_LOWBIT[new]] = r
+            new &= new - 1
+        seen |= row
+        w = _well_bits(mr)
+        wb[r] = w
+        x = w >> 1
+        while x:
+            colwell[_LOWBIT[x]] |= 1 << r
+            x &= x - 1
+    m[_ROWS] = _FULL
+    col_t = 0
+    for r in range(_ROWS):
+        col_t += _POPCOUNT[m[r] ^ m[r + 1]]
+    wells = 0
+    for c in range(_COLS):
+        fcol[c] = _run_cost(colwell[c])
+        wells += fcol[c]
+    st[0] = row_t
+    st[1] = col_t
+    st[2] = holes
+    st[3] = wells
+    st[4] = well_cells
+    st[5] = first_out
+    st[6] = first_well
+    st[7] = holerows
+    return not full
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _child(board, piece, action, well_column, m, wb, coltop, colwell, fcol, st, f, nr):
+    """``_place`` and then ``_tetris_features`` and ``_well_terms`` of the board it makes,
+    from ``_parent``'s figures of ``board`` and the piece's few rows, where the placement
+    clears no line and the piece lands on its columns' first filled cells (then the drop's
+    landing row is the least over the piece's columns of the row above that cell less the
+    piece's lowest cell there, and every cell of the piece lies above every filled cell of
+    its columns). The same integers, by other arithmetic.
+
+    Writes ``f[0:6]`` (``_tetris_features``) and ``f[6:9]`` (well garbage, ready deficit,
+    ready rows) and returns the landing row and whether row 0 is filled after it, or
+    ``(-1, False)`` where it does not apply (a line cleared, or no landing row from the
+    column tops: a piece under an overhang of the spawn rows), for the caller to place and
+    count the plain way. ``nr (4,)``: scratch, the piece's rows with it placed."""
+    y = _ROWS
+    for j in range(_N_PIECE_COLS[piece, action]):
+        c = _PIECE_COLS[piece, action, j]
+        t = coltop[c] - 1 - _LOWEST[piece, action, c]
+        if t < y:
+            y = t
+    if y < 0:
+        return -1, False
+    h = _HEIGHTS[piece, action]
+    bit = 1 << well_column
+    outside = _FULL & ~bit
+    row_t = st[0]
+    col_t = st[1]
+    well_cells = st[4]
+    first_out = st[5]
+    first_well = st[6]
+    changed = 0
+    above = m[y - 1] if y > 0 else m[0]  # row 0 has no pair above it
+    if y > 0:
+        col_t -= _POPCOUNT[above ^ m[y]]
+    for k in range(h):
+        s = _PIECE_ROWS[piece, action, k]
+        r = y + k
+        if (board[r] | s) == _FULL:
+            return -1, False
+        new = m[r] | s
+        nr[k] = new
+        row_t += ROW_TRANSITIONS[new] - ROW_TRANSITIONS[m[r]]
+        col_t -= _POPCOUNT[m[r] ^ m[r + 1]]
+        if k > 0 or y > 0:
+            col_t += _POPCOUNT[above ^ new]
+        above = new
+        if s & bit:
+            well_cells += 1
+            if r < first_well:
+                first_well = r
+        if s & outside and r < first_out:
+            first_out = r
+        changed |= _well_bits(new) ^ wb[r]
+    col_t += _POPCOUNT[above ^ m[y + h]]
+    holes = st[2]
+    holerows = st[7]
+    for j in range(_N_PIECE_COLS[piece, action]):
+        c = _PIECE_COLS[piece, action, j]
+        if c == well_column:
+            continue
+        below = y + _LOWEST[piece, action, c] + 1  # the first row under the piece
+        gap = coltop[c] - below
+        if gap > 0:
+            holes += gap
+            holerows |= ((1 << coltop[c]) - 1) & ~((1 << below) - 1)
+    wells = st[3]
+    x = changed >> 1
+    while x:
+        c = _LOWBIT[x]
+        x &= x - 1
+        mask = colwell[c]
+        for k in range(h):
+            w = (_well_bits(nr[k]) >> (c + 1)) & 1
+            mask = (mask & ~(1 << (y + k))) | (w << (y + k))
+        wells += _run_cost(mask) - fcol[c]
+    f[0] = row_t
+    f[1] = col_t
+    f[2] = holes
+    f[3] = wells
+    f[4] = well_cells
+    f[5] = _ROWS - first_out
+    # the well's open run ends above its first filled cell
+    bottom = first_well - 1
+    f[6] = _popcount20(holerows & ((1 << (bottom + 1)) - 1))
+    ready = 0
+    r = bottom
+    while r >= 0 and ((nr[r - y] if r >= y and r < y + h else m[r]) & ~bit) == outside:
+        ready += 1
+        r -= 1
+    f[7] = 4 - ready if ready < 4 else 0
+    f[8] = ready
+    return y, (board[0] != 0) or y == 0
+
+
 @njit(cache=True, nogil=True)
 def _scan(rows, pieces, over, landing, eroded, points, small, root, weights, low, death,
           well_column, elt, surface, has_surface, width, store):
@@ -496,11 +701,18 @@ def _scan(rows, pieces, over, landing, eroded, points, small, root, weights, low
     value = np.empty(cap, dtype=np.float64)
     board = np.empty(_ROWS, dtype=np.int64)
     out = np.empty(_ROWS, dtype=np.int64)
-    f = np.empty(6, dtype=np.int64)
+    f = np.empty(9, dtype=np.int64)
     levels = np.empty(_ROWS, dtype=np.int64)
     p_ = np.empty(10, dtype=np.float64)
     h = np.empty(_COLS, dtype=np.int64)
     sf = np.empty(N_SURFACE, dtype=np.int64)
+    rm = np.empty(_ROWS + 1, dtype=np.int64)  # ``_parent``'s figures of the plan's board
+    wb = np.empty(_ROWS, dtype=np.int64)
+    coltop = np.empty(_COLS, dtype=np.int64)
+    colwell = np.empty(_COLS, dtype=np.int64)
+    fcol = np.empty(_COLS, dtype=np.int64)
+    st = np.empty(8, dtype=np.int64)
+    nr = np.empty(4, dtype=np.int64)
     m = 0
     for i in range(n_plans):
         if over[i]:
@@ -509,16 +721,37 @@ def _scan(rows, pieces, over, landing, eroded, points, small, root, weights, low
             board[r] = rows[i, r]
         g = root[i]
         piece = pieces[i]
+        # the low-stack children from the plan's figures, unless a surface term of the
+        # column heights is weighted
+        quick = low[g] and not (has_surface[g] and (surface[g, 0] != 0.0 or surface[g, 1] != 0.0
+                                                    or surface[g, 2] != 0.0))
+        if quick:
+            quick = _parent(board, well_column, rm, wb, coltop, colwell, fcol, st)
         k = 0  # children kept so far (``store``), in slots m .. m + k - 1, best first
         for a in range(T.N_ACTIONS):
             if not _feasible(board, piece, a):
                 continue
-            cl, y, er = _place(board, piece, a, out)
+            y = -1
+            if quick:
+                y, dead = _child(board, piece, a, well_column, rm, wb, coltop, colwell, fcol,
+                                 st, f, nr)
+            counted = y >= 0
+            if counted:
+                cl, er = 0, 0
+                if store:  # the child's rows, for the kept
+                    for r in range(_ROWS):
+                        out[r] = board[r]
+                    for t in range(_HEIGHTS[piece, a]):
+                        out[y + t] |= _PIECE_ROWS[piece, a, t]
+            else:
+                cl, y, er = _place(board, piece, a, out)
+                dead = out[0] != 0
             lh = landing[i] + _landing_height(y, piece, a)
             ero = eroded[i] + er
             sm = small[i] or (cl > 0 and cl < 4)
             if low[g]:
-                _tetris_features(out, well_column, f, levels)
+                if not counted:
+                    _tetris_features(out, well_column, f, levels)
                 p_[0] = lh * weights[g, 0]
                 p_[1] = ero * weights[g, 1]
                 p_[2] = np.float64(f[0]) * weights[g, 2]
@@ -533,13 +766,18 @@ def _scan(rows, pieces, over, landing, eroded, points, small, root, weights, low
                 v = (((p_[0] + p_[1]) + (p_[2] + p_[3])) + ((p_[4] + p_[5]) + (p_[6] + p_[7])))
                 v = (v + p_[8]) + p_[9]
                 if has_surface[g]:
-                    v = v + _surface_value(out, well_column, surface[g], h, sf)
+                    if counted:
+                        sf[0], sf[1], sf[2] = 0, 0, 0
+                        sf[3], sf[4], sf[5] = f[6], f[7], f[8]
+                        v = v + _surface_sum(sf, surface[g])
+                    else:
+                        v = v + _surface_value(out, well_column, surface[g], h, sf)
             else:
                 _eltetris_features(out, f, levels)
                 board_terms = (((elt[2] * np.float64(f[0]) + elt[3] * np.float64(f[1]))
                                 + elt[4] * np.float64(f[2])) + elt[5] * np.float64(f[3]))
                 v = (elt[0] * lh + elt[1] * ero) + board_terms
-            v = v - death[g] * (1.0 if out[0] != 0 else 0.0)
+            v = v - death[g] * (1.0 if dead else 0.0)
             if v > best[i]:
                 best[i] = v
             if not store:
@@ -562,7 +800,7 @@ def _scan(rows, pieces, over, landing, eroded, points, small, root, weights, low
             for r in range(_ROWS):
                 after[d_, r] = out[r]
             c_land[d_], c_ero[d_], c_pts[d_] = lh, ero, points[i] + _POINTS[cl]
-            c_small[d_], c_over[d_], value[d_] = sm, out[0] != 0, v
+            c_small[d_], c_over[d_], value[d_] = sm, dead, v
             if k < width:
                 k += 1
         for t in range(k):

@@ -252,3 +252,54 @@ def test_surface_weights_round_trip_and_the_shipped_file_has_none():
     assert X.TetrisParams.from_dict(q.to_dict()) == q
     with pytest.raises(KeyError):
         X.TetrisParams.from_dict(p.to_dict() | {"surface_weights": {"misfit": -3.0}})
+
+
+# ---------------------------------------------------------------- children counted from the plan
+# ``kernels._parent`` and ``kernels._child`` (the expectimax ply's inner loop) against the
+# plain way: the drop, lock and clear of ``_place``, then ``_tetris_features`` and
+# ``_well_terms`` of the board it makes (both checked above against the per-cell rules).
+# Every feasible placement of every piece on the boards above and the edge boards, every
+# well column: where the count applies it must give the same integers, landing row and
+# row-0 rule, and it may decline only where a line clears or the board has cells in the
+# spawn rows (a piece may pass under such an overhang, where the column tops give no
+# landing row).
+
+
+def _plain(board: np.ndarray, piece: int, action: int, well: int):
+    out = np.empty(T.ROWS, dtype=np.int64)
+    lines, y, _ = K._place(board, piece, action, out)
+    f = np.empty(6, dtype=np.int64)
+    K._tetris_features(out, well, f, np.empty(T.ROWS, dtype=np.int64))
+    s = np.zeros(6, dtype=np.int64)
+    K._well_terms(out, well, s)
+    return lines, y, out[0] != 0, f.tolist() + s[3:].tolist()
+
+
+@pytest.mark.parametrize("well", range(T.COLS))
+def test_children_counted_from_the_plan_are_the_plain_counts(well):
+    boards = np.concatenate([BOARDS, _edge_boards(well)]).astype(np.int64)
+    scratch = [np.empty(n, dtype=np.int64) for n in (T.ROWS + 1, T.ROWS, T.COLS, T.COLS,
+                                                     T.COLS, 8)]
+    f, nr = np.empty(9, dtype=np.int64), np.empty(4, dtype=np.int64)
+    counted = declined = cleared = 0
+    for board in boards:
+        if not K._parent(board, well, *scratch):
+            assert (board == T.FULL_ROW).any()  # a full row: every child the plain way
+            continue
+        for piece in range(T.N_PIECES):
+            for action in range(T.N_ACTIONS):
+                if not K._feasible(board, piece, action):
+                    continue
+                lines, y, dead, want = _plain(board, piece, action, well)
+                got_y, got_dead = K._child(board, piece, action, well, *scratch, f, nr)
+                if got_y < 0:
+                    declined += 1
+                    # only a clear, or cells in the spawn rows (an overhang the piece may pass)
+                    assert lines > 0 or K._top(board) < 4, (board.tolist(), piece, action)
+                    cleared += lines > 0
+                    continue
+                assert lines == 0
+                assert (got_y, got_dead) == (y, dead)
+                assert f.tolist() == want, (board.tolist(), piece, action)
+                counted += 1
+    assert counted > 20 * declined and cleared > 50
