@@ -7,6 +7,10 @@ beside the score planner); the medians of wall and CPU time (``time.process_time
 ratios to the first planner are printed as one JSON line. One torch thread.
 
     .venv/bin/python benchmarks/causal_ab.py --base /tmp/dt_base --denoiser v2 --K 64 --H 8
+
+Make the snapshot without numba's caches (``find DIR -name "*.nbi" -o -name "*.nbc"``,
+delete them): two trees whose caches other processes wrote once stopped inside a kernel
+here (``'descr' is NULL``), and ran once the caches were gone (docs/speed.md).
 """
 
 from __future__ import annotations
