@@ -854,6 +854,47 @@ def place(rows, pieces, actions):
     return after, lines, dead, landing, eroded
 
 
+@njit(cache=True, nogil=True)
+def replay(root, actions, pieces):
+    """``score._replayed``'s plan records of N plans played from the one board ``root``
+    (20,): step h places ``pieces[i, h]`` by ``actions[i, h]`` on every plan whose action
+    there is not -1, until a step where no plan has one (``expert._Plans.extend``'s sums,
+    in its order). Returns ``(rows (N, 20) root.dtype, landing, eroded, points, small,
+    over)``."""
+    n, length = actions.shape
+    rows = np.empty((n, _ROWS), dtype=root.dtype)
+    landing = np.zeros(n)
+    eroded = np.zeros(n)
+    points = np.zeros(n)
+    small = np.zeros(n, dtype=np.bool_)
+    over = np.zeros(n, dtype=np.bool_)
+    steps = length
+    for h in range(length):
+        if not (actions[:, h] >= 0).any():
+            steps = h
+            break
+    board = np.empty(_ROWS, dtype=np.int64)
+    out = np.empty(_ROWS, dtype=np.int64)
+    for i in range(n):
+        for r in range(_ROWS):
+            board[r] = root[r]
+        for h in range(steps):
+            a = actions[i, h]
+            if a < 0:
+                continue
+            cl, y, er = _place(board, pieces[i, h], a, out)
+            landing[i] = landing[i] + _landing_height(y, pieces[i, h], a)
+            eroded[i] = eroded[i] + er
+            points[i] = points[i] + _POINTS[cl]
+            small[i] = small[i] | ((cl > 0) & (cl < 4))
+            over[i] = over[i] | (out[0] != 0)
+            for r in range(_ROWS):
+                board[r] = out[r]
+        for r in range(_ROWS):
+            rows[i, r] = board[r]
+    return rows, landing, eroded, points, small, over
+
+
 # ---------------------------------------------------------------------------- the engine's core
 @njit(cache=True, nogil=True)
 def _mask_into(board, piece, out):

@@ -16,27 +16,20 @@ from __future__ import annotations
 import numpy as np
 
 from . import engine as T
+from . import kernels as K
 from .expert import TetrisParams, _Plans, tetris_params
 
 
 def _replayed(rows: np.ndarray, actions: np.ndarray, pieces: np.ndarray) -> _Plans:
     """The teacher's plan records (``expert._Plans``: last board and per-placement sums) of
     N plans played from one board; a plan stops at its first -1 action."""
-    actions = np.asarray(actions, dtype=np.int64)
+    actions = np.ascontiguousarray(actions, dtype=np.int64)
     n, length = actions.shape
-    pieces = np.broadcast_to(np.asarray(pieces, dtype=np.int64), (n, length))
-    root = np.asarray(rows, dtype=np.int32).reshape(1, T.ROWS)
-    plans = _Plans(np.zeros(n, dtype=np.int64), actions[:, 0], np.repeat(root, n, axis=0),
-                   np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n, dtype=bool),
-                   np.zeros(n, dtype=bool))
-    for h in range(length):
-        idx = np.flatnonzero(actions[:, h] >= 0)
-        if idx.size == 0:
-            break
-        step = plans.take(idx).extend(np.arange(idx.size), pieces[idx, h], actions[idx, h])
-        for name in ("rows", "landing", "eroded", "points", "small", "over"):
-            getattr(plans, name)[idx] = getattr(step, name)
-    return plans
+    pieces = np.ascontiguousarray(
+        np.broadcast_to(np.asarray(pieces, dtype=np.int64), (n, length)))
+    root = np.asarray(rows, dtype=np.int32).reshape(T.ROWS)
+    # one compiled pass (``kernels.replay``): ``_Plans.extend`` step by step, in its order
+    return _Plans(np.zeros(n, dtype=np.int64), actions[:, 0], *K.replay(root, actions, pieces))
 
 
 def _params_arrays(rows: np.ndarray, p: TetrisParams, death_penalty: float):
@@ -132,7 +125,9 @@ def expectimax_values(rows: np.ndarray, prefix: np.ndarray, pieces: np.ndarray,
     plans.over = np.zeros(keep.size, dtype=bool)
     expect = _ply(plans, depth, width, two[keep], weights, low, p.well_column, death, surface)
     out = two.copy()
-    rest = np.setdiff1d(np.flatnonzero(np.isfinite(two)), keep)
+    kept = np.zeros(n, dtype=bool)
+    kept[keep] = True
+    rest = np.flatnonzero(np.isfinite(two) & ~kept)  # ascending, as setdiff1d's
     if rest.size:  # below every expectation, in their two-placement order
         out[rest] = expect.min() - 1.0 - (two[rest].max() - two[rest])
     out[keep] = expect

@@ -128,3 +128,59 @@ def test_the_expectimax_ply_over_all_plans_gives_the_teachers_scores(i):
     kept_first = np.unique(plans[kept[~dead[kept]], 0])
     np.testing.assert_allclose(mine[kept_first], teacher[kept_first], rtol=1e-12, atol=1e-9)
     assert int(np.argmax(mine)) == int(np.argmax(teacher))
+
+
+def _replayed_step_by_step(rows, actions, pieces):
+    """The reference of ``score._replayed`` (its numpy form before ``kernels.replay``): the
+    plans extended one step at a time by ``expert._Plans``' own ``take`` and ``extend``."""
+    actions = np.asarray(actions, dtype=np.int64)
+    n, length = actions.shape
+    pieces = np.broadcast_to(np.asarray(pieces, dtype=np.int64), (n, length))
+    root = np.asarray(rows, dtype=np.int32).reshape(1, T.ROWS)
+    plans = X._Plans(np.zeros(n, dtype=np.int64), actions[:, 0], np.repeat(root, n, axis=0),
+                     np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n, dtype=bool),
+                     np.zeros(n, dtype=bool))
+    for h in range(length):
+        idx = np.flatnonzero(actions[:, h] >= 0)
+        if idx.size == 0:
+            break
+        step = plans.take(idx).extend(np.arange(idx.size), pieces[idx, h], actions[idx, h])
+        for name in ("rows", "landing", "eroded", "points", "small", "over"):
+            getattr(plans, name)[idx] = getattr(step, name)
+    return plans
+
+
+@pytest.mark.parametrize("i", range(len(STATES)))
+def test_the_compiled_replay_is_the_step_by_step_one(i):
+    """``score._replayed`` (one ``kernels.replay`` call) against the plans extended step by
+    step: the same boards, sums and flags, bit for bit. Random feasible plans of 6 steps,
+    some ending early (-1 from there), some skipping a step, a step that no plan plays
+    (the replay stops there, later actions unplayed), games ended on the way."""
+    from difftetris_cli.game.score import _replayed
+
+    rows, _, _ = STATES[i]
+    rng = np.random.default_rng(i)
+    n, length = 48, 6
+    pieces = rng.integers(0, T.N_PIECES, (n, length))
+    actions = np.full((n, length), -1, dtype=np.int64)
+    for p in range(n):
+        board = rows.copy()
+        for h in range(length):
+            if h == 4 or rng.random() < 0.1:  # no plan plays step 4
+                continue
+            feasible = np.flatnonzero(T.valid_mask_rows(board, pieces[p, h:h + 1])[0])
+            if feasible.size == 0 or rng.random() < 0.05:
+                break
+            actions[p, h] = rng.choice(feasible)
+            board, _, over = T.place_rows(board, pieces[p, h:h + 1], actions[p, h:h + 1])
+            if over[0]:
+                break
+    got = _replayed(rows, actions, pieces)
+    want = _replayed_step_by_step(rows, actions, pieces)
+    for name in ("root", "first", "rows", "landing", "eroded", "points", "small", "over"):
+        g, w = getattr(got, name), getattr(want, name)
+        assert g.dtype == w.dtype and g.tobytes() == w.tobytes(), name
+    played = (actions[:, :4] >= 0).sum(axis=1)
+    assert (played >= 3).any() and (played < 3).any()
+    assert (actions[:, 5] >= 0).any()  # played only if the replay did not stop at step 4
+    assert not np.array_equal(want.rows, np.repeat(rows.reshape(1, -1), n, axis=0))
