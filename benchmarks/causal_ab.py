@@ -84,6 +84,7 @@ def _build(bench, a, precision: str):
                             dqn=a.dqn, futures=a.futures)
     if precision != "fp32":
         cfg.precision = precision
+    cfg.compile = a.compile
     model, _, arch = bench.load_bench_denoiser(a.denoiser)
     critic = bench.load_bench_critic(a.dqn)[0] if a.rerank in ("dqn", "hybrid", "mpc") else None
     return bench._build(cfg, arch, model, critic), bench.realistic_states(a.states)
@@ -100,6 +101,8 @@ def main() -> None:
     ap.add_argument("--tail", default="survival")
     ap.add_argument("--dqn", default=None)
     ap.add_argument("--futures", type=int, default=1)
+    ap.add_argument("--compile", action="store_true",
+                    help="torch.compile the decode steps (eval --compile)")
     ap.add_argument("--states", type=int, default=30)
     ap.add_argument("--reps", type=int, default=1)
     ap.add_argument("--tetris-weights", default=None,

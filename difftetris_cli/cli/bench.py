@@ -63,8 +63,9 @@ def bench_cmd(
                                   "decisions unchanged) or bf16 (faster on bf16 CPUs; changes "
                                   "float results, see fp32_agreement)."),
     compile: bool = typer.Option(_B.compile, "--compile/--no-compile",
-                                 help="maskgit (v1) only: torch.compile the denoiser "
-                                 "(inductor; seconds with a warm "
+                                 help="torch.compile the denoiser's passes (maskgit) or "
+                                 "its one-token decode steps (causal) (inductor; seconds "
+                                 "with a warm "
                                  "compile cache, minutes the first time, before timing "
                                  "starts; changes float results)."),
     grid: bool = typer.Option(False, "--grid", help="The paper's grid: K 16/32/64 x H 8/4 "

@@ -77,8 +77,8 @@ def eval_cmd(
                                   "reference; bf16 is faster where the CPU has bf16 units and "
                                   "changes play."),
     compile: bool = typer.Option(_E.compile, "--compile/--no-compile",
-                                 help="maskgit (v1) only: torch.compile the denoiser "
-                                 "(changes float results)."),
+                                 help="torch.compile the denoiser's passes (maskgit) or "
+                                 "its one-token decode steps (causal); changes float results."),
     futures: int = typer.Option(_E.futures, help="causal (v2) only: imagined futures (the "
                                 "pieces after n) "
                                 "every candidate is scored under; its value is the mean."),

@@ -41,7 +41,6 @@ def parse_only(command: str) -> dict:
 
 # --------------------------------------------------------------------------- build_planner
 @pytest.mark.parametrize("denoiser,arch,option", [
-    ("v2", "causal", {"compile": True}),
     ("v2", "causal", {"S": 3}),
     ("v1", "maskgit", {"futures": 3}),
     ("v1", "maskgit", {"tail": "leaf"}),
@@ -58,12 +57,11 @@ def test_build_planner_refuses_the_other_architectures_option(denoiser, arch, op
 
 
 def test_a_resumed_run_with_the_other_architectures_option_is_refused(tmp_path, capsys):
-    """A stored v2 config that carries ``--compile`` (written by hand, as an older
+    """A stored v2 config that carries ``--S`` (written by hand, as an older
     version or an edited registry could): ``--resume`` refuses it in one line and writes
     nothing."""
     db = tmp_path / "runs.db"
-    cfg = EvalConfig(denoiser="v2", arch="causal", K=4, H=2, episodes=2, max_steps=3,
-                     compile=True)
+    cfg = EvalConfig(denoiser="v2", arch="causal", K=4, H=2, episodes=2, max_steps=3, S=3)
     cfg.denoiser_sha256 = sha256_file(resolve("v2", "denoiser"))
     with Registry(db) as reg:
         run_id = reg.start_run("eval", cfg.to_dict(), label="stored")
@@ -71,7 +69,7 @@ def test_a_resumed_run_with_the_other_architectures_option_is_refused(tmp_path, 
     code, out, err = run_cli(["eval", "--resume", run_id, "--db", db], capsys)
     assert code == 2 and out == ""
     lines = err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("Error: ") and "--compile" in lines[0]
+    assert len(lines) == 1 and lines[0].startswith("Error: ") and "--S" in lines[0]
     con = connect(db)
     assert con.execute("SELECT COUNT(*) FROM episodes").fetchone()[0] == 0
     assert con.execute("SELECT status FROM runs").fetchone()[0] == "running"

@@ -48,7 +48,7 @@ def test_an_unknown_format_is_refused_in_one_line(tmp_path):
 
 
 @pytest.mark.parametrize("arch,option,value", [
-    ("causal", "S", 3), ("causal", "compile", True),
+    ("causal", "S", 3),
     ("maskgit", "futures", 2), ("maskgit", "gamma", 0.5), ("maskgit", "tail", "leaf")])
 def test_an_option_of_another_architecture_is_refused(arch, option, value):
     cfg = EvalConfig(**{option: value})
@@ -68,10 +68,9 @@ def test_a_rerank_the_architecture_lacks_is_refused():
 
 @pytest.mark.parametrize("argv,flag", [
     (["eval", "--S", "3"], "--S 3 on the v2 denoiser"),
-    (["eval", "--compile"], "--compile on the v2 denoiser"),
     (["eval", "--denoiser", "v1", "--futures", "2"], "--futures 2 on the v1 denoiser"),
     (["eval", "--denoiser", "v1", "--tail", "leaf"], "--tail leaf on the v1 denoiser"),
-    (["bench", "--denoiser", "v2", "--compile"], "--compile on the v2"),
+    (["bench", "--denoiser", "v2", "--S", "3"], "--S 3 on the v2"),
     (["bench", "--denoiser", "v1", "--gamma", "0.5"], "--gamma 0.5 on the v1 denoiser"),
 ])
 def test_the_cli_refuses_an_unused_option_before_any_write(tmp_path, capsys, argv, flag):

@@ -43,6 +43,9 @@ class CausalOptions:
     precision: str = "fp32"
     """Arithmetic of the model's decode steps (``PRECISIONS``): fp32, the reference, or bf16
     (the parameters and the KV cache in bfloat16; its decisions differ from fp32's)."""
+    compile: bool = False
+    """Run each layer's one-token decode step through ``torch.compile`` (``model.CompiledStep``:
+    its own decisions, as bf16's; eager fp32 is the reference)."""
 
     def validate(self) -> None:
         check_int("futures", self.futures, 1, MAX_FUTURES)
@@ -68,7 +71,7 @@ def _build(model: Any, shared: dict[str, Any], options: CausalOptions, critic: A
     from .model import inference_copy
     from .planner import PlannerV2
 
-    model = inference_copy(model, options.precision)
+    model = inference_copy(model, options.precision, options.compile)
     return PlannerV2(model, oracle_pieces=oracle_pieces, critic=critic,
                      futures=options.futures, gamma=options.gamma, tail=options.tail,
                      value=value, **shared)

@@ -25,6 +25,7 @@ with their config in the metadata.
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -189,34 +190,70 @@ class CausalBlock(nn.Module):
 
     def step(self, x: torch.Tensor, shared: torch.Tensor | None, rows: torch.Tensor, t: int,
              w: tuple) -> torch.Tensor:
-        """One new token per row at position ``t``: ``x (B, d)`` -> ``(B, d)``, no dropout.
+        """One new token per row at position ``t``: ``x (B, d)`` -> ``(B, d)``, no dropout
+        (``block_step`` with this layer's heads)."""
+        return block_step(x, shared, rows, t, self.n_heads, self.hd, w)
 
-        ``shared (S, 1, 2d)`` or None and ``rows (T_r, B, 2d)`` are this layer's slices of
-        the cache (``KVCache``), ``w`` its ``step_weights()``. The token's key and value
-        are written at ``rows[t - S]`` and its query attends to positions ``0..t``.
-        Functional calls only (no module dispatch), and the attention as broadcast
-        products: with at most 9 keys per row, a (B*heads)-batch of tiny matrix products
-        (SDPA, bmm) cost 2-3x more on this CPU than one elementwise product and a sum.
-        """
-        l1w, l1b, l1e, qkv_w, qkv_b, proj_w, proj_b, l2w, l2b, l2e, fc1_w, fc1_b, fc2_w, fc2_b = w
-        b, d = x.shape
-        nh, hd = self.n_heads, self.hd
-        n_sh = 0 if shared is None else shared.shape[0]
-        qkv = torch.addmm(qkv_b, torch.layer_norm(x, (d,), l1w, l1b, l1e), qkv_w)  # (B, 3d)
-        r = t - n_sh + 1  # per-row positions after this token
-        rows[r - 1].copy_(qkv[:, d:])
-        q = qkv[:, :d].view(b, nh, hd)
-        kv = rows[:r]
-        scores = (kv[..., :d].view(r, b, nh, hd) * q).sum(-1)  # (r, B, heads)
-        if n_sh:  # the shared positions: one key for all rows, broadcast
-            scores = torch.cat([(shared[..., :d].view(n_sh, 1, nh, hd) * q).sum(-1), scores])
-        p = torch.softmax(scores.mul_(1.0 / math.sqrt(hd)), dim=0).unsqueeze(-1)
-        att = (p[n_sh:] * kv[..., d:].view(r, b, nh, hd)).sum(0)  # (B, heads, hd)
-        if n_sh:
-            att += (p[:n_sh] * shared[..., d:].view(n_sh, 1, nh, hd)).sum(0)
-        x = torch.addmm(proj_b, att.view(b, d), proj_w).add_(x)
-        h = F.gelu(torch.addmm(fc1_b, torch.layer_norm(x, (d,), l2w, l2b, l2e), fc1_w))
-        return torch.addmm(fc2_b, h, fc2_w).add_(x)
+
+def block_step(x: torch.Tensor, shared: torch.Tensor | None, rows: torch.Tensor, t: int,
+               nh: int, hd: int, w: tuple) -> torch.Tensor:
+    """One new token per row at position ``t`` through one layer of ``nh`` heads of ``hd``:
+    ``x (B, d)`` -> ``(B, d)``, no dropout.
+
+    ``shared (S, 1, 2d)`` or None and ``rows (T_r, B, 2d)`` are this layer's slices of
+    the cache (``KVCache``), ``w`` its ``CausalBlock.step_weights()``. The token's key and
+    value are written at ``rows[t - S]`` and its query attends to positions ``0..t``.
+    Functional calls only (no module dispatch), and the attention as broadcast
+    products: with at most 9 keys per row, a (B*heads)-batch of tiny matrix products
+    (SDPA, bmm) cost 2-3x more on this CPU than one elementwise product and a sum.
+    A free function of tensors and ints, so that ``--compile`` can trace it once for
+    every layer (``CompiledStep``).
+    """
+    l1w, l1b, l1e, qkv_w, qkv_b, proj_w, proj_b, l2w, l2b, l2e, fc1_w, fc1_b, fc2_w, fc2_b = w
+    b, d = x.shape
+    n_sh = 0 if shared is None else shared.shape[0]
+    qkv = torch.addmm(qkv_b, torch.layer_norm(x, (d,), l1w, l1b, l1e), qkv_w)  # (B, 3d)
+    r = t - n_sh + 1  # per-row positions after this token
+    rows[r - 1].copy_(qkv[:, d:])
+    q = qkv[:, :d].view(b, nh, hd)
+    kv = rows[:r]
+    scores = (kv[..., :d].view(r, b, nh, hd) * q).sum(-1)  # (r, B, heads)
+    if n_sh:  # the shared positions: one key for all rows, broadcast
+        scores = torch.cat([(shared[..., :d].view(n_sh, 1, nh, hd) * q).sum(-1), scores])
+    p = torch.softmax(scores.mul_(1.0 / math.sqrt(hd)), dim=0).unsqueeze(-1)
+    att = (p[n_sh:] * kv[..., d:].view(r, b, nh, hd)).sum(0)  # (B, heads, hd)
+    if n_sh:
+        att += (p[:n_sh] * shared[..., d:].view(n_sh, 1, nh, hd)).sum(0)
+    x = torch.addmm(proj_b, att.view(b, d), proj_w).add_(x)
+    h = F.gelu(torch.addmm(fc1_b, torch.layer_norm(x, (d,), l2w, l2b, l2e), fc1_w))
+    return torch.addmm(fc2_b, h, fc2_w).add_(x)
+
+
+class CompiledStep:
+    """``--compile`` on the causal model: ``block_step`` through ``torch.compile``
+    (inductor, dynamic shapes, so one graph family serves every layer, batch size and cache
+    length); the prefill, the embeddings and the head stay eager. Fusing the float work
+    changes its rounding, so compiled decisions differ from eager fp32's (their own
+    digests, which may also differ between CPUs); eager fp32 stays the reference. A
+    compiler error (no C++ toolchain, a compiler bug) at any call: one warning on stderr,
+    and this step and every later one run eager."""
+
+    def __init__(self) -> None:
+        self.fn = torch.compile(block_step, dynamic=True)
+        self.failed = False
+        self.warm = False  # the planner's ``prepare`` traced it
+
+    def __call__(self, *args: Any) -> torch.Tensor:
+        if not self.failed:
+            try:
+                return self.fn(*args)
+            except Exception as exc:  # no toolchain, recompile limit, compiler bug
+                text = str(exc).strip().splitlines()
+                first = f"{type(exc).__name__}: {text[0][:160]}" if text else type(exc).__name__
+                print(f"Warning: --compile failed ({first}); running the causal decode eager",
+                      file=sys.stderr, flush=True)
+                self.failed = True
+        return block_step(*args)
 
 
 class PlanModelV2(nn.Module):
@@ -238,6 +275,8 @@ class PlanModelV2(nn.Module):
         self.ln_f = nn.LayerNorm(d)
         self.head = nn.Linear(d, T.N_ACTIONS)
         self.apply(self._init_weights)
+        self.block_step = block_step
+        """How a layer steps one token (``block_step``; ``CompiledStep`` under ``--compile``)."""
         nn.init.normal_(self.pos_emb, std=0.02)
 
     @staticmethod
@@ -329,8 +368,9 @@ class PlanModelV2(nn.Module):
         """
         board, pieces, nexts, _, weights, rows = self._begin(board, piece, next_piece, capacity)
         x = self.condition(board, pieces, nexts, channels_last=True) + self.pos_emb[0]
+        step = self.block_step
         for i, blk in enumerate(self.blocks):
-            x = blk.step(x, None, rows[:, i], 0, weights[0][i])
+            x = step(x, None, rows[:, i], 0, blk.n_heads, blk.hd, weights[0][i])
         return KVCache(None, rows, 1, weights)
 
     @torch.inference_mode()
@@ -381,24 +421,29 @@ class PlanModelV2(nn.Module):
         prev = torch.as_tensor(prev_actions, dtype=torch.long, device=dev)
         x = torch.embedding(piece_w, pieces).add_(torch.embedding(prev_w, prev)).add_(pos[t])
         shared, rows = cache.shared, cache.rows
+        step = self.block_step
         for i, blk in enumerate(self.blocks):
-            x = blk.step(x, None if shared is None else shared[:, i], rows[:, i], t, blocks_w[i])
+            x = step(x, None if shared is None else shared[:, i], rows[:, i], t, blk.n_heads,
+                     blk.hd, blocks_w[i])
         cache.length = t + 1
         x = torch.layer_norm(x, (x.shape[1],), lnw, lnb, lne)
         return torch.addmm(head_b, x, head_w).float().cpu()
 
 
-def inference_copy(model: PlanModelV2, precision: str) -> PlanModelV2:
-    """The model a planner decodes with: ``model`` itself for fp32 (the reference), else an
-    eval-mode copy whose parameters (and so its KV cache and every step's arithmetic) are
-    in ``precision`` (``bf16``); the logits come back as float32 either way."""
-    if precision == "fp32":
-        return model
-    if precision != "bf16":
-        raise ValueError(f"unknown precision {precision!r} (fp32, bf16)")
+def inference_copy(model: PlanModelV2, precision: str, compile: bool = False) -> PlanModelV2:
+    """The model a planner decodes with: ``model`` itself for eager fp32 (the reference),
+    else a copy: in ``bf16`` an eval-mode copy whose parameters (and so its KV cache and
+    every step's arithmetic) are bfloat16, the logits back as float32; with ``compile``
+    one whose one-token steps run through ``CompiledStep`` (the parameters shared)."""
     import copy
 
-    return copy.deepcopy(model).to(torch.bfloat16).eval()
+    if precision not in ("fp32", "bf16"):
+        raise ValueError(f"unknown precision {precision!r} (fp32, bf16)")
+    out = model if precision == "fp32" else copy.deepcopy(model).to(torch.bfloat16).eval()
+    if compile:
+        out = copy.copy(out)  # a new module object over the same parameters and layers
+        out.block_step = CompiledStep()
+    return out
 
 
 # ---------------------------------------------------------------------------- training

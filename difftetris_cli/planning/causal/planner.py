@@ -31,6 +31,8 @@ against ``rollout_scores`` as §6 defines it.
 
 from __future__ import annotations
 
+import copy
+import sys
 import time
 
 import numpy as np
@@ -53,7 +55,7 @@ from ..base import (
 from ..critic import DEFAULT_CRITIC_REWARD, NO_MOVE_VALUE
 from ..scoring import mpc_values, replay
 from ..timing import NO_TIMER, NullTimer, StageTimer
-from .model import PlanModelV2
+from .model import CompiledStep, PlanModelV2
 from .sampler import sample_plans_v2, top_k_stable
 from .spec import (
     DEFAULT_FUTURES,
@@ -121,8 +123,23 @@ class PlannerV2:
     def start_episode(self, seed: int, episode: int) -> None:
         self.rng = np.random.default_rng([int(seed), int(episode), seeds.CAUSAL_PLANNER])
 
-    def prepare(self) -> None:  # nothing to compile: the cached steps run eagerly
-        return None
+    def prepare(self) -> None:
+        """Under ``--compile`` (``model.CompiledStep``): trace the decode steps now, by
+        planning three boards of different heights, so that compiling never lands in a
+        timed or recorded decision; the planner's random state is put back. Eager: nothing
+        to do (the cached steps run as they are)."""
+        step = self.model.block_step
+        if not isinstance(step, CompiledStep) or step.warm:
+            return
+        step.warm = True  # before planning, which calls this again
+        t0, rng = time.perf_counter(), copy.deepcopy(self.rng)
+        stacks = np.zeros((3, T.ROWS), dtype=np.int32)
+        stacks[1, 14:] = stacks[2, 8:] = T.FULL_ROW & ~0b1000000001  # open side columns
+        for i, rows in enumerate(stacks):
+            self.plan(PlanState(rows[None], i % T.N_PIECES, (i + 3) % T.N_PIECES))
+        self.rng = rng
+        print(f"note: compiled the causal decode steps in {time.perf_counter() - t0:.1f} s",
+              file=sys.stderr, flush=True)
 
     def _futures(self, state: PlanState) -> np.ndarray:
         """``(M, F)`` imagined pieces after n: F = H (the tail, then two after the plan)."""
@@ -134,6 +151,7 @@ class PlannerV2:
         return self.rng.integers(T.N_PIECES, size=(self.M, F))
 
     def plan(self, state: PlanState) -> Decision:
+        self.prepare()  # under --compile, before its first decision's clock starts
         t0 = time.perf_counter()
         timer = self.timer
         futures = self._futures(state)
