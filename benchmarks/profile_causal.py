@@ -3,6 +3,8 @@
     .venv/bin/py-spy record -r 400 -f raw -o /tmp/v2.txt -- \\
         .venv/bin/python benchmarks/profile_causal.py --denoiser v2 --K 64 --H 8 --reps 20
     .venv/bin/python benchmarks/profile_causal.py ... --cprofile   # cProfile, by self time
+    .venv/bin/python benchmarks/profile_causal.py --denoiser tetris --K 64 --H 4 \
+        --rerank score --tail search --tetris-weights surface --parts   # the search planner
 
 Builds the planner exactly as ``bench`` does (one torch thread), plans the bench's states
 ``--reps`` times over and prints the median ms per decision.
@@ -38,11 +40,22 @@ def main() -> None:
     ap.add_argument("--precision", default="fp32")
     ap.add_argument("--states", type=int, default=20)
     ap.add_argument("--reps", type=int, default=10)
+    ap.add_argument("--tetris-weights", default=None,
+                    help="the tetris evaluation by this shipped name or file (eval "
+                         "--tetris-weights): only --rerank score uses it")
     ap.add_argument("--cprofile", action="store_true")
     ap.add_argument("--parts", action="store_true",
                     help="CPU time (time.process_time) per decision and per part")
     a = ap.parse_args()
     torch.set_num_threads(1)
+    if a.tetris_weights:
+        from difftetris_cli.errors import UserError
+        from difftetris_cli.game import expert
+
+        try:
+            expert.use_tetris_weights(str(expert.checked_tetris_weights_file(a.tetris_weights)))
+        except UserError as exc:
+            ap.error(str(exc))
     cfg = BenchConfig(K=a.K, H=a.H, rerank=a.rerank, tail=a.tail, denoiser=a.denoiser,
                       dqn=a.dqn, futures=a.futures)
     if a.precision != "fp32":
