@@ -686,7 +686,12 @@ def _child(board, piece, action, well_column, m, wb, coltop, colwell, fcol, st, 
 def _scan(rows, pieces, over, landing, eroded, points, small, root, weights, low, death,
           well_column, elt, surface, has_surface, width, store):
     """The children's values of ``children_best`` and ``children_top`` in one loop: per plan
-    its best value (``best``), and with ``store`` its ``width`` best children's records."""
+    its best value (``best``), and with ``store`` its ``width`` best children's records.
+
+    A low-stack child that clears no line is counted from the plan's figures (``_parent``,
+    ``_child``: the same integers) unless its root weights a surface term of the column
+    heights; every other child is placed (``_place``) and its board scanned. The float
+    arithmetic after the integers is the same either way."""
     n_plans = rows.shape[0]
     best = np.full(n_plans, -np.inf)
     cap = n_plans * width if store else 0
