@@ -10,11 +10,23 @@ config field at fault; the CLI words it as the ``--flag``.
 from __future__ import annotations
 
 import math
+import sys
 from collections.abc import Iterable
 from typing import Any
 
 INT64_MAX = 2**63 - 1
 """Largest integer SQLite (and numpy's int64) stores: the cap of every integer option."""
+
+
+def one_line(exc: BaseException) -> str:
+    """An exception as a warning's clause: its type and the first line of its text."""
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0][:160]}" if text else type(exc).__name__
+
+
+def warn(message: str) -> None:
+    """One ``Warning: ...`` line on stderr (a fallback the run goes on with)."""
+    print(f"Warning: {message}", file=sys.stderr, flush=True)
 
 
 class UserError(Exception):

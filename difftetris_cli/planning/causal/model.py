@@ -25,7 +25,6 @@ with their config in the metadata.
 from __future__ import annotations
 
 import math
-import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -35,6 +34,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ...errors import one_line, warn
 from ...game import engine as T
 from ..checkpoints import check_format, load_weights, parse_config, read_metadata, save_checkpoint
 from .spec import ARCH_NAME, CHECKPOINT_FORMAT
@@ -188,12 +188,6 @@ class CausalBlock(nn.Module):
                 self.ln2.bias, self.ln2.eps, self.fc1.weight.t(), self.fc1.bias,
                 self.fc2.weight.t(), self.fc2.bias)
 
-    def step(self, x: torch.Tensor, shared: torch.Tensor | None, rows: torch.Tensor, t: int,
-             w: tuple) -> torch.Tensor:
-        """One new token per row at position ``t``: ``x (B, d)`` -> ``(B, d)``, no dropout
-        (``block_step`` with this layer's heads)."""
-        return block_step(x, shared, rows, t, self.n_heads, self.hd, w)
-
 
 def block_step(x: torch.Tensor, shared: torch.Tensor | None, rows: torch.Tensor, t: int,
                nh: int, hd: int, w: tuple) -> torch.Tensor:
@@ -248,10 +242,7 @@ class CompiledStep:
             try:
                 return self.fn(*args)
             except Exception as exc:  # no toolchain, recompile limit, compiler bug
-                text = str(exc).strip().splitlines()
-                first = f"{type(exc).__name__}: {text[0][:160]}" if text else type(exc).__name__
-                print(f"Warning: --compile failed ({first}); running the causal decode eager",
-                      file=sys.stderr, flush=True)
+                warn(f"--compile failed ({one_line(exc)}); running the causal decode eager")
                 self.failed = True
         return block_step(*args)
 

@@ -26,6 +26,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ...errors import one_line, warn
 from ...game import engine as T
 from ..base import PlanningError
 from ..device import module_device
@@ -82,10 +83,6 @@ def bucket_size(n: int, buckets: tuple[int, ...] = BUCKETS) -> int:
         if n <= b:
             return b
     return -(-n // buckets[-1]) * buckets[-1]
-
-
-def _warn(message: str) -> None:
-    print(f"Warning: {message}", file=sys.stderr, flush=True)
 
 
 class _AtPosition(nn.Module):
@@ -332,17 +329,12 @@ class CompiledDenoiser:
                     self.inductor_config.patch(freezing=self.freezing):
                 l_rot, l_x = self.fns[at](*args)
         except Exception as exc:  # no toolchain, recompile limit, compiler bug
-            _warn(f"--compile failed ({_one_line(exc)}); running the denoiser eager")
+            warn(f"--compile failed ({one_line(exc)}); running the denoiser eager")
             self.failed = True
             return None
         self.compile_s += time.perf_counter() - t0
         self.warm.add(key)
         return l_rot[:n], l_x[:n]
-
-
-def _one_line(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return f"{type(exc).__name__}: {text[0][:160]}" if text else type(exc).__name__
 
 
 _SHARED: dict[tuple[int, str, bool],
@@ -372,7 +364,7 @@ def shared_inference(model: PlanDenoiser, precision: str,
         try:
             compiled = CompiledDenoiser(net)
         except Exception as exc:  # a torch build without the compiler stack
-            _warn(f"--compile unavailable ({_one_line(exc)}); running the denoiser eager")
+            warn(f"--compile unavailable ({one_line(exc)}); running the denoiser eager")
     _SHARED[key] = (weakref.ref(model), sig, net, compiled)
     return net, compiled
 

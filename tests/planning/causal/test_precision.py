@@ -65,6 +65,18 @@ def _has_cxx() -> bool:
                if c)
 
 
+def _one_decision_each(fast, model, capsys):
+    """One decision of a compiled planner and of the eager one on the same state, from the
+    same episode seed: ``(state, compiled decision, eager decision, stderr meanwhile)``."""
+    state = realistic_states(1)[0]
+    planner, eager = PlannerV2(fast, K=8, H=4), PlannerV2(model, K=8, H=4)
+    capsys.readouterr()
+    for p in (planner, eager):
+        p.start_episode(0, 0)
+    d, e = planner.plan(state), eager.plan(state)
+    return state, d, e, capsys.readouterr().err
+
+
 def test_compile_is_a_copy_whose_steps_run_through_the_graph(capsys):
     """``inference_copy(..., compile=True)``: a new module over the same parameters whose
     one-token steps go through ``CompiledStep``; the planner traces them in ``prepare``
@@ -79,13 +91,7 @@ def test_compile_is_a_copy_whose_steps_run_through_the_graph(capsys):
     assert fast is not model and isinstance(fast.block_step, CompiledStep)
     assert model.block_step is block_step  # the reference is left as it was
     assert fast.pos_emb is model.pos_emb  # shared, not copied
-    state = realistic_states(1)[0]
-    planner, eager = PlannerV2(fast, K=8, H=4), PlannerV2(model, K=8, H=4)
-    capsys.readouterr()
-    for p in (planner, eager):
-        p.start_episode(0, 0)
-    d, e = planner.plan(state), eager.plan(state)
-    err = capsys.readouterr().err
+    state, d, e, err = _one_decision_each(fast, model, capsys)
     assert fast.block_step.warm
     from difftetris_cli.game import engine as T
     assert T.valid_mask_rows(state.rows, np.array([state.piece]))[0, d.action]
@@ -116,13 +122,7 @@ def test_compile_failure_falls_back_to_eager_with_one_warning(capsys, monkeypatc
     model = PlanModelV2(SMALL).eval()
     fast = inference_copy(model, "fp32", compile=True)
     monkeypatch.setattr(fast.block_step, "fn", broken)
-    state = realistic_states(1)[0]
-    planner, eager = PlannerV2(fast, K=8, H=4), PlannerV2(model, K=8, H=4)
-    capsys.readouterr()
-    for p in (planner, eager):
-        p.start_episode(0, 0)
-    d, e = planner.plan(state), eager.plan(state)
-    err = capsys.readouterr().err
+    _, d, e, err = _one_decision_each(fast, model, capsys)
     assert err.count("Warning:") == 1 and "InvalidCxxCompiler" in err
     assert "more" not in err and fast.block_step.failed
     assert (d.action, d.chosen) == (e.action, e.chosen)
