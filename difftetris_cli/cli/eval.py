@@ -90,7 +90,8 @@ def eval_cmd(
                              "exactly, minus the death penalty x the share of imagined futures "
                              "whose tail dies; or the board at the end of the tail scored "
                              "(the others: docs/design.md; search: the H - 2 unknown pieces "
-                             "enumerated, nothing imagined)."),
+                             "enumerated, nothing imagined, up to H = 5; past it the first two "
+                             "enumerated and the rest from the futures)."),
     label: str = typer.Option(_E.label, help="Label of the run (the report's Configuration)."),
     workers: int = typer.Option(_E.workers, help="Episode processes (0 = all cores; with "
                                 "--backend ray: Ray workers, 0 = all the cluster's CPUs)."),

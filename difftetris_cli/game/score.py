@@ -57,13 +57,19 @@ def plan_values(rows: np.ndarray, actions: np.ndarray, pieces: np.ndarray, dead:
 
 
 def _ply(plans: _Plans, depth: int, width: int, fallback: np.ndarray, weights, low,
-         well_column: int, death: np.ndarray, surface) -> np.ndarray:
+         well_column: int, death: np.ndarray, surface,
+         sampled: np.ndarray | None = None) -> np.ndarray:
     """Each plan's value in expectation over the 7 pieces that may come next, ``(n,)``: the
     mean over the pieces of the best placement's value. ``depth`` 1: the best by the
     evaluation of the plan one placement longer (the teacher's ply); ``depth`` d > 1: each
     piece's ``width`` best placements by that evaluation are each valued ``_ply(d - 1)``
     and the best of those counts. A piece with no feasible placement costs the death:
-    ``fallback`` (the plan's own value) minus the death cost."""
+    ``fallback`` (the plan's own value) minus the death cost.
+
+    ``sampled (M, S)``: the last S + 1 unknown pieces are not enumerated. At ``depth`` S + 2
+    each piece's best placement by the evaluation is taken (``width`` 1, as the teacher's
+    ply picks it), and its value is ``_sampled_tail``'s: the S pieces of each of the M
+    futures placed greedily, then the ply, the mean over the futures."""
     n = plans.root.size
     each = np.repeat(np.arange(n), T.N_PIECES)
     piece = np.tile(np.arange(T.N_PIECES), n)
@@ -71,15 +77,18 @@ def _ply(plans: _Plans, depth: int, width: int, fallback: np.ndarray, weights, l
     if depth == 1:
         best = parents.children_best(piece, weights, low, well_column, death, surface)
     else:
+        tail = sampled is not None and depth == sampled.shape[1] + 2
         # each piece's ``width`` best placements by the evaluation, ties to the lower
         # action, from the compiled scan that builds only those (``kernels.children_top``)
-        parent, sub, v = parents.children_top(piece, width, weights, low, well_column, death,
-                                              surface)
+        parent, sub, v = parents.children_top(piece, 1 if tail else width, weights, low,
+                                              well_column, death, surface)
         e = v.copy()
         alive = ~sub.over  # a placement that ends the game is worth its own value
         if alive.any():
-            e[alive] = _ply(sub.take(np.flatnonzero(alive)), depth - 1, width, v[alive],
-                            weights, low, well_column, death, surface)
+            on = sub.take(np.flatnonzero(alive))
+            args = (weights, low, well_column, death, surface)
+            e[alive] = (_sampled_tail(on, sampled, v[alive], *args) if tail else
+                        _ply(on, depth - 1, width, v[alive], *args, sampled=sampled))
         best = np.full(each.size, -np.inf)
         np.maximum.at(best, parent, e)
     blocked = ~np.isfinite(best)
@@ -87,10 +96,41 @@ def _ply(plans: _Plans, depth: int, width: int, fallback: np.ndarray, weights, l
     return best.reshape(n, T.N_PIECES).mean(axis=1)
 
 
+def _sampled_tail(plans: _Plans, sampled: np.ndarray, own: np.ndarray, weights, low,
+                  well_column: int, death: np.ndarray, surface) -> np.ndarray:
+    """Each plan's value over the pieces of M imagined futures, ``(n,)``: under future m
+    (``sampled[m]``, S pieces, the same for every plan: common random numbers) each piece
+    is placed where the evaluation of the plan one placement longer is best (ties to the
+    lower action), then the teacher's ply values the plan in expectation over the piece
+    after them; the mean over the M futures. A plan whose game ends on the way is worth its
+    own value there (the death counted), and a piece with no feasible placement costs the
+    death: the plan's value so far (``own`` at the start) minus the death cost."""
+    n = plans.root.size
+    m, s = sampled.shape
+    each = np.repeat(np.arange(n), m)
+    cur = plans.take(each)
+    pieces = np.tile(np.asarray(sampled, dtype=np.int64), (n, 1))
+    value = np.empty(n * m)
+    at = np.arange(n * m)  # the slot of ``value`` each plan of ``cur`` fills
+    last = own[each]  # each plan's own value
+    for j in range(s):
+        parent, sub, v = cur.children_top(pieces[at, j], 1, weights, low, well_column, death,
+                                          surface)
+        placed = np.zeros(at.size, dtype=bool)
+        placed[parent] = True
+        value[at[~placed]] = last[~placed] - death[cur.root[~placed]]
+        value[at[parent[sub.over]]] = v[sub.over]
+        go = np.flatnonzero(~sub.over)
+        at, cur, last = at[parent[go]], sub.take(go), v[go]
+    if at.size:
+        value[at] = _ply(cur, 1, 1, last, weights, low, well_column, death, surface)
+    return value.reshape(n, m).mean(axis=1)
+
+
 def expectimax_values(rows: np.ndarray, prefix: np.ndarray, pieces: np.ndarray,
                       dead: np.ndarray, death_penalty: float, top: int,
                       params: TetrisParams | None = None, depth: int = 1,
-                      width: int = 2) -> np.ndarray:
+                      width: int = 2, sampled: np.ndarray | None = None) -> np.ndarray:
     """The teacher's expectimax ply over the unknown third piece, for given two-placement
     prefixes: ``(N,)`` float64.
 
@@ -106,6 +146,11 @@ def expectimax_values(rows: np.ndarray, prefix: np.ndarray, pieces: np.ndarray,
     unknown pieces' ``width`` best placements (by the evaluation of the plan they make) is
     valued in expectation over the next piece, down to the teacher's ply at the last.
     ``depth`` 1 is the teacher's ply (``width`` unused).
+
+    ``sampled (M, depth - 3)``: only the first two unknown pieces are enumerated (the first
+    one's ``width`` best placements searched on, the second one's best), and the plan each
+    leaves is valued over the M futures' pieces after them, placed greedily, then the ply
+    (``_sampled_tail``). ``depth`` must be at least 3 with it.
     """
     p = tetris_params() if params is None else params
     # the two-placement values (``plan_values``), from one replay that the ply reuses
@@ -123,7 +168,12 @@ def expectimax_values(rows: np.ndarray, prefix: np.ndarray, pieces: np.ndarray,
         return two
     plans = replayed.take(keep)  # each plan's replay is its own: the same as replaying these
     plans.over = np.zeros(keep.size, dtype=bool)
-    expect = _ply(plans, depth, width, two[keep], weights, low, p.well_column, death, surface)
+    if sampled is not None:
+        sampled = np.asarray(sampled, dtype=np.int64)
+        if depth < 3 or sampled.ndim != 2 or sampled.shape[1] != depth - 3:
+            raise ValueError(f"sampled futures must be (M, {depth - 3}) at depth {depth}")
+    expect = _ply(plans, depth, width, two[keep], weights, low, p.well_column, death, surface,
+                  sampled=sampled)
     out = two.copy()
     kept = np.zeros(n, dtype=bool)
     kept[keep] = True

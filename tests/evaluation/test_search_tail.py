@@ -5,6 +5,8 @@ enumerated over the 7 pieces instead of imagined.
   one searched piece) decision for decision, the same actions, slots and values;
 * H = 4 searches one more piece and plays otherwise; its recorded plan is the two known
   placements and their pieces (nothing is imagined);
+* past ``SEARCH_EXACT_H`` the plans the two searched pieces leave are valued over the
+  imagined futures: it plays, its values move with ``--futures``, and a rerun repeats it;
 * the tail is refused, one line and exit 2, with another rerank, below H = 2 and above
   ``SEARCH_MAX_H``.
 """
@@ -15,7 +17,7 @@ import json
 
 from helpers import connect, eval_run_id, run_cli
 
-from difftetris_cli.planning.causal.spec import SEARCH_MAX_H
+from difftetris_cli.planning.causal.spec import SEARCH_EXACT_H, SEARCH_MAX_H
 
 COMMON = ["eval", "--denoiser", "tetris", "--K", "16", "--rerank", "score", "--episodes", "1",
           "--max-steps", "25", "--seed", "4", "--workers", "1", "--format", "json"]
@@ -47,6 +49,22 @@ def test_h3_search_is_the_shipped_expectimax_and_h4_looks_further(tmp_path, caps
         recorded = json.loads(plan)
         assert recorded["actions"][0] == action and len(recorded["actions"]) == 2
         assert len(recorded["pieces"]) == 2
+
+
+def test_past_the_exact_search_the_futures_value_the_plans(tmp_path, capsys):
+    db = tmp_path / "runs.db"
+    longer = ["--H", str(SEARCH_EXACT_H + 3), "--tail", "search", "--max-steps", "4"]
+    h4 = decisions(db, run(capsys, db, "--H", "4", "--tail", "search", "--max-steps", "4"))
+    one = decisions(db, run(capsys, db, *longer))
+    again = decisions(db, run(capsys, db, *longer))
+    two = decisions(db, run(capsys, db, *longer, "--futures", "2"))
+    assert len(one) == len(two) == 4
+    assert one == again
+    assert [r[2] for r in one] != [r[2] for r in h4]
+    assert [r[2] for r in one] != [r[2] for r in two]
+    for action, _, _, plan in one:
+        recorded = json.loads(plan)
+        assert recorded["actions"][0] == action and len(recorded["actions"]) == 2
 
 
 def test_search_is_refused_where_it_cannot_play(tmp_path, capsys):

@@ -63,6 +63,7 @@ from .spec import (
     DEFAULT_TAIL,
     RERANKS,
     ROLLOUT_TOP,
+    SEARCH_EXACT_H,
     SEARCH_MAX_H,
     SEARCH_WIDTH,
     TAILS,
@@ -114,8 +115,8 @@ class PlannerV2:
         if tail in ("expectimax", "teacher", "search") and H < 2:
             raise OptionError("tail", f"{tail} values two known placements: it needs H >= 2")
         if tail == "search" and H > SEARCH_MAX_H:
-            raise OptionError("H", f"{H} is too long for --tail search (7 pieces a placement "
-                                   f"searched); use at most {SEARCH_MAX_H}")
+            raise OptionError("H", f"{H} is too long for --tail search; use at most "
+                                   f"{SEARCH_MAX_H}")
         self.tail = tail
         self.rng = np.random.default_rng(0)
         self.timer: NullTimer | StageTimer = NO_TIMER
@@ -144,8 +145,8 @@ class PlannerV2:
     def _futures(self, state: PlanState) -> np.ndarray:
         """``(M, F)`` imagined pieces after n: F = H (the tail, then two after the plan)."""
         F = self.H if self.H >= 2 else 1
-        if self.tail == "search":  # none is used: drawn as at H = 2, so H = 3 is expectimax's
-            F = 2
+        if self.tail == "search":  # exact up to SEARCH_EXACT_H: none is used, drawn as at
+            F = 2 if self.H <= SEARCH_EXACT_H else self.H - 2  # H = 2, so H = 3 is expectimax's
         if self.oracle:
             return state.true_future(F)[None, :]
         return self.rng.integers(T.N_PIECES, size=(self.M, F))
@@ -233,8 +234,11 @@ class PlannerV2:
         continuation of each piece sequence searched, ``SEARCH_WIDTH`` placements a piece).
         Only the teacher's ``expectimax_plans`` best prefixes by their two-placement value
         are searched; the others keep that order below them. H = 2: the two placements'
-        value. No future is imagined; the recorded plan is the known prefix alone (its
-        two placements and pieces)."""
+        value. Up to ``SEARCH_EXACT_H`` no future is imagined. Past it the first two unknown
+        pieces are searched as at H = 4 and the plans they leave are valued over the M
+        futures' next H - 5 pieces, placed by the evaluation, then the ply (common to every
+        prefix: ``expectimax_values(sampled=...)``). The recorded plan is the known prefix
+        alone (its two placements and pieces)."""
         L = 2
         plans = sample_plans_v2(self.model, state.rows, state.piece, state.next_piece,
                                 self.K, L, self.tau, self.rng, futures,
@@ -245,9 +249,11 @@ class PlannerV2:
                 base = plan_values(state.rows, plans.actions, known, plans.prefix_dead,
                                    self.death_penalty)
             else:
+                # past SEARCH_EXACT_H the futures' pieces after the two searched ones
+                sampled = futures[:, 2: self.H - 3] if self.H > SEARCH_EXACT_H else None
                 base = expectimax_values(state.rows, plans.actions, known, plans.prefix_dead,
                                          self.death_penalty, tetris_params().expectimax_plans,
-                                         depth=self.H - L, width=SEARCH_WIDTH)
+                                         depth=self.H - L, width=SEARCH_WIDTH, sampled=sampled)
         with self.timer.part("scoring"):
             rollout = np.where(plans.usable, base, -np.inf)
             chosen = int(np.argmax(rollout))
