@@ -349,8 +349,8 @@ row-search-h2: install
 row-search-h5: install
 	$(ROW_SCORE) --denoiser tetris --K 64 --H 5 --rerank score --tail search \
 		--tetris-weights surface --label "Search (H=5), surface"
-# past H=5 the two searched pieces' plans valued over the imagined future's next H-5
-# pieces, placed by the evaluation, and the ply (docs/horizon.md §12): about 6x H=4's decision
+# past H=5: H=4's search, each plan charged its deaths when played on over the imagined
+# future's next H-4 pieces (docs/horizon.md §12)
 row-search-h8: install
 	$(ROW_SCORE) --denoiser tetris --K 64 --H 8 --rerank score --tail search \
 		--tetris-weights surface --label "Search (H=8), surface"

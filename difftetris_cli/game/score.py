@@ -66,29 +66,33 @@ def _ply(plans: _Plans, depth: int, width: int, fallback: np.ndarray, weights, l
     and the best of those counts. A piece with no feasible placement costs the death:
     ``fallback`` (the plan's own value) minus the death cost.
 
-    ``sampled (M, S)``: the last S + 1 unknown pieces are not enumerated. At ``depth`` S + 2
-    each piece's best placement by the evaluation is taken (``width`` 1, as the teacher's
-    ply picks it), and its value is ``_sampled_tail``'s: the S pieces of each of the M
-    futures placed greedily, then the ply, the mean over the futures."""
+    ``sampled (M, S)``: the last unknown piece's best placement is also played on over the
+    S pieces of each of the M futures (``_tail_deaths``), and it is charged the death cost
+    times the share of the futures in which that continuation's game ends. Without a
+    death the value is the one without ``sampled``, bit for bit.
+    """
     n = plans.root.size
     each = np.repeat(np.arange(n), T.N_PIECES)
     piece = np.tile(np.arange(T.N_PIECES), n)
     parents = plans.take(each)
-    if depth == 1:
+    if depth == 1 and sampled is None:
         best = parents.children_best(piece, weights, low, well_column, death, surface)
     else:
-        tail = sampled is not None and depth == sampled.shape[1] + 2
         # each piece's ``width`` best placements by the evaluation, ties to the lower
-        # action, from the compiled scan that builds only those (``kernels.children_top``)
-        parent, sub, v = parents.children_top(piece, 1 if tail else width, weights, low,
+        # action, from the compiled scan that builds only those (``kernels.children_top``);
+        # the last piece's best, as ``children_best`` values it, where futures play it on
+        parent, sub, v = parents.children_top(piece, width if depth > 1 else 1, weights, low,
                                               well_column, death, surface)
         e = v.copy()
-        alive = ~sub.over  # a placement that ends the game is worth its own value
-        if alive.any():
-            on = sub.take(np.flatnonzero(alive))
-            args = (weights, low, well_column, death, surface)
-            e[alive] = (_sampled_tail(on, sampled, v[alive], *args) if tail else
-                        _ply(on, depth - 1, width, v[alive], *args, sampled=sampled))
+        alive = np.flatnonzero(~sub.over)  # a placement that ends the game: its own value
+        if alive.size:
+            on, args = sub.take(alive), (weights, low, well_column, death, surface)
+            if depth > 1:
+                e[alive] = _ply(on, depth - 1, width, v[alive], *args, sampled=sampled)
+            else:
+                died = _tail_deaths(on, sampled, *args)
+                hit = died > 0  # only there: the value stays the same bits elsewhere
+                e[alive[hit]] = v[alive[hit]] - death[on.root[hit]] * died[hit]
         best = np.full(each.size, -np.inf)
         np.maximum.at(best, parent, e)
     blocked = ~np.isfinite(best)
@@ -96,35 +100,28 @@ def _ply(plans: _Plans, depth: int, width: int, fallback: np.ndarray, weights, l
     return best.reshape(n, T.N_PIECES).mean(axis=1)
 
 
-def _sampled_tail(plans: _Plans, sampled: np.ndarray, own: np.ndarray, weights, low,
-                  well_column: int, death: np.ndarray, surface) -> np.ndarray:
-    """Each plan's value over the pieces of M imagined futures, ``(n,)``: under future m
-    (``sampled[m]``, S pieces, the same for every plan: common random numbers) each piece
-    is placed where the evaluation of the plan one placement longer is best (ties to the
-    lower action), then the teacher's ply values the plan in expectation over the piece
-    after them; the mean over the M futures. A plan whose game ends on the way is worth its
-    own value there (the death counted), and a piece with no feasible placement costs the
-    death: the plan's value so far (``own`` at the start) minus the death cost."""
+def _tail_deaths(plans: _Plans, sampled: np.ndarray, weights, low, well_column: int,
+                 death: np.ndarray, surface) -> np.ndarray:
+    """The share of the M futures in which each plan's game ends when it is played on over
+    the future's S pieces, ``(n,)``: under future m (``sampled[m]``, the same for every plan:
+    common random numbers) each piece is placed where the evaluation of the plan one
+    placement longer is best (ties to the lower action); the game ends where a placement
+    tops out or a piece has no feasible placement."""
     n = plans.root.size
     m, s = sampled.shape
-    each = np.repeat(np.arange(n), m)
-    cur = plans.take(each)
+    cur = plans.take(np.repeat(np.arange(n), m))
     pieces = np.tile(np.asarray(sampled, dtype=np.int64), (n, 1))
-    value = np.empty(n * m)
-    at = np.arange(n * m)  # the slot of ``value`` each plan of ``cur`` fills
-    last = own[each]  # each plan's own value
+    dead = np.ones(n * m, dtype=bool)
+    at = np.arange(n * m)  # the slot of ``dead`` each plan of ``cur`` is
     for j in range(s):
-        parent, sub, v = cur.children_top(pieces[at, j], 1, weights, low, well_column, death,
+        parent, sub, _ = cur.children_top(pieces[at, j], 1, weights, low, well_column, death,
                                           surface)
-        placed = np.zeros(at.size, dtype=bool)
-        placed[parent] = True
-        value[at[~placed]] = last[~placed] - death[cur.root[~placed]]
-        value[at[parent[sub.over]]] = v[sub.over]
         go = np.flatnonzero(~sub.over)
-        at, cur, last = at[parent[go]], sub.take(go), v[go]
-    if at.size:
-        value[at] = _ply(cur, 1, 1, last, weights, low, well_column, death, surface)
-    return value.reshape(n, m).mean(axis=1)
+        at, cur = at[parent[go]], sub.take(go)
+        if at.size == 0:
+            break
+    dead[at] = False
+    return dead.reshape(n, m).mean(axis=1)
 
 
 def expectimax_values(rows: np.ndarray, prefix: np.ndarray, pieces: np.ndarray,
@@ -147,10 +144,10 @@ def expectimax_values(rows: np.ndarray, prefix: np.ndarray, pieces: np.ndarray,
     valued in expectation over the next piece, down to the teacher's ply at the last.
     ``depth`` 1 is the teacher's ply (``width`` unused).
 
-    ``sampled (M, depth - 3)``: only the first two unknown pieces are enumerated (the first
-    one's ``width`` best placements searched on, the second one's best), and the plan each
-    leaves is valued over the M futures' pieces after them, placed greedily, then the ply
-    (``_sampled_tail``). ``depth`` must be at least 3 with it.
+    ``sampled (M, S)``: the survival check of a longer horizon. The search is as above, and
+    each plan its last searched piece leaves is played on over the S pieces of each of the
+    M futures after it, each placed by the evaluation (``_tail_deaths``); the plan is
+    charged the death cost times the share of the futures in which that game ends.
     """
     p = tetris_params() if params is None else params
     # the two-placement values (``plan_values``), from one replay that the ply reuses
@@ -170,8 +167,9 @@ def expectimax_values(rows: np.ndarray, prefix: np.ndarray, pieces: np.ndarray,
     plans.over = np.zeros(keep.size, dtype=bool)
     if sampled is not None:
         sampled = np.asarray(sampled, dtype=np.int64)
-        if depth < 3 or sampled.ndim != 2 or sampled.shape[1] != depth - 3:
-            raise ValueError(f"sampled futures must be (M, {depth - 3}) at depth {depth}")
+        if sampled.ndim != 2 or sampled.shape[0] == 0 or sampled.shape[1] == 0:
+            raise ValueError(f"sampled futures must be (M, S) pieces, M, S >= 1 "
+                             f"(got shape {sampled.shape})")
     expect = _ply(plans, depth, width, two[keep], weights, low, p.well_column, death, surface,
                   sampled=sampled)
     out = two.copy()

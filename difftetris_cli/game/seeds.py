@@ -22,6 +22,9 @@ MASKGIT_PLANNER = 1
 """The maskgit planner's imagined pieces and sampled tokens, per episode."""
 CAUSAL_PLANNER = 2
 """The causal planner's sampled plans and imagined futures, per episode."""
+SEARCH_FUTURES = 3
+"""The causal planner's survival futures of ``--tail search`` past ``SEARCH_EXACT_H``, per
+episode: apart from its plans, so that where no imagined game ends it samples H = 4's."""
 SEQUENTIAL_REFERENCE = 0x5E9
 """The bench's sequential reference (the maskgit sampler run one candidate at a time)."""
 REALISTIC_STATES = 0xBE7C
@@ -39,6 +42,7 @@ VALUE_SPLIT = 0x7A1
 
 SALTS: dict[str, int] = {
     "PIECES": PIECES, "MASKGIT_PLANNER": MASKGIT_PLANNER, "CAUSAL_PLANNER": CAUSAL_PLANNER,
+    "SEARCH_FUTURES": SEARCH_FUTURES,
     "SEQUENTIAL_REFERENCE": SEQUENTIAL_REFERENCE, "REALISTIC_STATES": REALISTIC_STATES,
     "BENCH_TOKENS": BENCH_TOKENS, "DENOISER_SPLIT": DENOISER_SPLIT,
     "DQN_TRAINING": DQN_TRAINING, "TEACHER_TUNING": TEACHER_TUNING,

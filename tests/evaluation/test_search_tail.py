@@ -5,8 +5,8 @@ enumerated over the 7 pieces instead of imagined.
   one searched piece) decision for decision, the same actions, slots and values;
 * H = 4 searches one more piece and plays otherwise; its recorded plan is the two known
   placements and their pieces (nothing is imagined);
-* past ``SEARCH_EXACT_H`` the plans the two searched pieces leave are valued over the
-  imagined futures: it plays, its values move with ``--futures``, and a rerun repeats it;
+* past ``SEARCH_EXACT_H`` H = 4's search is charged the deaths of its plans played on over
+  the imagined futures: where none dies it plays H = 4;
 * the tail is refused, one line and exit 2, with another rerank, below H = 2 and above
   ``SEARCH_MAX_H``.
 """
@@ -51,18 +51,16 @@ def test_h3_search_is_the_shipped_expectimax_and_h4_looks_further(tmp_path, caps
         assert len(recorded["pieces"]) == 2
 
 
-def test_past_the_exact_search_the_futures_value_the_plans(tmp_path, capsys):
+def test_past_the_exact_search_a_low_stack_plays_h4(tmp_path, capsys):
+    """The survival check charges only plans whose imagined game ends; from an empty board
+    none does in 25 placements, so H = 8 is H = 4 there: the same actions, slots and
+    values, bit for bit (the charge itself: tests/game/test_search_ply.py)."""
     db = tmp_path / "runs.db"
-    longer = ["--H", str(SEARCH_EXACT_H + 3), "--tail", "search", "--max-steps", "4"]
-    h4 = decisions(db, run(capsys, db, "--H", "4", "--tail", "search", "--max-steps", "4"))
-    one = decisions(db, run(capsys, db, *longer))
-    again = decisions(db, run(capsys, db, *longer))
-    two = decisions(db, run(capsys, db, *longer, "--futures", "2"))
-    assert len(one) == len(two) == 4
-    assert one == again
-    assert [r[2] for r in one] != [r[2] for r in h4]
-    assert [r[2] for r in one] != [r[2] for r in two]
-    for action, _, _, plan in one:
+    h4 = decisions(db, run(capsys, db, "--H", "4", "--tail", "search", "--futures", "2"))
+    h8 = decisions(db, run(capsys, db, "--H", str(SEARCH_EXACT_H + 3), "--tail", "search",
+                           "--futures", "2"))
+    assert len(h8) == 25 and [r[:3] for r in h8] == [r[:3] for r in h4]
+    for action, _, _, plan in h8:
         recorded = json.loads(plan)
         assert recorded["actions"][0] == action and len(recorded["actions"]) == 2
 

@@ -168,26 +168,25 @@ def test_children_top_is_every_child_valued_then_the_best_picked(width, high):
     assert ties > 0  # equal values occur, so the tie rule is exercised
 
 
-def greedy_then_ply(rows, acts, pieces, own, future, params):
-    """The alive plan ``acts`` (worth ``own``) played on over the known pieces ``future``,
-    each placed where the longer plan's value is best (ties to the lower action), then
-    valued by the teacher's ply over the piece after them."""
-    death = params.death + PENALTY
+def dies_on(rows, acts, pieces, future, params):
+    """Whether the game of the alive plan ``acts`` ends when it is played on over the known
+    pieces ``future``, each placed where the longer plan's value is best (ties to the lower
+    action): a placement that tops out, or a piece with no feasible placement."""
     for piece in future:
         feasible, v, over = _continue(rows, acts, pieces, piece, params)
         if feasible.size == 0:
-            return own - death
+            return True
         j = min(range(feasible.size), key=lambda j: (-v[j], j))
-        acts, pieces, own = [*acts, feasible[j]], [*pieces, int(piece)], v[j]
         if over[j]:
-            return own
-    return reference(rows, acts, pieces, own, 1, 1, params)
+            return True
+        acts, pieces = [*acts, feasible[j]], [*pieces, int(piece)]
+    return False
 
 
-def sampled_reference(rows, acts, pieces, own, futures, width, params):
-    """The value of the alive plan ``acts`` when the two unknown pieces after it are
-    enumerated (the first one's ``width`` best placements, the second one's best) and the
-    plans they leave are each played on over every future of ``futures``, the mean."""
+def survival_reference(rows, acts, pieces, own, futures, width, params):
+    """The value of the alive plan ``acts`` searched over two unknown pieces (the first
+    one's ``width`` best placements, the second one's best), each plan the second leaves
+    charged the death cost times the share of ``futures`` in which it dies played on."""
     death = params.death + PENALTY
     out = []
     for first in range(T.N_PIECES):
@@ -208,51 +207,58 @@ def sampled_reference(rows, acts, pieces, own, futures, width, params):
                     each.append(v[j] - death)
                     continue
                 k = min(range(f2.size), key=lambda k: (-v2[k], k))
-                each.append(v2[k] if o2[k] else np.mean([
-                    greedy_then_ply(rows, [*after, f2[k]], [*pieces, first, second], v2[k],
-                                    future, params) for future in futures]))
+                share = 0.0 if o2[k] else np.mean([
+                    dies_on(rows, [*after, f2[k]], [*pieces, first, second], future, params)
+                    for future in futures])
+                each.append(v2[k] - death * share)
             best = max(best, float(np.mean(each)))
         out.append(best)
     return float(np.mean(out))
 
 
 # 17 rows of 8 cells and an open well: imagined games end on the way, and some pieces find
-# no place (both of the sampled tail's death rules are reached)
+# no place (both of the survival check's death rules are reached)
 TALL = (np.array([[0, 0, 0, 479, 495, 447, 447, 495, 383, 479, 479, 495, 479, 479, 255, 507,
                    503, 495, 503, 447]], dtype=np.int32), 5, 1)
 
 
 @pytest.mark.parametrize(("i", "futures", "high"), [
-    (0, [[3, 0]], False), (1, [[6, 2], [0, 0]], False), (3, [[1, 4], [5, 1], [2, 2]], False),
-    (4, [[0, 5]], True), (None, [[0, 6], [3, 5]], False)])
-def test_the_sampled_tail_is_the_enumerated_search_then_each_future_played(i, futures, high):
-    """``expectimax_values(sampled=F)`` (``--tail search`` past ``SEARCH_EXACT_H``): the
-    first two unknown pieces enumerated, every future of F then placed greedily and the ply
-    over the piece after it, the mean over the futures, common to every prefix."""
+    (0, [[3, 0, 1, 2]], False), (3, [[1, 4], [5, 1], [2, 2]], False), (4, [[0, 5]], True),
+    (None, [[0, 6], [3, 5]], False), (None, [[2, 2, 2, 2], [6, 5, 4, 3]], True)])
+def test_the_survival_check_is_the_search_less_the_deaths_of_each_future(i, futures, high):
+    """``expectimax_values(depth=2, sampled=F)`` (``--tail search`` past
+    ``SEARCH_EXACT_H``): the two-piece search, every plan it values played on over every
+    future of F and charged the death cost times the share of them that die."""
     rows, piece, nxt = TALL if i is None else STATES[i]
     params = surface_params(high)
     prefix, dead = two_piece_plans(rows, piece, nxt)
     top = 2
     futures = np.array(futures)
-    got = expectimax_values(rows, prefix, np.array([piece, nxt]), dead, PENALTY, top, params,
-                            depth=3 + futures.shape[1], width=2, sampled=futures)
+    args = (rows, prefix, np.array([piece, nxt]), dead, PENALTY, top, params)
+    got = expectimax_values(*args, depth=2, width=2, sampled=futures)
+    plain = expectimax_values(*args, depth=2, width=2)
     two = plan_values(rows, prefix, np.array([piece, nxt]), dead, PENALTY, params)
     kept = np.argsort(-two, kind="stable")[:top]
     kept = kept[~dead[kept]]
     assert kept.size
     for k in kept:
-        want = sampled_reference(rows, list(prefix[k]), [piece, nxt], two[k], futures, 2,
-                                 params)
+        want = survival_reference(rows, list(prefix[k]), [piece, nxt], two[k], futures, 2,
+                                  params)
         assert got[k] == pytest.approx(want, rel=1e-12, abs=1e-9)
+        # no death in any future: the search's own value, bit for bit
+        if want == pytest.approx(reference(rows, list(prefix[k]), [piece, nxt], two[k], 2, 2,
+                                           params), rel=1e-12, abs=1e-9):
+            assert got[k].tobytes() == plain[k].tobytes()
+    if i is None:  # the tall board's futures do end games: the check charges them
+        assert (got[kept] < plain[kept]).any()
     rest = np.setdiff1d(np.flatnonzero(np.isfinite(two)), kept)
     assert (got[rest] < got[kept].min()).all()
 
 
-def test_the_sampled_futures_must_fit_the_depth():
+def test_the_sampled_futures_must_be_a_table_of_pieces():
     rows, piece, nxt = STATES[0]
     prefix, dead = two_piece_plans(rows, piece, nxt)
-    for depth, futures in ((4, np.zeros((1, 2), int)), (2, np.zeros((1, 0), int)),
-                           (5, np.zeros(2, int))):
+    for futures in (np.zeros((1, 0), int), np.zeros((0, 2), int), np.zeros(2, int)):
         with pytest.raises(ValueError, match="sampled futures"):
             expectimax_values(rows, prefix, np.array([piece, nxt]), dead, PENALTY, 2,
-                              surface_params(), depth=depth, sampled=futures)
+                              surface_params(), depth=2, sampled=futures)

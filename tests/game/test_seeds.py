@@ -14,7 +14,7 @@ from difftetris_cli.planning.maskgit.planner import DiffusionPlanner
 PINNED = {
     "PIECES": 0x7E7, "MASKGIT_PLANNER": 1, "CAUSAL_PLANNER": 2, "SEQUENTIAL_REFERENCE": 0x5E9,
     "REALISTIC_STATES": 0xBE7C, "BENCH_TOKENS": 0xF10, "DENOISER_SPLIT": 17,
-    "DQN_TRAINING": 0xD0, "TEACHER_TUNING": 0xCE7, "VALUE_SPLIT": 0x7A1,
+    "DQN_TRAINING": 0xD0, "TEACHER_TUNING": 0xCE7, "VALUE_SPLIT": 0x7A1, "SEARCH_FUTURES": 3,
 }
 
 
@@ -37,3 +37,4 @@ def test_the_game_and_the_planners_draw_from_their_salted_streams(tiny_maskgit):
                                                  n_heads=2, d_ff=32)), H=4)
     v2.start_episode(5, 3)
     assert _same_stream(v2.rng, np.random.default_rng([5, 3, seeds.CAUSAL_PLANNER]))
+    assert _same_stream(v2.search_rng, np.random.default_rng([5, 3, seeds.SEARCH_FUTURES]))

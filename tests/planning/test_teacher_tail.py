@@ -12,6 +12,7 @@ import torch
 from reference import place, random_play_board, to_lists, valid_actions
 
 from difftetris_cli.game import engine as T
+from difftetris_cli.game import seeds
 from difftetris_cli.game.expert import tetris_params, tetris_scores, tetris_scores_among
 from difftetris_cli.game.rollout import ROLLOUT_POLICY_TOP, teacher_policy, teacher_rollout
 from difftetris_cli.game.score import expectimax_values, plan_values
@@ -19,7 +20,7 @@ from difftetris_cli.planning.base import PlanState
 from difftetris_cli.planning.causal.model import PlanModelV2, PlanModelV2Config
 from difftetris_cli.planning.causal.planner import PlannerV2
 from difftetris_cli.planning.causal.sampler import sample_plans_v2
-from difftetris_cli.planning.causal.spec import ROLLOUT_TOP
+from difftetris_cli.planning.causal.spec import ROLLOUT_TOP, SEARCH_WIDTH
 
 TWO_PIECE = dataclasses.replace(tetris_params(), expectimax_plans=0)
 
@@ -184,3 +185,33 @@ def test_teacher_tail_goes_with_rerank_score_only():
     for rerank in ("heuristic", "eltetris"):
         with pytest.raises(Exception, match="teacher goes with --rerank score"):
             PlannerV2(_tiny_v2(), K=4, H=4, rerank=rerank, tail="teacher")
+
+
+def test_search_past_the_exact_horizon_charges_h4s_values_their_futures_deaths():
+    """``--tail search`` at H = 8: the planner samples H = 4's prefixes (its survival
+    futures come from their own generator) and values them as ``expectimax_values`` at
+    depth 2 with those futures; on a tall board some imagined games end, so some values
+    fall below H = 4's and none rises."""
+    tall = np.array([[0, 0, 0, 479, 495, 447, 447, 495, 383, 479, 479, 495, 479, 479, 255,
+                      507, 503, 495, 503, 447]], dtype=np.int32)
+    state = PlanState(rows=tall, piece=5, next_piece=1)
+    scores = {}
+    for H in (4, 8):
+        planner = PlannerV2(_tiny_v2(4), K=12, H=H, rerank="score", tail="search", futures=3)
+        planner.start_episode(2, 1)
+        scores[H] = planner.plan(state).rollout_scores
+    # the reference: H = 4's prefixes drawn again, and the futures of the salted stream
+    ref = PlannerV2(_tiny_v2(4), K=12, H=4, rerank="score", tail="search", futures=3)
+    ref.start_episode(2, 1)
+    plans = sample_plans_v2(ref.model, tall, 5, 1, 12, 2, 1.0, ref.rng, ref._futures(state))
+    futures = np.random.default_rng([2, 1, seeds.SEARCH_FUTURES]).integers(T.N_PIECES,
+                                                                          size=(3, 4))
+    want = expectimax_values(tall, plans.actions, np.array([5, 1]), plans.prefix_dead,
+                             ref.death_penalty, tetris_params().expectimax_plans, depth=2,
+                             width=SEARCH_WIDTH, sampled=futures)
+    np.testing.assert_array_equal(scores[8],
+                                  np.where(plans.usable, want, -np.inf).astype(np.float32))
+    h4, h8 = scores[4], scores[8]
+    finite = np.isfinite(h4)
+    assert (np.isfinite(h8) == finite).all()
+    assert (h8[finite] <= h4[finite]).all() and (h8[finite] < h4[finite]).any()

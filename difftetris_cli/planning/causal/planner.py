@@ -119,10 +119,13 @@ class PlannerV2:
                                    f"{SEARCH_MAX_H}")
         self.tail = tail
         self.rng = np.random.default_rng(0)
+        self.search_rng = np.random.default_rng(1)  # --tail search's survival futures
         self.timer: NullTimer | StageTimer = NO_TIMER
 
     def start_episode(self, seed: int, episode: int) -> None:
         self.rng = np.random.default_rng([int(seed), int(episode), seeds.CAUSAL_PLANNER])
+        self.search_rng = np.random.default_rng([int(seed), int(episode),
+                                                 seeds.SEARCH_FUTURES])
 
     def prepare(self) -> None:
         """Under ``--compile`` (``model.CompiledStep``): trace the decode steps now, by
@@ -133,12 +136,12 @@ class PlannerV2:
         if not isinstance(step, CompiledStep) or step.warm:
             return
         step.warm = True  # before planning, which calls this again
-        t0, rng = time.perf_counter(), copy.deepcopy(self.rng)
+        t0, rng = time.perf_counter(), copy.deepcopy((self.rng, self.search_rng))
         stacks = np.zeros((3, T.ROWS), dtype=np.int32)
         stacks[1, 14:] = stacks[2, 8:] = T.FULL_ROW & ~0b1000000001  # open side columns
         for i, rows in enumerate(stacks):
             self.plan(PlanState(rows[None], i % T.N_PIECES, (i + 3) % T.N_PIECES))
-        self.rng = rng
+        self.rng, self.search_rng = rng
         print(f"note: compiled the causal decode steps in {time.perf_counter() - t0:.1f} s",
               file=sys.stderr, flush=True)
 
@@ -146,10 +149,18 @@ class PlannerV2:
         """``(M, F)`` imagined pieces after n: F = H (the tail, then two after the plan)."""
         F = self.H if self.H >= 2 else 1
         if self.tail == "search":  # exact up to SEARCH_EXACT_H: none is used, drawn as at
-            F = 2 if self.H <= SEARCH_EXACT_H else self.H - 2  # H = 2, so H = 3 is expectimax's
+            F = 2  # H = 2, so H = 3 is expectimax's (past SEARCH_EXACT_H: ``_survival_futures``)
         if self.oracle:
             return state.true_future(F)[None, :]
         return self.rng.integers(T.N_PIECES, size=(self.M, F))
+
+    def _survival_futures(self, state: PlanState) -> np.ndarray:
+        """``(M, H - 4)``: the pieces after the two searched ones that ``--tail search``
+        past ``SEARCH_EXACT_H`` plays its plans on, from their own generator (the true ones
+        under ``oracle_pieces``)."""
+        if self.oracle:
+            return state.true_future(self.H - 2)[None, 2:]
+        return self.search_rng.integers(T.N_PIECES, size=(self.M, self.H - 4))
 
     def plan(self, state: PlanState) -> Decision:
         self.prepare()  # under --compile, before its first decision's clock starts
@@ -234,11 +245,12 @@ class PlannerV2:
         continuation of each piece sequence searched, ``SEARCH_WIDTH`` placements a piece).
         Only the teacher's ``expectimax_plans`` best prefixes by their two-placement value
         are searched; the others keep that order below them. H = 2: the two placements'
-        value. Up to ``SEARCH_EXACT_H`` no future is imagined. Past it the first two unknown
-        pieces are searched as at H = 4 and the plans they leave are valued over the M
-        futures' next H - 5 pieces, placed by the evaluation, then the ply (common to every
-        prefix: ``expectimax_values(sampled=...)``). The recorded plan is the known prefix
-        alone (its two placements and pieces)."""
+        value. Up to ``SEARCH_EXACT_H`` no future is imagined. Past it the search is
+        H = 4's, and each plan it values is also played on over the M futures' H - 4 pieces
+        after the two searched ones, each placed by the evaluation (common to every prefix:
+        ``expectimax_values(sampled=...)``); it is charged the death cost times the share of
+        the futures in which that game ends. The recorded plan is the known prefix alone
+        (its two placements and pieces)."""
         L = 2
         plans = sample_plans_v2(self.model, state.rows, state.piece, state.next_piece,
                                 self.K, L, self.tau, self.rng, futures,
@@ -249,11 +261,14 @@ class PlannerV2:
                 base = plan_values(state.rows, plans.actions, known, plans.prefix_dead,
                                    self.death_penalty)
             else:
-                # past SEARCH_EXACT_H the futures' pieces after the two searched ones
-                sampled = futures[:, 2: self.H - 3] if self.H > SEARCH_EXACT_H else None
+                # past SEARCH_EXACT_H: H = 4's search, and the survival of its plans over
+                # the futures' H - 4 pieces after the two searched ones
+                longer = self.H > SEARCH_EXACT_H
                 base = expectimax_values(state.rows, plans.actions, known, plans.prefix_dead,
                                          self.death_penalty, tetris_params().expectimax_plans,
-                                         depth=self.H - L, width=SEARCH_WIDTH, sampled=sampled)
+                                         depth=2 if longer else self.H - L, width=SEARCH_WIDTH,
+                                         sampled=self._survival_futures(state) if longer
+                                         else None)
         with self.timer.part("scoring"):
             rollout = np.where(plans.usable, base, -np.inf)
             chosen = int(np.argmax(rollout))

@@ -31,18 +31,18 @@ score`` only): no imagined tail at all, the H - 2 placements after the two known
 searched over every piece that may come (expectimax: the mean over the 7 pieces of the
 best continuation, each unknown piece's ``SEARCH_WIDTH`` best placements searched on, the
 last one's best), so the plan's value looks H placements ahead in exact expectation up to
-``SEARCH_EXACT_H``, and past it over the imagined futures' pieces after the first two
-searched ones; H = 3 is ``expectimax`` at H = 2 and H = 2 the two placements' own value."""
+``SEARCH_EXACT_H``, and past it H = 4's value less the deaths of its plans played on
+over the imagined futures' pieces; H = 3 is ``expectimax`` at H = 2 and H = 2 the two placements' own value."""
 SEARCH_WIDTH = 2
 """``--tail search``: the placements of each unknown piece (but the last) searched on,
 best first by the evaluation of the plan they make."""
 SEARCH_EXACT_H = 5
 """``--tail search``: the longest plan searched exactly (H = 5 is three unknown pieces: 7^3
-piece sequences per prefix). A longer plan enumerates the first two unknown pieces, as
-H = 4 does, and values the plans they leave over the M imagined futures' next H - 5
-pieces, each placed by the evaluation, and the ply over the last one."""
+piece sequences per prefix). A longer plan is H = 4's search with a survival check: each
+plan it values is played on over the M imagined futures' next H - 4 pieces, each placed by
+the evaluation, and charged the death cost times the share of the futures whose game ends."""
 SEARCH_MAX_H = 16
-"""``--tail search``: the longest plan (H - 5 of its pieces from the imagined futures)."""
+"""``--tail search``: the longest plan (its last H - 4 pieces from the imagined futures)."""
 VALUE_TAIL_TOP = 4
 """``--tail value``: each tail placement is the best, by its points plus the learned value
 of the board it leaves, of the model's this many most likely feasible proposals."""
