@@ -32,7 +32,8 @@ searched over every piece that may come (expectimax: the mean over the 7 pieces 
 best continuation, each unknown piece's ``SEARCH_WIDTH`` best placements searched on, the
 last one's best), so the plan's value looks H placements ahead in exact expectation up to
 ``SEARCH_EXACT_H``, and past it H = 4's value less the deaths of its plans played on
-over the imagined futures' pieces; H = 3 is ``expectimax`` at H = 2 and H = 2 the two placements' own value."""
+over the imagined futures' pieces; H = 3 is ``expectimax`` at H = 2 and H = 2 the two
+placements' own value."""
 SEARCH_WIDTH = 2
 """``--tail search``: the placements of each unknown piece (but the last) searched on,
 best first by the evaluation of the plan they make."""
