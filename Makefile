@@ -354,10 +354,13 @@ row-search-h5: install
 row-search-h8: install
 	$(ROW_SCORE) --denoiser tetris --K 64 --H 8 --rerank score --tail search \
 		--tetris-weights surface --label "Search (H=8), surface"
+row-search-h8-m4: install
+	$(ROW_SCORE) --denoiser tetris --K 64 --H 8 --futures 4 --rerank score --tail search \
+		--tetris-weights surface --label "Search (H=8, M=4), surface"
 ROWS_VALUE := row-value-h1 row-value-h2 row-value-h4 row-value-h8 row-value-h4-tail \
 	row-value-h8-tail row-value-h4-m4 row-value-h4-tail-m4 row-score-h1 row-score-h4-expectimax \
 	row-rollout-h4 row-rollout-h8 row-rollout-h16-m4 row-surface-teacher row-surface-h2 \
-	row-surface-rollout-h4 row-search-h2 row-search-h4 row-search-h5 row-search-h8
+	row-surface-rollout-h4 row-search-h2 row-search-h4 row-search-h5 row-search-h8 row-search-h8-m4
 
 .PHONY: value-data value improve table-value $(ROWS_VALUE)
 table-value: $(ROWS_VALUE) row-score-teacher row-score-h2-expectimax row-score-eltetris
