@@ -43,8 +43,10 @@ def _continue(rows, acts, pieces, piece, params):
     return feasible, v, over
 
 
-def reference(rows, acts, pieces, own, depth, width, params):
-    """The value of the alive plan ``acts`` (worth ``own``) over ``depth`` unknown pieces."""
+def reference(rows, acts, pieces, own, depth, width, params, futures=None):
+    """The value of the alive plan ``acts`` (worth ``own``) over ``depth`` unknown pieces.
+    With ``futures``, the last piece's best placement (ties to the lower action) is charged
+    the death cost times the share of ``futures`` in which it dies played on (``dies_on``)."""
     death = params.death + PENALTY
     out = []
     for piece in range(T.N_PIECES):
@@ -52,14 +54,21 @@ def reference(rows, acts, pieces, own, depth, width, params):
         if feasible.size == 0:
             out.append(own - death)
             continue
-        if depth == 1:
+        if depth == 1 and futures is None:
             out.append(v.max())
+            continue
+        if depth == 1:
+            k = min(range(feasible.size), key=lambda k: (-v[k], k))
+            share = 0.0 if over[k] else np.mean([
+                dies_on(rows, [*acts, feasible[k]], [*pieces, piece], future, params)
+                for future in futures])
+            out.append(v[k] - death * share)
             continue
         order = sorted(range(feasible.size), key=lambda j: (-v[j], j))[:width]
         best = -np.inf
         for j in order:
             e = v[j] if over[j] else reference(rows, [*acts, feasible[j]], [*pieces, piece],
-                                               v[j], depth - 1, width, params)
+                                               v[j], depth - 1, width, params, futures)
             best = max(best, e)
         out.append(best)
     return float(np.mean(out))
@@ -183,39 +192,6 @@ def dies_on(rows, acts, pieces, future, params):
     return False
 
 
-def survival_reference(rows, acts, pieces, own, futures, width, params):
-    """The value of the alive plan ``acts`` searched over two unknown pieces (the first
-    one's ``width`` best placements, the second one's best), each plan the second leaves
-    charged the death cost times the share of ``futures`` in which it dies played on."""
-    death = params.death + PENALTY
-    out = []
-    for first in range(T.N_PIECES):
-        feasible, v, over = _continue(rows, acts, pieces, first, params)
-        if feasible.size == 0:
-            out.append(own - death)
-            continue
-        best = -np.inf
-        for j in sorted(range(feasible.size), key=lambda j: (-v[j], j))[:width]:
-            if over[j]:
-                best = max(best, v[j])
-                continue
-            after = [*acts, feasible[j]]
-            each = []
-            for second in range(T.N_PIECES):
-                f2, v2, o2 = _continue(rows, after, [*pieces, first], second, params)
-                if f2.size == 0:
-                    each.append(v[j] - death)
-                    continue
-                k = min(range(f2.size), key=lambda k: (-v2[k], k))
-                share = 0.0 if o2[k] else np.mean([
-                    dies_on(rows, [*after, f2[k]], [*pieces, first, second], future, params)
-                    for future in futures])
-                each.append(v2[k] - death * share)
-            best = max(best, float(np.mean(each)))
-        out.append(best)
-    return float(np.mean(out))
-
-
 # 17 rows of 8 cells and an open well: imagined games end on the way, and some pieces find
 # no place (both of the survival check's death rules are reached)
 TALL = (np.array([[0, 0, 0, 479, 495, 447, 447, 495, 383, 479, 479, 495, 479, 479, 255, 507,
@@ -242,8 +218,7 @@ def test_the_survival_check_is_the_search_less_the_deaths_of_each_future(i, futu
     kept = kept[~dead[kept]]
     assert kept.size
     for k in kept:
-        want = survival_reference(rows, list(prefix[k]), [piece, nxt], two[k], futures, 2,
-                                  params)
+        want = reference(rows, list(prefix[k]), [piece, nxt], two[k], 2, 2, params, futures)
         assert got[k] == pytest.approx(want, rel=1e-12, abs=1e-9)
         # no death in any future: the search's own value, bit for bit
         if want == pytest.approx(reference(rows, list(prefix[k]), [piece, nxt], two[k], 2, 2,

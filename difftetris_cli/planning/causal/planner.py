@@ -148,8 +148,8 @@ class PlannerV2:
     def _futures(self, state: PlanState) -> np.ndarray:
         """``(M, F)`` imagined pieces after n: F = H (the tail, then two after the plan)."""
         F = self.H if self.H >= 2 else 1
-        if self.tail == "search":  # exact up to SEARCH_EXACT_H: none is used, drawn as at
-            F = 2  # H = 2, so H = 3 is expectimax's (past SEARCH_EXACT_H: ``_survival_futures``)
+        if self.tail == "search":  # none is used: drawn as at H = 2, so H = 3 is
+            F = 2  # expectimax's (the survival futures past SEARCH_EXACT_H: their own)
         if self.oracle:
             return state.true_future(F)[None, :]
         return self.rng.integers(T.N_PIECES, size=(self.M, F))
