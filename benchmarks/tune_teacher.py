@@ -1,7 +1,9 @@
 """Tune the ``tetris`` expert evaluation with the cross-entropy method (Szita & Lőrincz 2006).
 
-The search is over the low-stack weight vector (``TETRIS_TERMS``) and the ``high_stack``
-switch. Each iteration draws a population of vectors from a diagonal Gaussian, plays
+The search is over the low-stack weight vector (``TETRIS_TERMS``, with ``--surface`` the
+surface terms too) and the ``high_stack`` switch; with ``--band``, over a guard band's
+weights, its first row and ``high_stack`` (docs/teacher.md), the low-stack evaluation kept
+as ``--start`` gives it. Each iteration draws a population of vectors from a diagonal Gaussian, plays
 every vector on the same ``--episodes`` short episodes (common random numbers: the
 episodes change from one iteration to the next, not between vectors), keeps the best
 ``--elite`` fraction by fitness and refits the mean and standard deviation to them (plus
@@ -63,44 +65,96 @@ START_STD = {
     "ready_deficit": 5.0, "ready_rows": 4.0,
 }
 HIGH_STACK_RANGE = (8, 18)
+GUARD_STACK_RANGE = (8, 17)
+"""``--band``: the band's first row; its last is ``high_stack`` - 1, at most 19 (a
+``high_stack`` of 20 is never reached: a stack of 20 rows has ended the game)."""
+BAND_STD = {"guard_stack": 1.5, "high_stack": 2.0}
 
 
-def terms(surface: bool) -> list[str]:
+def terms(surface: bool, band: bool = False) -> list[str]:
     """The search vector's entries: the ten terms, the surface terms with ``--surface``,
-    then ``high_stack``."""
+    then ``high_stack``; with ``--band``, the guard band's ten terms and six surface terms
+    (``g.`` before each name), ``guard_stack`` and ``high_stack``."""
+    if band:
+        return ([f"g.{k}" for k in TETRIS_TERMS] + [f"g.{k}" for k in SURFACE_TERMS]
+                + ["guard_stack", "high_stack"])
     return list(TETRIS_TERMS) + (list(SURFACE_TERMS) if surface else []) + ["high_stack"]
 
 
-def to_vector(d: dict, surface: bool = False) -> np.ndarray:
+def term_std(name: str) -> float:
+    """The first standard deviation of a searched term (before ``--start-scale``)."""
+    return BAND_STD[name] if name == "guard_stack" else START_STD[name.removeprefix("g.")]
+
+
+def to_vector(d: dict, surface: bool = False, band: bool = False) -> np.ndarray:
+    """The search vector of an evaluation ``d``; with ``band``, of its guard band (a file
+    without one starts the band at ``high_stack`` with the low-stack weights)."""
     sw = d.get("surface_weights") or {}
+    if band:
+        g = d.get("guard") or {}
+        gw, gs = g.get("weights") or {}, g.get("surface_weights") or {}
+        return np.array([float(gw.get(k, d["weights"][k])) for k in TETRIS_TERMS]
+                        + [float(gs.get(k, sw.get(k, 0.0))) for k in SURFACE_TERMS]
+                        + [g.get("stack", d["high_stack"]), d["high_stack"]], float)
     return np.array([d["weights"][k] for k in TETRIS_TERMS]
                     + ([float(sw.get(k, 0.0)) for k in SURFACE_TERMS] if surface else [])
                     + [d["high_stack"]], float)
 
 
-def to_params(v: np.ndarray, death: float, expectimax: int) -> TetrisParams:
+def to_params(v: np.ndarray, death: float, expectimax: int,
+              base: TetrisParams | None = None) -> TetrisParams:
+    """The evaluation of a search vector; with ``base`` (``--band``), ``base``'s low-stack
+    evaluation with the vector's guard band and ``high_stack``."""
     n = len(TETRIS_TERMS)
+    if base is not None:
+        return TetrisParams(base.weights, int(round(v[-1])), base.well_column, death,
+                            expectimax, base.surface, guard_stack=int(round(v[-2])),
+                            guard_weights=tuple(float(x) for x in v[:n]),
+                            guard_surface=tuple(float(x) for x in v[n:-2]))
     return TetrisParams(tuple(float(x) for x in v[:n]), int(round(v[-1])), T.COLS - 1,
                         death, expectimax, tuple(float(x) for x in v[n:-1]))
 
 
-def clip_high_stack(v: np.ndarray) -> np.ndarray:
+def clip_high_stack(v: np.ndarray, band: bool = False) -> np.ndarray:
+    """The stack switches into their ranges; with ``band``, the band at least one row."""
     v = v.copy()
-    v[..., -1] = np.clip(v[..., -1], *HIGH_STACK_RANGE)
+    if not band:
+        v[..., -1] = np.clip(v[..., -1], *HIGH_STACK_RANGE)
+        return v
+    v[..., -2] = np.clip(v[..., -2], *GUARD_STACK_RANGE)
+    v[..., -1] = np.clip(v[..., -1], np.round(v[..., -2]) + 1, T.ROWS)
     return v
 
 
-def play_lockstep(vectors: np.ndarray, seeds: list[tuple[int, int]], length: int,
-                  death: float, expectimax: int) -> dict[str, np.ndarray]:
-    """Play every (vector, episode) pair for up to ``length`` placements, all boards in
-    one batched call per step. Returns per-game score, steps, lines, tetris lines."""
-    n_v, n_e = len(vectors), len(seeds)
-    vec = np.repeat(vectors, n_e, axis=0)
-    n = len(TETRIS_TERMS)
-    weights = vec[:, :n]
-    surface = vec[:, n:-1] if vec.shape[1] > n + 1 else None
-    high = np.round(vec[:, -1]).astype(np.int64)
-    deaths = np.full(len(vec), death + T.DEFAULT_DEATH_PENALTY)  # as `eval` charges it
+def _root_weights(params: list[TetrisParams], owner: np.ndarray, rows: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray | None]:
+    """The per-root ``(weights (G, 10), surface (G, 6) or None)`` of boards ``rows``, each
+    read by its game's evaluation ``params[owner]`` (``TetrisParams.root_arrays``: a guard
+    band's weights on the roots in it)."""
+    weights = np.empty((owner.size, len(TETRIS_TERMS)))
+    surface = None
+    for j in np.unique(owner):
+        sel = owner == j
+        w, _, sw = params[j].root_arrays(rows[sel])
+        weights[sel] = w
+        if sw is not None:
+            if surface is None:
+                surface = np.zeros((owner.size, len(SURFACE_TERMS)))
+            surface[sel] = sw
+    return weights, surface
+
+
+def play_lockstep(params: list[TetrisParams], seeds: list[tuple[int, int]], length: int,
+                  expectimax: int) -> dict[str, np.ndarray]:
+    """Play every (evaluation, episode) pair for up to ``length`` placements, all boards in
+    one batched call per step, each with its evaluation's per-root weights (a guard band's
+    on the roots in it, as ``TetrisParams.root_arrays`` gives them). Returns per-game
+    score, steps, lines, tetris lines."""
+    n_v, n_e = len(params), len(seeds)
+    owner = np.repeat(np.arange(n_v), n_e)  # each game's evaluation
+    high = np.repeat([p.high_stack for p in params], n_e)
+    # each evaluation's own death cost, plus the one `eval` charges
+    deaths = np.repeat([p.death + T.DEFAULT_DEATH_PENALTY for p in params], n_e)
     rngs = [T.episode_rng(s, e) for _ in range(n_v) for s, e in seeds]
     g = len(rngs)
     rows = np.zeros((g, T.ROWS), np.int32)
@@ -115,9 +169,9 @@ def play_lockstep(vectors: np.ndarray, seeds: list[tuple[int, int]], length: int
         idx = np.flatnonzero(alive)
         if idx.size == 0:
             break
-        sc = tetris_scores_batch(rows[idx], piece[idx], nxt[idx], weights[idx], high[idx],
-                                 deaths[idx], expectimax_plans=expectimax,
-                                 surface=None if surface is None else surface[idx])
+        w, sw = _root_weights(params, owner[idx], rows[idx])
+        sc = tetris_scores_batch(rows[idx], piece[idx], nxt[idx], w, high[idx],
+                                 deaths[idx], expectimax_plans=expectimax, surface=sw)
         act = np.argmax(sc, axis=1)
         st = T.play_step(rows[idx], piece[idx], act, nxt[idx])
         ok = st.feasible
@@ -137,11 +191,11 @@ def _worker(args):
     return play_lockstep(*args)
 
 
-def evaluate(pool, vectors: np.ndarray, seeds, length: int, death: float, expectimax: int,
+def evaluate(pool, params: list[TetrisParams], seeds, length: int, expectimax: int,
              workers: int) -> dict[str, np.ndarray]:
-    """``play_lockstep`` with the vectors split over the pool's workers."""
-    parts = np.array_split(np.arange(len(vectors)), max(1, workers))
-    jobs = [(vectors[p], seeds, length, death, expectimax) for p in parts if p.size]
+    """``play_lockstep`` with the evaluations split over the pool's workers."""
+    parts = np.array_split(np.arange(len(params)), max(1, workers))
+    jobs = [([params[i] for i in p], seeds, length, expectimax) for p in parts if p.size]
     results = pool.map(_worker, jobs) if pool is not None else [_worker(j) for j in jobs]
     return {k: np.concatenate([r[k] for r in results]) for k in results[0]}
 
@@ -158,17 +212,13 @@ def validate(path: str, episodes: int, seed: int, max_steps: int, expectimax: li
     for each expectimax setting, and store the figures under ``validation`` in the file."""
     doc = json.loads(Path(path).read_text())
     p = TetrisParams.from_dict(doc["evaluation"])
-    if p.guard_stack:
-        raise SystemExit(f"{path}: a guard band is not played by the lock-step validation; "
-                         "validate it with difftetris eval --tetris-weights")
-    vec = np.array([[*p.weights, *p.surface, p.high_stack]])
     seeds = [(seed, e) for e in range(episodes)]
     out = {}
     ctx = mp.get_context("fork")
     for n in expectimax:
         t0 = time.time()
         parts = [seeds[i::workers] for i in range(workers) if seeds[i::workers]]
-        jobs = [(vec, part, max_steps, p.death, n) for part in parts]
+        jobs = [([p], part, max_steps, n) for part in parts]
         with ctx.Pool(len(jobs)) as pool:
             res = pool.map(_worker, jobs)
         order = [e for part in parts for e in part]
@@ -220,6 +270,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--start-scale", type=float, default=1.0)
     ap.add_argument("--surface", action="store_true",
                     help="search the surface terms (expert.SURFACE_TERMS) too")
+    ap.add_argument("--band", action="store_true",
+                    help="search a guard band instead (its ten terms and six surface terms, "
+                         "its first row and high_stack), the low-stack evaluation kept as "
+                         "--start gives it")
     ap.add_argument("--set", metavar="TERM=VALUE", action="append", default=[],
                     help="start value of one term (any of the searched ones), e.g. holes=-25")
     ap.add_argument("--out", default=str(OUT))
@@ -242,35 +296,45 @@ def main(argv: list[str] | None = None) -> int:
     start = START
     if args.start:
         start = json.loads(Path(args.start).read_text())["evaluation"]
-        if "guard" in start:
-            ap.error(f"--start {args.start}: the search does not tune a guard band")
-    names = terms(args.surface)
-    mean = to_vector(start, args.surface)
+        if "guard" in start and not args.band:
+            ap.error(f"--start {args.start}: a guard band is tuned with --band")
+    if args.band and not args.start:
+        ap.error("--band: give the low-stack evaluation with --start")
+    base = TetrisParams.from_dict(start) if args.band else None
+    names = terms(args.surface, args.band)
+    mean = to_vector(start, args.surface, args.band)
     for item in args.set:
         key, _, value = item.partition("=")
         if key not in names:
             ap.error(f"--set {item}: {key!r} is not one of {', '.join(names)}")
         mean[names.index(key)] = float(value)
-    std = args.start_scale * np.array([START_STD[k] for k in names])
+    if args.band:
+        mean = clip_high_stack(mean, band=True)
+    std = args.start_scale * np.array([term_std(k) for k in names])
     extra0 = args.noise * std
     n_elite = max(2, int(round(args.elite * args.population)))
     history = []
     best = {"fitness": -np.inf}
+
+    def play(v: np.ndarray) -> TetrisParams:  # a vector as the search's games play it
+        return to_params(v, args.death, args.search_expectimax, base)
+
     ctx = mp.get_context("fork")
     pool = ctx.Pool(args.workers) if args.workers > 1 else None
     try:
         for it in range(args.iterations):
             t0 = time.time()
-            pop = clip_high_stack(mean + std * rng.standard_normal((args.population, mean.size)))
+            pop = clip_high_stack(mean + std * rng.standard_normal((args.population, mean.size)),
+                                  args.band)
             pop[0] = mean  # the current mean is always scored too
             seeds = [(args.seed * 1000 + it, e) for e in range(args.episodes)]
-            res = evaluate(pool, pop, seeds, args.length, args.death, args.search_expectimax,
-                           args.workers)
+            res = evaluate(pool, [play(v) for v in pop], seeds, args.length,
+                           args.search_expectimax, args.workers)
             fit = fitness(res, args.length, args.death_cost)
             order = np.argsort(-fit, kind="stable")
             elite = pop[order[:n_elite]]
             extra = extra0 * max(0.0, 1.0 - it / max(1, args.iterations - 1))
-            mean = clip_high_stack(elite.mean(axis=0))
+            mean = clip_high_stack(elite.mean(axis=0), args.band)
             std = np.sqrt(elite.var(axis=0) + extra ** 2)
             if fit[order[0]] > best["fitness"]:
                 best = {"fitness": float(fit[order[0]]), "iteration": it,
@@ -288,8 +352,8 @@ def main(argv: list[str] | None = None) -> int:
         # the final mean against the best single vector, on fresh episodes, same search
         finalists = np.stack([mean, np.array(best["vector"])])
         seeds = [(args.seed * 1000 + 999, e) for e in range(2 * args.episodes)]
-        res = evaluate(pool, finalists, seeds, args.length, args.death, args.search_expectimax,
-                       args.workers)
+        res = evaluate(pool, [play(v) for v in finalists], seeds, args.length,
+                       args.search_expectimax, args.workers)
         fit = fitness(res, args.length, args.death_cost)
         winner = finalists[int(np.argmax(fit))]
         choice = "mean" if int(np.argmax(fit)) == 0 else "best"
@@ -298,7 +362,7 @@ def main(argv: list[str] | None = None) -> int:
             pool.close()
             pool.join()
     seconds = time.time() - t_start
-    params = to_params(winner, args.death, args.expectimax)
+    params = to_params(winner, args.death, args.expectimax, base)
     doc = {
         "evaluation": params.to_dict(),
         "optimisation": {
@@ -306,7 +370,8 @@ def main(argv: list[str] | None = None) -> int:
             "command": "python benchmarks/tune_teacher.py " + " ".join(sys.argv[1:] if argv is None
                                                                        else argv),
             "config": vars(args) | {"out": os.path.relpath(args.out, OUT.parent.parent.parent)},
-            "start": start, "start_std": START_STD, "terms": names,
+            "start": start, "terms": names,
+            "start_std": {k: term_std(k) for k in names} if args.band else START_STD,
             "final": {"chosen": choice, "fitness_mean": float(fit[0]),
                       "fitness_best": float(fit[1])},
             "seconds": round(seconds, 1), "cpu_count": os.cpu_count(),
