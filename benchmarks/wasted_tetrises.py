@@ -16,7 +16,11 @@ board and counts:
 * the points those I clears cost against tetrises (60 a tetris, against what they made);
 * where each I arrived: the rows ready for a tetris on its board (rows full outside the
   well, consecutive upwards from the bottom of the well's open run; the vertical I in the
-  well reaches exactly the four lowest rows of that run), and what the I did there.
+  well reaches exactly the four lowest rows of that run), and what the I did there;
+* by mode (``--high-stack``, the evaluation's switch: 13 for ``surface``): the decisions
+  whose stack outside the well was below it (the low-stack evaluation, or its guard band)
+  and at or above it (El-Tetris), each with its lines in 1-3-line clears, its new holes
+  and its placements that left cells in the well column without a tetris.
 
     .venv/bin/python benchmarks/wasted_tetrises.py --db data/horizon.db \\
         --label "Teacher (tetris), 20 episodes"
@@ -31,7 +35,7 @@ import numpy as np
 
 from difftetris_cli.analysis.compare import resolve_label
 from difftetris_cli.game import engine as T
-from difftetris_cli.game.expert import tetris_board_features
+from difftetris_cli.game.expert import stack_height, tetris_board_features
 from difftetris_cli.runs.registry import Registry
 
 WELL = T.COLS - 1
@@ -76,7 +80,7 @@ def ready_rows(rows: np.ndarray) -> np.ndarray:
 READY_BANDS = ((0, 0), (1, 3), (4, 7), (8, T.ROWS))
 
 
-def wasted(registry: Registry, run_id: str) -> dict[str, object]:
+def wasted(registry: Registry, run_id: str, high_stack: int = 13) -> dict[str, object]:
     rows = list(registry.db.query(
         "SELECT board, piece, action, lines, points FROM decisions WHERE run_id = ? "
         "ORDER BY episode, step", [run_id]))
@@ -132,6 +136,14 @@ def wasted(registry: Registry, run_id: str) -> dict[str, object]:
         ok = (holes(res[0]) <= holes(boards[i: i + 1])[0]) & (res[1] == 0)
         forced += int(not ok.any())
     out["of them with no hole-free alternative"] = round(forced / max(1, int(made.sum())), 3)
+    # a placement into the well column, not a tetris, that left the column not empty
+    junk = ((T.PIECE_ROWS[piece, action] >> WELL & 1).any(axis=1) & (lines < 4)
+            & ((after >> WELL) & 1).any(axis=1))
+    high = stack_height(boards, WELL) >= high_stack
+    for name, sel in (("below", ~high), ("at or above", high)):
+        out[f"stack {name} {high_stack}"] = {
+            "decisions": int(sel.sum()), "lines in 1-3-line clears": int(lines[sel & small].sum()),
+            "new holes": int((made & sel).sum()), "cells left in the well": int((junk & sel).sum())}
     return out
 
 
@@ -139,11 +151,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--db", required=True)
     ap.add_argument("--label", action="append", required=True)
+    ap.add_argument("--high-stack", type=int, default=13,
+                    help="the evaluation's mode switch, for the split by mode")
     args = ap.parse_args()
     with Registry(args.db, create=False) as registry:
         for label in args.label:
             run_id = resolve_label(registry, label)["run_id"]
-            print(json.dumps({"label": label, **wasted(registry, run_id)}))
+            print(json.dumps({"label": label, **wasted(registry, run_id, args.high_stack)}))
 
 
 if __name__ == "__main__":
