@@ -3,8 +3,8 @@
 The search is over the low-stack weight vector (``TETRIS_TERMS``, with ``--surface`` the
 surface terms too) and the ``high_stack`` switch; with ``--band``, over a guard band's
 weights, its first row and ``high_stack`` (docs/teacher.md), the low-stack evaluation kept
-as ``--start`` gives it. Each iteration draws a population of vectors from a diagonal Gaussian, plays
-every vector on the same ``--episodes`` short episodes (common random numbers: the
+as ``--start`` gives it. Each iteration draws a population of vectors from a diagonal
+Gaussian, plays every vector on the same ``--episodes`` short episodes (common random numbers: the
 episodes change from one iteration to the next, not between vectors), keeps the best
 ``--elite`` fraction by fitness and refits the mean and standard deviation to them (plus
 a decaying noise term, as in Szita & Lőrincz, so the search does not collapse early).
@@ -278,6 +278,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="start value of one term (any of the searched ones), e.g. holes=-25")
     ap.add_argument("--out", default=str(OUT))
     ap.add_argument("--no-write", action="store_true")
+    ap.add_argument("--choose", choices=("compare", "mean", "best"), default="compare",
+                    help="the vector written: the better of the final mean and the best "
+                         "single vector on fresh games (compare), or either one")
     ap.add_argument("--validate", metavar="JSON",
                     help="only validate the weights file JSON at the cap (see --val-*)")
     ap.add_argument("--val-episodes", type=int, default=20)
@@ -355,8 +358,9 @@ def main(argv: list[str] | None = None) -> int:
         res = evaluate(pool, [play(v) for v in finalists], seeds, args.length,
                        args.search_expectimax, args.workers)
         fit = fitness(res, args.length, args.death_cost)
-        winner = finalists[int(np.argmax(fit))]
-        choice = "mean" if int(np.argmax(fit)) == 0 else "best"
+        pick = {"compare": int(np.argmax(fit)), "mean": 0, "best": 1}[args.choose]
+        winner = finalists[pick]
+        choice = ("mean", "best")[pick]
     finally:
         if pool is not None:
             pool.close()

@@ -1,12 +1,16 @@
 """The evaluations shipped beside tetris_weights.json (``expert.SHIPPED_TETRIS_WEIGHTS``)
 are what their docstring and docs/horizon.md say they are: each name reads as an
-evaluation, and ``surface-tall`` is ``surface`` with the survival mode from 15 rows, every
-other number the same."""
+evaluation, ``surface-tall`` is ``surface`` with the survival mode from 15 rows, every
+other number the same, and ``band`` is ``surface`` below a guard band of 12-13 rows with
+El-Tetris from 14 (the band's weights the tuner's final mean, as the file says)."""
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
+from importlib import resources
 
+import numpy as np
 import pytest
 
 from difftetris_cli.game import expert as X
@@ -30,3 +34,34 @@ def test_surface_tall_is_surface_with_survival_from_15_rows():
     tall = X.use_tetris_weights("surface-tall")
     assert (surface.high_stack, tall.high_stack) == (13, 15)
     assert replace(tall, high_stack=surface.high_stack) == surface
+
+
+def test_band_is_surface_below_a_guard_band_of_12_and_13_rows():
+    surface = X.use_tetris_weights("surface")
+    band = X.use_tetris_weights("band")
+    assert (band.guard_stack, band.high_stack) == (12, 14)
+    assert band.guard_weights != band.weights and band.guard_surface
+    # below the band, every number is surface's
+    assert replace(band, high_stack=13, guard_stack=0, guard_weights=(),
+                   guard_surface=()) == surface
+    # the boards below 12 rows read surface's weights, those of 12 and 13 the band's
+    rows = np.zeros((3, 20), np.int32)
+    full = (1 << 9) - 1  # columns 0-8, the well empty
+    for i, h in enumerate((11, 12, 13)):
+        rows[i, 20 - h:] = full
+    w, low, _ = band.root_arrays(rows)
+    assert low.all()
+    assert w[0].tolist() == list(surface.weights)
+    assert w[1].tolist() == w[2].tolist() == list(band.guard_weights)
+
+
+def test_band_file_is_the_tuners_final_mean():
+    doc = json.loads(resources.files(X.__package__).joinpath(
+        X.SHIPPED_TETRIS_WEIGHTS["band"]).read_text())
+    opt = doc["optimisation"]
+    mean = opt["history"][-1]["mean"]
+    band = X.TetrisParams.from_dict(doc["evaluation"])
+    assert opt["terms"][-2:] == ["guard_stack", "high_stack"]
+    assert list(band.guard_weights) + list(band.guard_surface) == mean[:-2]
+    assert (band.guard_stack, band.high_stack) == (round(mean[-2]), round(mean[-1]))
+    assert "--band" in opt["command"] and "--choose mean" in opt["command"]
