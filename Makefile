@@ -180,6 +180,15 @@ teacher-weights: install
 	$(BIN)/python benchmarks/tune_teacher.py --validate $(TETRIS_WEIGHTS) --val-episodes 20 \
 		--val-expectimax 0 16 --workers 2
 
+# `make band-weights` reruns the guard band's search of docs/horizon.md section 13 (about
+# 32 min on 2 workers) and rewrites tetris_band_weights.json (`--tetris-weights band`)
+band-weights: install
+	$(BIN)/python benchmarks/tune_teacher.py --band --seed 21 --population 16 --iterations 10 \
+		--episodes 12 --length 2000 --search-expectimax 16 --expectimax 16 \
+		--start difftetris_cli/game/tetris_surface_weights.json --set g.small_clear=0 \
+		--set high_stack=16 --set guard_stack=13 --start-scale 0.5 --death-cost 0 --workers 2 \
+		--choose mean --out difftetris_cli/game/tetris_band_weights.json
+
 data-tetris: $(DATA_TETRIS)
 $(DATA_TETRIS): $(TETRIS_WEIGHTS) | $(VENV)/.installed
 	mkdir -p $(dir $@)
@@ -252,7 +261,7 @@ row-score-v2-h2: install
 row-score-v2-h8: install
 	$(ROW_SCORE) --denoiser v2 --K 64 --H 8 --rerank eltetris --label "v2 (El-Tetris rerank, H=8)"
 
-.PHONY: teacher-weights data-tetris denoiser-tetris dqn-points table-score $(ROWS_SCORE)
+.PHONY: teacher-weights band-weights data-tetris denoiser-tetris dqn-points table-score $(ROWS_SCORE)
 table-score: $(ROWS_SCORE)
 	$(DT) report --db $(DB) --format markdown --all
 
