@@ -1,0 +1,193 @@
+"""Does looking further ahead pay when the future is known? The teacher's search over D
+placements with the game's true pieces, against the same search in expectation.
+
+The question the horizon sections leave (docs/horizon.md): is a longer plan worth nothing
+because its pieces are unknown (the imagined ones are right 1 time in 7), or because the
+evaluation at its end is wrong about what a board is worth? A player told the true
+pieces separates the two. This one plays the teacher's search with every piece of the
+plan known: the two-placement plans of the current and next piece (every pair, as the
+teacher builds them), the best ``--top`` of them continued over the true pieces after
+them, each piece's ``--width`` best placements by the evaluation of the plan one placement
+longer, down to the best placement of the last (``score._ply``'s search with the true
+piece in place of the mean over the seven). A plan is valued by the evaluation
+(``--weights``) of its D placements; a piece with no feasible placement costs the death.
+The first action of the best plan is played. D = 2 is the plain two-piece search.
+
+The games are the registry's: the pieces of episode e of seed s are
+``engine.episode_rng(s, e)``'s, so each game pairs with ``eval``'s game of that seed and
+episode. All games play in lock step, in one batched call a depth per placement.
+
+    .venv/bin/python benchmarks/clairvoyant.py --depth 2 3 4 6 8 --episodes 20 --seed 0
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from difftetris_cli.game import engine as T
+from difftetris_cli.game.expert import (
+    TetrisParams,
+    _group_max,
+    _Plans,
+    parse_tetris_weights,
+    tetris_weights_file,
+)
+
+
+def piece_sequences(seed: int, episodes: list[int], length: int) -> np.ndarray:
+    """The first ``length`` pieces of each episode's game, ``(E, length)``: drawn one at a
+    time from ``engine.episode_rng``, as the game draws them."""
+    out = np.empty((len(episodes), length), np.int64)
+    for j, e in enumerate(episodes):
+        rng = T.episode_rng(seed, e)
+        out[j] = [rng.integers(T.N_PIECES) for _ in range(length)]
+    return out
+
+
+def _known_ply(plans: _Plans, future: np.ndarray, d: int, width: int, fallback: np.ndarray,
+               args: tuple, death: np.ndarray) -> np.ndarray:
+    """Each plan's value continued over its root's known pieces ``future[root, d:]``: the
+    best placement of piece d by the evaluation of the plan one placement longer, where
+    more pieces follow each of its ``width`` best valued so on (``score._ply`` with the
+    known piece for the mean over seven). No feasible placement: ``fallback`` minus the
+    death cost."""
+    piece = future[plans.root, d]
+    if d == future.shape[1] - 1:
+        best = plans.children_best(piece, *args)
+    else:
+        parent, sub, v = plans.children_top(piece, width, *args)
+        e = v.copy()
+        alive = np.flatnonzero(~sub.over)
+        if alive.size:
+            e[alive] = _known_ply(sub.take(alive), future, d + 1, width, v[alive], args, death)
+        best = np.full(plans.root.size, -np.inf)
+        np.maximum.at(best, parent, e)
+    blocked = ~np.isfinite(best)
+    best[blocked] = fallback[blocked] - death[plans.root[blocked]]
+    return best
+
+
+def clairvoyant_actions(params: TetrisParams, rows: np.ndarray, piece: np.ndarray,
+                        nxt: np.ndarray, future: np.ndarray, top: int, width: int
+                        ) -> np.ndarray:
+    """The first action of each board's best D-placement plan, ``(G,)``, D = 2 plus the
+    known pieces ``future (G, D - 2)`` after ``nxt``. Boards with no feasible placement get
+    action 0 (infeasible: the game ends)."""
+    g_n = rows.shape[0]
+    weights, low, surface = params.root_arrays(rows)
+    death = np.full(g_n, params.death + T.DEFAULT_DEATH_PENALTY)
+    args = (weights, low, params.well_column, death, surface)
+    p1 = _Plans.start(rows, piece)
+    i1, p2 = p1.children(nxt[p1.root])
+    v2 = p2.values(*args)
+    ends = np.ones(p1.root.size, bool)  # a first placement with no second: dead on its own
+    ends[i1] = False
+    p1.over = ends
+    v1 = p1.values(*args)
+    root = np.concatenate([p2.root, p1.root[ends]])
+    first = np.concatenate([p2.first, p1.first[ends]])
+    value = np.concatenate([v2, v1[ends]])
+    if future.shape[1] and top > 0:
+        order = np.lexsort((-value, root))  # each root's plans, best first
+        start = np.searchsorted(root[order], np.arange(g_n))
+        rank = np.arange(order.size) - start[root[order]]
+        keep = order[rank < top]
+        keep = keep[keep < p2.root.size]
+        keep = keep[~p2.over[keep]]  # dead plans keep their value
+        if keep.size:
+            value = value.copy()
+            value[keep] = _known_ply(p2.take(keep), future, 0, width, value[keep], args,
+                                     death)
+            # plans outside each root's best ``top`` rank below every searched one
+            searched = np.zeros(value.size, bool)
+            searched[keep] = True
+            has = np.zeros(g_n, bool)
+            has[root[keep]] = True
+            value = np.where(searched | ~has[root], value, -np.inf)
+    best = _group_max(root * T.N_ACTIONS + first, value, g_n * T.N_ACTIONS)
+    best = best.reshape(g_n, T.N_ACTIONS)
+    return np.where(np.isfinite(best).any(axis=1), np.argmax(best, axis=1), 0)
+
+
+def play(params: TetrisParams, seed: int, episodes: list[int], depth: int, cap: int,
+         top: int, width: int) -> dict[str, np.ndarray]:
+    """Every episode's game to ``cap`` placements by the clairvoyant search of ``depth``
+    placements: per-game score, steps, lines, tetris lines."""
+    seqs = piece_sequences(seed, episodes, cap + depth + 1)
+    g = len(episodes)
+    rows = np.zeros((g, T.ROWS), np.int32)
+    out = {k: np.zeros(g, np.int64) for k in ("score", "steps", "lines", "tetris_lines")}
+    alive = np.ones(g, bool)
+    for t in range(cap):
+        idx = np.flatnonzero(alive)
+        if idx.size == 0:
+            break
+        piece, nxt = seqs[idx, t], seqs[idx, t + 1]
+        act = clairvoyant_actions(params, rows[idx], piece, nxt,
+                                  seqs[idx, t + 2: t + depth], top, width)
+        st = T.play_step(rows[idx], piece, act, nxt)
+        rows[idx[st.feasible]] = st.rows[st.feasible]
+        out["score"][idx] += st.points
+        out["lines"][idx] += st.lines
+        out["tetris_lines"][idx] += np.where(st.lines == 4, 4, 0)
+        out["steps"][idx] += st.feasible
+        alive[idx] = st.feasible & ~st.game_over
+    return out
+
+
+def _worker(a):
+    return play(*a)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--depth", type=int, nargs="+", default=[2, 3, 4])
+    ap.add_argument("--episodes", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--cap", type=int, default=2000)
+    ap.add_argument("--weights", default="surface",
+                    help="the evaluation: a shipped name or a weights file")
+    ap.add_argument("--top", type=int, default=None,
+                    help="two-placement plans searched on (default: the file's "
+                         "expectimax_plans)")
+    ap.add_argument("--width", type=int, default=2,
+                    help="placements a known piece keeps for the next (not the last)")
+    ap.add_argument("--workers", type=int, default=2)
+    args = ap.parse_args(argv)
+    params = parse_tetris_weights(Path(tetris_weights_file(args.weights)).read_text())
+    top = params.expectimax_plans if args.top is None else args.top
+    eps = list(range(args.episodes))
+    parts = [eps[i::args.workers] for i in range(args.workers) if eps[i::args.workers]]
+    ctx = mp.get_context("fork")
+    with ctx.Pool(len(parts)) as pool:
+        for depth in args.depth:
+            t0 = time.perf_counter()
+            res = pool.map(_worker, [(params, args.seed, p, depth, args.cap, top, args.width)
+                                     for p in parts])
+            seconds = time.perf_counter() - t0
+            cat = {k: np.zeros(len(eps), np.int64) for k in res[0]}
+            for p, r in zip(parts, res, strict=True):
+                for k, v in r.items():
+                    cat[k][p] = v
+            print(json.dumps({
+                "depth": depth, "top": top, "width": args.width, "weights": args.weights,
+                "seed": args.seed, "episodes": len(eps), "cap": args.cap,
+                "mean_score": round(float(cat["score"].mean()), 2),
+                "share_at_cap": round(float((cat["steps"] >= args.cap).mean()), 3),
+                "tetris_share": round(float(cat["tetris_lines"].sum())
+                                      / max(1, int(cat["lines"].sum())), 4),
+                "points_per_line": round(float(cat["score"].sum())
+                                         / max(1, int(cat["lines"].sum())), 2),
+                "scores": cat["score"].tolist(), "seconds": round(seconds, 1)}), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
