@@ -17,7 +17,12 @@ The games are the registry's: the pieces of episode e of seed s are
 ``engine.episode_rng(s, e)``'s, so each game pairs with ``eval``'s game of that seed and
 episode. All games play in lock step, in one batched call a depth per placement.
 
-    .venv/bin/python benchmarks/clairvoyant.py --depth 2 3 4 6 8 --episodes 20 --seed 0
+    .venv/bin/python benchmarks/clairvoyant.py --depth 2 3 4 6 8 --episodes 20 --seed 0 \\
+        --db data/horizon.db --against "Search H=4 surface s0 (children_top)"
+
+Each depth after the first is paired with the one before it, and with every ``--against``
+run, game by game (``analysis.compare.paired_stats``: mean difference, 95% bootstrap CI,
+Wilcoxon p, wins).
 """
 
 from __future__ import annotations
@@ -31,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from difftetris_cli.analysis.compare import paired_stats, resolve_label
 from difftetris_cli.game import engine as T
 from difftetris_cli.game.expert import (
     TetrisParams,
@@ -39,6 +45,7 @@ from difftetris_cli.game.expert import (
     parse_tetris_weights,
     tetris_weights_file,
 )
+from difftetris_cli.runs.registry import Registry
 
 
 def piece_sequences(seed: int, episodes: list[int], length: int) -> np.ndarray:
@@ -160,12 +167,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--width", type=int, default=2,
                     help="placements a known piece keeps for the next (not the last)")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--db", help="a registry holding the --against runs")
+    ap.add_argument("--against", action="append", default=[],
+                    help="a run (label or id) of the same seed to pair each depth's games "
+                         "with, episode by episode (repeatable)")
     args = ap.parse_args(argv)
+    against = {}
+    if args.against:
+        with Registry(args.db, create=False) as registry:
+            for label in args.against:
+                run_id = resolve_label(registry, label)["run_id"]
+                against[label] = {r["episode"]: r["score"] for r in registry.db.query(
+                    "SELECT episode, score FROM episodes WHERE run_id = ?", [run_id])}
     params = parse_tetris_weights(Path(tetris_weights_file(args.weights)).read_text())
     top = params.expectimax_plans if args.top is None else args.top
     eps = list(range(args.episodes))
     parts = [eps[i::args.workers] for i in range(args.workers) if eps[i::args.workers]]
     ctx = mp.get_context("fork")
+    previous = None
     with ctx.Pool(len(parts)) as pool:
         for depth in args.depth:
             t0 = time.perf_counter()
@@ -186,6 +205,15 @@ def main(argv: list[str] | None = None) -> int:
                 "points_per_line": round(float(cat["score"].sum())
                                          / max(1, int(cat["lines"].sum())), 2),
                 "scores": cat["score"].tolist(), "seconds": round(seconds, 1)}), flush=True)
+            pairs = [(f"depth {previous[0]}", previous[1])] if previous else []
+            pairs += [(label, np.array([by[e] for e in eps], float))
+                      for label, by in against.items()]
+            for name, other in pairs:
+                st = paired_stats(cat["score"], other)
+                print(json.dumps({"depth": depth, "against": name,
+                                  **{k: round(v, 3) if isinstance(v, float) else v
+                                     for k, v in st.items()}}), flush=True)
+            previous = (depth, cat["score"].astype(float))
     return 0
 
 
