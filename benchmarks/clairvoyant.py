@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from difftetris_cli.analysis.compare import paired_stats, resolve_label
+from difftetris_cli.analysis.statistics import bootstrap_ci
 from difftetris_cli.game import engine as T
 from difftetris_cli.game.expert import (
     TetrisParams,
@@ -149,6 +150,44 @@ def play(params: TetrisParams, seed: int, episodes: list[int], depth: int, cap: 
     return out
 
 
+def draw(curve, drawn, args, path: Path) -> None:
+    """Score (mean, 95% bootstrap CI) and tetris share against depth: the clairvoyant
+    search as a line, the ``--against`` runs drawn at their depth as points."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(10, 4.2), dpi=120)
+    FigureCanvasAgg(fig)
+    ax, bx = fig.subplots(1, 2)
+
+    def bars(scores):
+        lo, hi = bootstrap_ci(scores)
+        return scores.mean(), [[scores.mean() - lo], [hi - scores.mean()]]
+
+    d = [c[0] for c in curve]
+    means = [bars(c[1]) for c in curve]
+    ax.errorbar(d, [m for m, _ in means], yerr=np.hstack([e for _, e in means]), marker="o",
+                capsize=3, color="#1f77b4", label="told the true pieces (this script)")
+    bx.plot(d, [100 * c[2] for c in curve], marker="o", color="#1f77b4")
+    for i, (at, label, scores, share) in enumerate(drawn):
+        m, e = bars(scores)
+        ax.errorbar([at], [m], yerr=e, marker="s", capsize=3, linestyle="none",
+                    color=f"C{i + 1}", label=f"{label} (pieces unknown)")
+        bx.plot([at], [100 * share], marker="s", linestyle="none", color=f"C{i + 1}")
+    ax.set_xlabel("placements planned (D, or the run's H)")
+    ax.set_ylabel(f"mean score at the {args.cap} cap (95% CI)")
+    bx.set_xlabel("placements planned (D, or the run's H)")
+    bx.set_ylabel("share of lines cleared by tetrises (%)")
+    for a in (ax, bx):
+        a.set_xticks(sorted({*d, *(x[0] for x in drawn)}))
+        a.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="lower right")
+    fig.suptitle(f"The teacher's search ({args.weights}) with the future known, seed "
+                 f"{args.seed}, {args.episodes} games a point", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path)
+
+
 def _worker(a):
     return play(*a)
 
@@ -170,15 +209,29 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--db", help="a registry holding the --against runs")
     ap.add_argument("--against", action="append", default=[],
                     help="a run (label or id) of the same seed to pair each depth's games "
-                         "with, episode by episode (repeatable)")
+                         "with, episode by episode; LABEL@D also draws it in --figure at "
+                         "depth D (the placements its plans value), LABEL@D:NAME as NAME "
+                         "(repeatable)")
+    ap.add_argument("--figure", help="a PNG of score and tetris share against depth")
     args = ap.parse_args(argv)
-    against = {}
+    against, drawn = {}, []
     if args.against:
         with Registry(args.db, create=False) as registry:
-            for label in args.against:
+            for given in args.against:
+                label, _, at = given.rpartition("@")
+                at, _, name = at.partition(":")
+                if not (label and at.isdigit()):
+                    label, at, name = given, "", ""
                 run_id = resolve_label(registry, label)["run_id"]
                 against[label] = {r["episode"]: r["score"] for r in registry.db.query(
                     "SELECT episode, score FROM episodes WHERE run_id = ?", [run_id])}
+                if at:
+                    share = registry.db.execute(
+                        "SELECT SUM(CASE WHEN lines = 4 THEN 4 ELSE 0 END) * 1.0 / SUM(lines) "
+                        "FROM decisions WHERE run_id = ?", [run_id]).fetchone()[0]
+                    drawn.append((int(at), name or label,
+                                  np.array(list(against[label].values()), float), float(share)))
+    curve = []
     params = parse_tetris_weights(Path(tetris_weights_file(args.weights)).read_text())
     top = params.expectimax_plans if args.top is None else args.top
     eps = list(range(args.episodes))
@@ -214,6 +267,10 @@ def main(argv: list[str] | None = None) -> int:
                                   **{k: round(v, 3) if isinstance(v, float) else v
                                      for k, v in st.items()}}), flush=True)
             previous = (depth, cat["score"].astype(float))
+            curve.append((depth, cat["score"].astype(float),
+                          float(cat["tetris_lines"].sum()) / max(1, int(cat["lines"].sum()))))
+    if args.figure:
+        draw(curve, drawn, args, Path(args.figure))
     return 0
 
 
