@@ -152,7 +152,8 @@ def play(params: TetrisParams, seed: int, episodes: list[int], depth: int, cap: 
 
 def draw(curve, drawn, args, path: Path) -> None:
     """Score (mean, 95% bootstrap CI) and tetris share against depth: the clairvoyant
-    search as a line, the ``--against`` runs drawn at their depth as points."""
+    search as a line, the ``--against`` runs drawn at their depth as points (the players
+    that do not know the pieces past the next)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -172,7 +173,7 @@ def draw(curve, drawn, args, path: Path) -> None:
     for i, (at, label, scores, share) in enumerate(drawn):
         m, e = bars(scores)
         ax.errorbar([at], [m], yerr=e, marker="s", capsize=3, linestyle="none",
-                    color=f"C{i + 1}", label=f"{label} (pieces unknown)")
+                    color=f"C{i + 1}", label=label)
         bx.plot([at], [100 * share], marker="s", linestyle="none", color=f"C{i + 1}")
     ax.set_xlabel("placements planned (D, or the run's H)")
     ax.set_ylabel(f"mean score at the {args.cap} cap (95% CI)")
