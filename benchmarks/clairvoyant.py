@@ -1,5 +1,5 @@
 """Does looking further ahead pay when the future is known? The teacher's search over D
-placements with the game's true pieces, against the same search in expectation.
+placements told the game's true pieces, paired with players that are not told them.
 
 The question the horizon sections leave (docs/horizon.md): is a longer plan worth nothing
 because its pieces are unknown (the imagined ones are right 1 time in 7), or because the
@@ -20,9 +20,9 @@ episode. All games play in lock step, in one batched call a depth per placement.
     .venv/bin/python benchmarks/clairvoyant.py --depth 2 3 4 6 8 --episodes 20 --seed 0 \\
         --db data/horizon.db --against "Search H=4 surface s0 (children_top)"
 
-Each depth after the first is paired with the one before it, and with every ``--against``
-run, game by game (``analysis.compare.paired_stats``: mean difference, 95% bootstrap CI,
-Wilcoxon p, wins).
+Each ``--top`` setting is a series of the depths. Each depth after the first is paired
+with the one before it in its series, and with every ``--against`` run, game by game
+(``analysis.compare.paired_stats``: mean difference, 95% bootstrap CI, Wilcoxon p, wins).
 """
 
 from __future__ import annotations
@@ -150,10 +150,10 @@ def play(params: TetrisParams, seed: int, episodes: list[int], depth: int, cap: 
     return out
 
 
-def draw(curve, drawn, args, path: Path) -> None:
+def draw(curves, drawn, args, path: Path) -> None:
     """Score (mean, 95% bootstrap CI) and tetris share against depth: the clairvoyant
-    search as a line, the ``--against`` runs drawn at their depth as points (the players
-    that do not know the pieces past the next)."""
+    search as a line per ``--top``, the ``--against`` runs drawn at their depth as points
+    (the players that do not know the pieces past the next)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -165,16 +165,23 @@ def draw(curve, drawn, args, path: Path) -> None:
         lo, hi = bootstrap_ci(scores)
         return scores.mean(), [[scores.mean() - lo], [hi - scores.mean()]]
 
-    d = [c[0] for c in curve]
-    means = [bars(c[1]) for c in curve]
-    ax.errorbar(d, [m for m, _ in means], yerr=np.hstack([e for _, e in means]), marker="o",
-                capsize=3, color="#1f77b4", label="told the true pieces (this script)")
-    bx.plot(d, [100 * c[2] for c in curve], marker="o", color="#1f77b4")
+    blues = ("#1f77b4", "#17becf", "#7f7f7f", "#bcbd22")
+    d = sorted({c[0] for _, curve in curves for c in curve})
+    for j, (top, curve) in enumerate(curves):
+        x = [c[0] for c in curve]
+        means = [bars(c[1]) for c in curve]
+        colour = blues[j % len(blues)]
+        ax.errorbar(x, [m for m, _ in means], yerr=np.hstack([e for _, e in means]),
+                    marker="o", capsize=3, color=colour,
+                    label=f"told the true pieces, {top} best pairs searched on")
+        bx.plot(x, [100 * c[2] for c in curve], marker="o", color=colour)
+    others = ("#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2")
     for i, (at, label, scores, share) in enumerate(drawn):
         m, e = bars(scores)
+        colour = others[i % len(others)]
         ax.errorbar([at], [m], yerr=e, marker="s", capsize=3, linestyle="none",
-                    color=f"C{i + 1}", label=label)
-        bx.plot([at], [100 * share], marker="s", linestyle="none", color=f"C{i + 1}")
+                    color=colour, label=label)
+        bx.plot([at], [100 * share], marker="s", linestyle="none", color=colour)
     ax.set_xlabel("placements planned (D, or the run's H)")
     ax.set_ylabel(f"mean score at the {args.cap} cap (95% CI)")
     bx.set_xlabel("placements planned (D, or the run's H)")
@@ -201,9 +208,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cap", type=int, default=2000)
     ap.add_argument("--weights", default="surface",
                     help="the evaluation: a shipped name or a weights file")
-    ap.add_argument("--top", type=int, default=None,
-                    help="two-placement plans searched on (default: the file's "
-                         "expectimax_plans)")
+    ap.add_argument("--top", type=int, nargs="+", default=None,
+                    help="two-placement plans searched on, one curve each (default: the "
+                         "file's expectimax_plans)")
     ap.add_argument("--width", type=int, default=2,
                     help="placements a known piece keeps for the next (not the last)")
     ap.add_argument("--workers", type=int, default=2)
@@ -232,46 +239,47 @@ def main(argv: list[str] | None = None) -> int:
                         "FROM decisions WHERE run_id = ?", [run_id]).fetchone()[0]
                     drawn.append((int(at), name or label,
                                   np.array(list(against[label].values()), float), float(share)))
-    curve = []
+    curves = []
     params = parse_tetris_weights(Path(tetris_weights_file(args.weights)).read_text())
-    top = params.expectimax_plans if args.top is None else args.top
+    tops = [params.expectimax_plans] if args.top is None else args.top
     eps = list(range(args.episodes))
     parts = [eps[i::args.workers] for i in range(args.workers) if eps[i::args.workers]]
     ctx = mp.get_context("fork")
-    previous = None
     with ctx.Pool(len(parts)) as pool:
-        for depth in args.depth:
-            t0 = time.perf_counter()
-            res = pool.map(_worker, [(params, args.seed, p, depth, args.cap, top, args.width)
-                                     for p in parts])
-            seconds = time.perf_counter() - t0
-            cat = {k: np.zeros(len(eps), np.int64) for k in res[0]}
-            for p, r in zip(parts, res, strict=True):
-                for k, v in r.items():
-                    cat[k][p] = v
-            print(json.dumps({
-                "depth": depth, "top": top, "width": args.width, "weights": args.weights,
-                "seed": args.seed, "episodes": len(eps), "cap": args.cap,
-                "mean_score": round(float(cat["score"].mean()), 2),
-                "share_at_cap": round(float((cat["steps"] >= args.cap).mean()), 3),
-                "tetris_share": round(float(cat["tetris_lines"].sum())
-                                      / max(1, int(cat["lines"].sum())), 4),
-                "points_per_line": round(float(cat["score"].sum())
-                                         / max(1, int(cat["lines"].sum())), 2),
-                "scores": cat["score"].tolist(), "seconds": round(seconds, 1)}), flush=True)
-            pairs = [(f"depth {previous[0]}", previous[1])] if previous else []
-            pairs += [(label, np.array([by[e] for e in eps], float))
-                      for label, by in against.items()]
-            for name, other in pairs:
-                st = paired_stats(cat["score"], other)
-                print(json.dumps({"depth": depth, "against": name,
-                                  **{k: round(v, 3) if isinstance(v, float) else v
-                                     for k, v in st.items()}}), flush=True)
-            previous = (depth, cat["score"].astype(float))
-            curve.append((depth, cat["score"].astype(float),
-                          float(cat["tetris_lines"].sum()) / max(1, int(cat["lines"].sum()))))
+        for top in tops:
+            previous, curve = None, []
+            for depth in args.depth:
+                t0 = time.perf_counter()
+                res = pool.map(_worker, [(params, args.seed, p, depth, args.cap, top,
+                                          args.width) for p in parts])
+                seconds = time.perf_counter() - t0
+                cat = {k: np.zeros(len(eps), np.int64) for k in res[0]}
+                for p, r in zip(parts, res, strict=True):
+                    for k, v in r.items():
+                        cat[k][p] = v
+                share = float(cat["tetris_lines"].sum()) / max(1, int(cat["lines"].sum()))
+                print(json.dumps({
+                    "depth": depth, "top": top, "width": args.width, "weights": args.weights,
+                    "seed": args.seed, "episodes": len(eps), "cap": args.cap,
+                    "mean_score": round(float(cat["score"].mean()), 2),
+                    "share_at_cap": round(float((cat["steps"] >= args.cap).mean()), 3),
+                    "tetris_share": round(share, 4),
+                    "points_per_line": round(float(cat["score"].sum())
+                                             / max(1, int(cat["lines"].sum())), 2),
+                    "scores": cat["score"].tolist(), "seconds": round(seconds, 1)}), flush=True)
+                pairs = [(f"depth {previous[0]}", previous[1])] if previous else []
+                pairs += [(label, np.array([by[e] for e in eps], float))
+                          for label, by in against.items()]
+                for name, other in pairs:
+                    st = paired_stats(cat["score"], other)
+                    print(json.dumps({"depth": depth, "top": top, "against": name,
+                                      **{k: round(v, 3) if isinstance(v, float) else v
+                                         for k, v in st.items()}}), flush=True)
+                previous = (depth, cat["score"].astype(float))
+                curve.append((depth, cat["score"].astype(float), share))
+            curves.append((top, curve))
     if args.figure:
-        draw(curve, drawn, args, Path(args.figure))
+        draw(curves, drawn, args, Path(args.figure))
     return 0
 
 
