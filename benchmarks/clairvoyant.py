@@ -82,12 +82,12 @@ def _known_ply(plans: _Plans, future: np.ndarray, d: int, width: int, fallback: 
     return best
 
 
-def clairvoyant_actions(params: TetrisParams, rows: np.ndarray, piece: np.ndarray,
+def first_action_values(params: TetrisParams, rows: np.ndarray, piece: np.ndarray,
                         nxt: np.ndarray, future: np.ndarray, top: int, width: int
                         ) -> np.ndarray:
-    """The first action of each board's best D-placement plan, ``(G,)``, D = 2 plus the
-    known pieces ``future (G, D - 2)`` after ``nxt``. Boards with no feasible placement get
-    action 0 (infeasible: the game ends)."""
+    """Each first action's value on each board, ``(G, 40)``: its best D-placement plan's,
+    D = 2 plus the known pieces ``future (G, D - 2)`` after ``nxt``; -inf for infeasible
+    first actions and, where plans were searched on, for those outside the ``top``."""
     g_n = rows.shape[0]
     weights, low, surface = params.root_arrays(rows)
     death = np.full(g_n, params.death + T.DEFAULT_DEATH_PENALTY)
@@ -120,15 +120,57 @@ def clairvoyant_actions(params: TetrisParams, rows: np.ndarray, piece: np.ndarra
             has[root[keep]] = True
             value = np.where(searched | ~has[root], value, -np.inf)
     best = _group_max(root * T.N_ACTIONS + first, value, g_n * T.N_ACTIONS)
-    best = best.reshape(g_n, T.N_ACTIONS)
-    return np.where(np.isfinite(best).any(axis=1), np.argmax(best, axis=1), 0)
+    return best.reshape(g_n, T.N_ACTIONS)
+
+
+def best_first(values: np.ndarray) -> np.ndarray:
+    """The best first action of each row of ``values (G, 40)``, ties to the lower action;
+    0 (infeasible: the game ends) where none is finite."""
+    finite = np.isfinite(values)
+    return np.where(finite.any(axis=1), np.argmax(np.where(finite, values, -np.inf), axis=1),
+                    0)
+
+
+def clairvoyant_actions(params: TetrisParams, rows: np.ndarray, piece: np.ndarray,
+                        nxt: np.ndarray, future: np.ndarray, top: int, width: int
+                        ) -> np.ndarray:
+    """The first action of each board's best D-placement plan, ``(G,)``, D = 2 plus the
+    known pieces ``future (G, D - 2)`` after ``nxt``. Boards with no feasible placement get
+    action 0 (infeasible: the game ends)."""
+    return best_first(first_action_values(params, rows, piece, nxt, future, top, width))
+
+
+def sampled_values(params: TetrisParams, rows: np.ndarray, piece: np.ndarray,
+                   nxt: np.ndarray, futures: np.ndarray, top: int, width: int) -> np.ndarray:
+    """``--sampled``: each first action's mean value over each board's M sampled futures
+    ``(G, M, D - 2)``, ``(G, 40)``, each future searched as if it were known
+    (perfect-information Monte Carlo: the plan after the first action may differ from
+    future to future)."""
+    g, m = futures.shape[:2]
+    v = first_action_values(params, np.repeat(rows, m, axis=0), np.repeat(piece, m),
+                            np.repeat(nxt, m), futures.reshape(g * m, -1), top, width)
+    return v.reshape(g, m, T.N_ACTIONS).mean(axis=1)
+
+
+def sampled_actions(params: TetrisParams, rows: np.ndarray, piece: np.ndarray,
+                    nxt: np.ndarray, futures: np.ndarray, top: int, width: int) -> np.ndarray:
+    """The first action of best ``sampled_values`` on each board, ``(G,)``."""
+    return best_first(sampled_values(params, rows, piece, nxt, futures, top, width))
+
+
+SAMPLED_SALT = 7919
+"""``--sampled``'s futures come from ``default_rng([seed, episode, SAMPLED_SALT])``, apart
+from the game's pieces."""
 
 
 def play(params: TetrisParams, seed: int, episodes: list[int], depth: int, cap: int,
-         top: int, width: int) -> dict[str, np.ndarray]:
+         top: int, width: int, sampled: int = 0) -> dict[str, np.ndarray]:
     """Every episode's game to ``cap`` placements by the clairvoyant search of ``depth``
-    placements: per-game score, steps, lines, tetris lines."""
+    placements (``sampled`` M > 0: by ``sampled_actions`` over M futures drawn at each
+    placement, the true pieces past the next unseen): per-game score, steps, lines,
+    tetris lines."""
     seqs = piece_sequences(seed, episodes, cap + depth + 1)
+    draws = [np.random.default_rng([seed, e, SAMPLED_SALT]) for e in episodes]
     g = len(episodes)
     rows = np.zeros((g, T.ROWS), np.int32)
     out = {k: np.zeros(g, np.int64) for k in ("score", "steps", "lines", "tetris_lines")}
@@ -138,8 +180,13 @@ def play(params: TetrisParams, seed: int, episodes: list[int], depth: int, cap: 
         if idx.size == 0:
             break
         piece, nxt = seqs[idx, t], seqs[idx, t + 1]
-        act = clairvoyant_actions(params, rows[idx], piece, nxt,
-                                  seqs[idx, t + 2: t + depth], top, width)
+        if sampled:
+            futures = np.stack([draws[i].integers(T.N_PIECES, size=(sampled, depth - 2))
+                                for i in idx])
+            act = sampled_actions(params, rows[idx], piece, nxt, futures, top, width)
+        else:
+            act = clairvoyant_actions(params, rows[idx], piece, nxt,
+                                      seqs[idx, t + 2: t + depth], top, width)
         st = T.play_step(rows[idx], piece, act, nxt)
         rows[idx[st.feasible]] = st.rows[st.feasible]
         out["score"][idx] += st.points
@@ -213,6 +260,9 @@ def main(argv: list[str] | None = None) -> int:
                          "file's expectimax_plans)")
     ap.add_argument("--width", type=int, default=2,
                     help="placements a known piece keeps for the next (not the last)")
+    ap.add_argument("--sampled", type=int, default=0, metavar="M",
+                    help="not told the pieces: M futures sampled at each placement, each "
+                         "searched as if known, first actions by their mean (0: told)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--db", help="a registry holding the --against runs")
     ap.add_argument("--against", action="append", default=[],
@@ -251,7 +301,7 @@ def main(argv: list[str] | None = None) -> int:
             for depth in args.depth:
                 t0 = time.perf_counter()
                 res = pool.map(_worker, [(params, args.seed, p, depth, args.cap, top,
-                                          args.width) for p in parts])
+                                          args.width, args.sampled) for p in parts])
                 seconds = time.perf_counter() - t0
                 cat = {k: np.zeros(len(eps), np.int64) for k in res[0]}
                 for p, r in zip(parts, res, strict=True):
@@ -259,7 +309,8 @@ def main(argv: list[str] | None = None) -> int:
                         cat[k][p] = v
                 share = float(cat["tetris_lines"].sum()) / max(1, int(cat["lines"].sum()))
                 print(json.dumps({
-                    "depth": depth, "top": top, "width": args.width, "weights": args.weights,
+                    "depth": depth, "top": top, "width": args.width, "sampled": args.sampled,
+                    "weights": args.weights,
                     "seed": args.seed, "episodes": len(eps), "cap": args.cap,
                     "mean_score": round(float(cat["score"].mean()), 2),
                     "share_at_cap": round(float((cat["steps"] >= args.cap).mean()), 3),

@@ -140,3 +140,20 @@ def test_a_plans_value_is_its_best_continuation_over_the_known_pieces(cv, surfac
     # the greedy search (one placement kept for the next piece) is worth less somewhere
     greedy = cv._known_ply(plans, future, 0, 1, fallback, args, death)
     assert (greedy <= got).all() and (greedy < got).any()
+
+
+def test_the_sampled_player_takes_the_mean_over_its_futures(cv, surface):
+    rows = boards(5, seed=2)
+    rng = np.random.default_rng(4)
+    piece, nxt = rng.integers(7, size=5), rng.integers(7, size=5)
+    futures = rng.integers(7, size=(5, 3, 2))
+    got = cv.sampled_values(surface, rows, piece, nxt, futures, 16, 2)
+    each = np.stack([cv.first_action_values(surface, rows, piece, nxt, futures[:, m], 16, 2)
+                     for m in range(3)], axis=1)
+    assert np.array_equal(got, each.mean(axis=1))
+    assert (cv.sampled_actions(surface, rows, piece, nxt, futures, 16, 2).tolist()
+            == cv.best_first(each.mean(axis=1)).tolist())
+    # told one future three times, it plays what the clairvoyant player plays
+    same = np.repeat(futures[:, :1], 3, axis=1)
+    assert (cv.sampled_actions(surface, rows, piece, nxt, same, 16, 2).tolist()
+            == cv.clairvoyant_actions(surface, rows, piece, nxt, futures[:, 0], 16, 2).tolist())
