@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 import hashlib
+import importlib.util
 import json
 import sqlite3
+import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import torch
@@ -18,6 +22,30 @@ TINY = {"horizon": 4, "d_model": 32, "n_layers": 1, "n_heads": 2, "d_ff": 64}
 COMPARED = tuple(c for c in DECISION_COLUMNS if c not in ("run_id", "latency_ms"))
 """Every decisions column that must be identical between equal runs."""
 EPISODE_COLUMNS = ("episode", "seed", "score", "lines", "steps", "termination")
+
+
+@contextmanager
+def benchmark_script(name: str) -> Iterator:
+    """``benchmarks/NAME.py`` imported as module ``NAME`` (in ``sys.modules`` while in use,
+    so its worker functions and dataclasses resolve). On exit it is removed, with the
+    other benchmark scripts it imported and the ``benchmarks`` folder if it put that on
+    ``sys.path``."""
+    folder = ROOT / "benchmarks"
+    modules, path = set(sys.modules), list(sys.path)
+    spec = importlib.util.spec_from_file_location(name, folder / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    try:
+        spec.loader.exec_module(module)
+        yield module
+    finally:
+        for key in set(sys.modules) - modules:
+            where = getattr(sys.modules[key], "__file__", None) or ""
+            if key == name or Path(where).parent == folder:
+                del sys.modules[key]
+        for entry in set(sys.path) - set(path):
+            if Path(entry) == folder:
+                sys.path.remove(entry)
 
 
 def tiny_denoiser(path: Path, seed: int = 0, horizon: int = 4) -> Path:

@@ -9,31 +9,20 @@
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import benchmark_script
 
 from difftetris_cli.game import engine as T
 from difftetris_cli.game import expert as X
 
-ROOT = Path(__file__).resolve().parents[2]
-
-
-def _load(name):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[name] = mod
-    spec.loader.exec_module(mod)
-    return mod
-
 
 @pytest.fixture(scope="module")
 def cv():
-    yield _load("clairvoyant")
-    del sys.modules["clairvoyant"]
+    with benchmark_script("clairvoyant") as mod:
+        yield mod
 
 
 @pytest.fixture(scope="module")
@@ -104,11 +93,8 @@ def test_each_board_searches_its_own_future(cv, surface):
 
 
 def test_depth_two_is_the_two_piece_search(cv, surface):
-    tt = _load("tune_teacher")
-    try:
+    with benchmark_script("tune_teacher") as tt:
         ref = tt.play_lockstep([surface], [(0, 0), (0, 1), (0, 2)], 150, 0)
-    finally:
-        del sys.modules["tune_teacher"]
     got = cv.play(surface, 0, [0, 1, 2], 2, 150, 16, 2)
     assert got["score"].tolist() == ref["score"][0].tolist()
     assert got["lines"].tolist() == ref["lines"][0].tolist()

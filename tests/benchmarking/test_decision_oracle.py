@@ -13,33 +13,22 @@ playing both on over common futures:
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import benchmark_script
 
 from difftetris_cli.game import engine as T
 from difftetris_cli.game import expert as X
 
-ROOT = Path(__file__).resolve().parents[2]
 WELL_I = 1 * 10 + 9  # the vertical I in the well column
 
 
 @pytest.fixture(scope="module")
 def oracle():
-    bench = str(ROOT / "benchmarks")
-    spec = importlib.util.spec_from_file_location("decision_oracle",
-                                                  ROOT / "benchmarks" / "decision_oracle.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["decision_oracle"] = mod
-    spec.loader.exec_module(mod)
-    yield mod
-    del sys.modules["decision_oracle"]
-    sys.modules.pop("wasted_tetrises", None)
-    if bench in sys.path:
-        sys.path.remove(bench)
+    with benchmark_script("decision_oracle") as mod:
+        yield mod
 
 
 @pytest.fixture(scope="module")

@@ -9,28 +9,19 @@ on the roots in the band (``TetrisParams.root_arrays``, as ``eval`` reads them):
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import benchmark_script
 
 from difftetris_cli.game import expert as X
-
-ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
 def tt():
-    spec = importlib.util.spec_from_file_location("tune_teacher",
-                                                  ROOT / "benchmarks" / "tune_teacher.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["tune_teacher"] = mod
-    spec.loader.exec_module(mod)
-    yield mod
-    del sys.modules["tune_teacher"]
+    with benchmark_script("tune_teacher") as mod:
+        yield mod
 
 
 @pytest.fixture(autouse=True)
