@@ -133,16 +133,18 @@ def futures(decisions: np.ndarray, n_futures: int, length: int, seed: int) -> np
 
 
 def play_on(params: TetrisParams, rows: np.ndarray, piece: np.ndarray, seqs: np.ndarray,
-            expectimax: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            expectimax: int, alive: np.ndarray | None = None
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Play every board on by the teacher, all in one batched call per placement: board
     ``g`` places ``piece[g]``, then ``seqs[g, 0]``, ... (the last piece of ``seqs`` is only
-    ever seen as the next one). Returns the points made, whether the game is still on, and
-    the boards at the end."""
+    ever seen as the next one); boards not ``alive`` (default: all are) are left as they
+    are. Returns the points made, whether the game is still on, and the boards at the
+    end."""
     rows = rows.copy()
     cur = piece.copy()
     g = rows.shape[0]
     points = np.zeros(g, np.int64)
-    alive = np.ones(g, bool)
+    alive = np.ones(g, bool) if alive is None else np.array(alive, bool)
     for k in range(seqs.shape[1]):
         idx = np.flatnonzero(alive)
         if idx.size == 0:
@@ -173,9 +175,9 @@ def branch_values(params: TetrisParams, d: dict[str, np.ndarray], decisions: np.
     seq = np.repeat(seqs[:, None], 2, axis=1).reshape(gi.size, length)
     # after the decision the known next piece is placed first, then the future's pieces
     nxt = d["next_piece"][gi]
-    points, alive, rows = play_on(params, st.rows, nxt, seq, expectimax)
-    alive &= ~st.game_over
-    points = np.where(st.game_over, 0, points) + st.points
+    # a game the placement ended is not played on: it scores the placement's points alone
+    points, alive, rows = play_on(params, st.rows, nxt, seq, expectimax, alive=~st.game_over)
+    points = points + st.points
     return {"points": points.reshape(n, 2, n_futures), "alive": alive.reshape(n, 2, n_futures),
             "stack": stack_height(rows, WELL).reshape(n, 2, n_futures)}
 
