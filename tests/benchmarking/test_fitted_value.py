@@ -1,0 +1,117 @@
+"""benchmarks/fitted_value.py fits the teacher's board terms in points on rollout returns and
+writes them as an evaluation:
+
+* the written evaluation values a plan at its points plus the fitted value of its last
+  board, every coefficient on its own term (checked against the features, term by term);
+* the fit recovers a linear value exactly, and the within-group fit ignores each group's
+  level;
+* sibling boards are one piece placed different ways on their group's board, and boards of
+  one key meet the same futures (a death costs what ``--death`` says);
+* the chooser's gain is the realised return of the sibling ranked first, against the
+  group's mean.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from helpers import benchmark_script
+
+from difftetris_cli.game import engine as T
+from difftetris_cli.game import expert as X
+
+
+@pytest.fixture(scope="module")
+def fv():
+    with benchmark_script("fitted_value") as mod:
+        yield mod
+
+
+@pytest.fixture(scope="module")
+def surface():
+    yield X.parse_tetris_weights(Path(X.tetris_weights_file("surface")).read_text())
+
+
+def some_boards(n: int, seed: int = 0) -> np.ndarray:
+    """Boards of a game played by random feasible placements for a few dozen moves."""
+    rng = np.random.default_rng(seed)
+    out, rows = [], np.zeros((1, T.ROWS), np.int32)
+    while len(out) < n:
+        piece = int(rng.integers(T.N_PIECES))
+        acts = np.flatnonzero(T.valid_mask_rows(rows, np.array([piece]))[0])
+        after, _, over = T.place_rows(rows, np.array([piece]), rng.choice(acts, 1))
+        rows = np.zeros((1, T.ROWS), np.int32) if over[0] or len(out) % 40 == 39 else after
+        out.append(rows[0].copy())
+    return np.stack(out)
+
+
+def test_the_evaluation_is_points_plus_the_fitted_value(fv, surface):
+    rng = np.random.default_rng(1)
+    coef = rng.normal(size=len(fv.FEATURES))
+    params = fv.evaluation(surface, coef, points=2.0)
+    boards = some_boards(30)
+    low = X.stack_height(boards, surface.well_column) < surface.high_stack
+    boards = boards[low]
+    pieces = rng.integers(T.N_PIECES, size=boards.shape[0])
+    plans = X._Plans.start(boards, pieces)
+    w, lo, sw = params.root_arrays(boards)
+    got = plans.values(w, lo, params.well_column, np.zeros(boards.shape[0]), sw)
+    want = 2.0 * (plans.points + fv.features(plans.rows, params.well_column) @ coef)
+    assert np.allclose(got, want)
+    assert params.high_stack == surface.high_stack
+    assert params.expectimax_plans == surface.expectimax_plans
+
+
+def test_the_fit_recovers_a_linear_value(fv):
+    rng = np.random.default_rng(2)
+    x = rng.normal(size=(400, 5)) * [1, 3, 10, 0.5, 2]
+    beta = np.array([1.5, -2.0, 0.3, 4.0, 0.0])
+    coef, intercept = fv.fit(x, x @ beta + 7.0, ridge=0.0)
+    assert np.allclose(coef, beta) and intercept == pytest.approx(7.0)
+    # within groups: each group's own level is removed, the slopes stay
+    group = np.repeat(np.arange(100), 4)
+    y = x @ beta + rng.normal(size=100)[group] * 50
+    coef, _ = fv.fit(fv.within(group, x), fv.within(group, y), ridge=0.0)
+    assert np.allclose(coef, beta)
+
+
+def test_siblings_are_one_piece_placed_different_ways(fv, surface):
+    rng = np.random.default_rng(3)
+    boards = some_boards(20, seed=4)
+    group, sibs = fv.siblings(surface, boards, 3, 6, rng)
+    assert group.size > 20 and np.all(np.diff(group) >= 0)
+    for g in np.unique(group):
+        mine = sibs[group == g]
+        assert len({m.tobytes() for m in mine}) == mine.shape[0]  # no repeats
+        # every sibling is a placement of one piece: four more cells, or a clear
+        before = sum(bin(int(r)).count("1") for r in boards[g])
+        for m in mine:
+            after = sum(bin(int(r)).count("1") for r in m)
+            assert (after - before - 4) % T.COLS == 0
+
+
+def test_boards_of_one_key_meet_the_same_futures(fv, surface):
+    boards = np.repeat(some_boards(3, seed=5)[2:3], 2, axis=0)
+    same = fv.returns(surface, boards, 3, 20, 0, 1000.0, seed=0, keys=np.array([7, 7]))
+    assert np.array_equal(same[0], same[1])
+    other = fv.returns(surface, boards, 3, 20, 0, 1000.0, seed=0, keys=np.array([7, 8]))
+    assert np.array_equal(other[0], same[0]) and not np.array_equal(other[1], same[1])
+
+
+def test_a_death_costs_the_penalty(fv, surface):
+    # a board one row from the top: every future ends at once
+    b = np.zeros((1, T.ROWS), np.int32)
+    b[0, 1:] = T.FULL_ROW & ~1
+    b[0, 2:] = T.FULL_ROW & ~(1 << 5)
+    got = fv.returns(surface, b, 2, 10, 0, 1000.0, seed=0, keys=np.array([0]))
+    assert np.all(got <= -1000.0 + 60)
+
+
+def test_the_choice_gain(fv):
+    group = np.array([0, 0, 1, 1, 1])
+    realised = np.array([10.0, 0.0, 3.0, 6.0, 0.0])
+    value = np.array([0.0, 1.0, 5.0, 4.0, 3.0])  # picks 0.0 in group 0 and 3.0 in group 1
+    assert fv.choice_gain(group, value, realised) == pytest.approx(((0 - 5) + (3 - 3)) / 2)
+    assert fv.choice_gain(group, realised, realised) == pytest.approx(((10 - 5) + (6 - 3)) / 2)
