@@ -49,6 +49,7 @@ from difftetris_cli.game.expert import (  # noqa: E402
     TETRIS_TERMS,
     TetrisParams,
     parse_tetris_weights,
+    placement_parts,
     tetris_board_features,
     tetris_weights_file,
 )
@@ -58,6 +59,9 @@ BOARD_TERMS = ("row_transitions", "col_transitions", "holes", "wells", "well_cel
                "max_height")
 """``expert.tetris_board_features``' columns, in its order."""
 FEATURES = BOARD_TERMS + SURFACE_TERMS
+PLACEMENT_TERMS = ("landing_height", "eroded_cells", "points", "small_clear")
+"""A placement's own terms: its landing height, eroded cells, points and whether it cleared
+1-3 lines (the evaluation's per-placement terms)."""
 
 
 def features(rows: np.ndarray, well_column: int) -> np.ndarray:
@@ -90,11 +94,12 @@ def perturb(params: TetrisParams, rows: np.ndarray, steps: np.ndarray, top: int,
 
 
 def siblings(params: TetrisParams, rows: np.ndarray, n_sib: int, top: int,
-             rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+             rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Sibling boards: on each board one uniform random piece is placed ``n_sib`` ways,
     drawn without repeats among the teacher's ``top`` best placements of it (placements
-    that end the game left out). Returns ``(group (S,), boards (S, 20))``: the index of the
-    board each sibling grew from, and the sibling."""
+    that end the game left out). Returns ``(group (S,), boards (S, 20), placement (S, 4))``:
+    the index of the board each sibling grew from, the sibling, and its placement's own
+    terms (``PLACEMENT_TERMS``)."""
     b_n = rows.shape[0]
     piece = rng.integers(T.N_PIECES, size=b_n)
     nxt = rng.integers(T.N_PIECES, size=b_n)
@@ -107,8 +112,10 @@ def siblings(params: TetrisParams, rows: np.ndarray, n_sib: int, top: int,
     chosen = np.take_along_axis(order, pick, axis=1)
     valid = np.take_along_axis(ok, pick, axis=1)
     g, j = np.nonzero(valid)
-    after, _, over = T.place_rows(rows[g], piece[g], chosen[g, j])
-    return g[~over], after[~over]
+    after, lines, over, landing, eroded = placement_parts(rows[g], piece[g], chosen[g, j])
+    terms = np.column_stack([landing, eroded, T.POINTS[lines],
+                             (lines > 0) & (lines < 4)]).astype(np.float64)
+    return g[~over], after[~over], terms[~over]
 
 
 def returns(params: TetrisParams, rows: np.ndarray, n_futures: int, length: int,
@@ -145,13 +152,20 @@ def fit(x: np.ndarray, y: np.ndarray, ridge: float = 1e-6) -> tuple[np.ndarray, 
     return coef, float(y.mean() - mu @ coef)
 
 
-def evaluation(base: TetrisParams, coef: np.ndarray, points: float = 1.0) -> TetrisParams:
-    """``base`` with its low-stack evaluation replaced by the fitted value: the plan's points
-    at ``points``, the board terms at ``points`` x their fitted coefficients, no
-    per-placement terms; survival mode, well, death and search kept."""
+def evaluation(base: TetrisParams, coef: np.ndarray, points: float = 1.0,
+               placement: np.ndarray | None = None) -> TetrisParams:
+    """``base`` with its low-stack evaluation replaced by the fitted one, scaled by
+    ``points``: the board terms at their fitted coefficients (``FEATURES`` order), and
+    either the plan's points at 1 and no other per-placement term (``placement`` None:
+    the fitted value of the board after the plan's points) or the fitted coefficients of
+    the per-placement terms (``PLACEMENT_TERMS`` order: a fitted action value). Survival
+    mode, well, death and search are kept."""
     c = dict(zip(FEATURES, coef * points, strict=True))
     w = dict(zip(TETRIS_TERMS, (0.0,) * len(TETRIS_TERMS), strict=True))
-    w["points"] = points
+    if placement is None:
+        w["points"] = points
+    else:
+        w.update(zip(PLACEMENT_TERMS, (float(v) for v in placement * points), strict=True))
     for k in BOARD_TERMS:
         w[k] = float(c[k])
     return TetrisParams(tuple(w[k] for k in TETRIS_TERMS), base.high_stack, base.well_column,
@@ -190,8 +204,8 @@ def choice_gain(group: np.ndarray, value: np.ndarray, realised: np.ndarray) -> f
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--db", required=True)
-    ap.add_argument("--label", action="append", required=True, help="runs' labels or ids")
+    ap.add_argument("--db", help="the registry whose runs give the boards")
+    ap.add_argument("--label", action="append", help="runs' labels or ids")
     ap.add_argument("--weights", default="surface",
                     help="the rollout teacher's evaluation: a shipped name or a file")
     ap.add_argument("--boards", type=int, default=4000)
@@ -200,6 +214,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--siblings", type=int, default=0,
                     help="fit on sibling boards (one piece placed this many ways on each "
                          "board, common futures), within each group; 0: on the boards")
+    ap.add_argument("--fit", choices=("value", "action"), default="value",
+                    help="with --siblings: fit the board terms alone (value: the plan's "
+                         "points at 1) or the placement's terms too (action)")
     ap.add_argument("--futures", type=int, default=4)
     ap.add_argument("--length", type=int, default=100)
     ap.add_argument("--expectimax", type=int, default=16)
@@ -209,79 +226,116 @@ def main(argv: list[str] | None = None) -> int:
                     help="the scale of the written evaluation (the plan's points' weight)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--save", help="keep the boards and their returns here (.npz)")
+    ap.add_argument("--load", help="fit on boards and returns a --save wrote (no rollouts)")
     ap.add_argument("--out", required=True, help="the evaluation file to write")
     args = ap.parse_args(argv)
+    if args.fit == "action" and not (args.siblings or args.load):
+        ap.error("--fit action needs --siblings")
     base = parse_tetris_weights(Path(tetris_weights_file(args.weights)).read_text())
     rng = np.random.default_rng(args.seed)
-    pools, runs = [], []
-    with Registry(args.db, create=False) as registry:
-        for label in args.label:
-            run_id = resolve_label(registry, label)["run_id"]
-            runs.append(run_id)
-            pools.append(load(registry, run_id)["boards"])
-    pool = np.concatenate(pools)
-    rows = pool[rng.choice(pool.shape[0], args.boards, replace=False)]
-    rows = perturb(base, rows, rng.integers(0, args.perturb + 1, size=args.boards), args.top,
-                   rng)
-    if args.siblings:
-        group, rows = siblings(base, rows, args.siblings, args.top, rng)
+    if args.load:
+        data = dict(np.load(args.load, allow_pickle=False))
+        meta = json.loads(str(data.pop("meta")))
+        rows, group, y, terms = data["rows"], data["group"], data["y"], data["terms"]
+        runs, seconds, sib = meta["runs"], meta["rollout seconds"], meta["siblings"]
+        n_groups, futures_n, death = meta["boards"], y.shape[1], meta["death"]
+        rng = np.random.default_rng(meta["seed"])
     else:
-        group = np.arange(args.boards)
-    t0 = time.perf_counter()
-    chunks = np.array_split(np.arange(rows.shape[0]), max(args.workers, 1) * 4)
-    jobs = [(base, rows[c], args.futures, args.length, args.expectimax, args.death,
-             args.seed, group[c]) for c in chunks if c.size]
-    if args.workers > 1:
-        with mp.get_context("fork").Pool(args.workers) as p:
-            y = np.concatenate(p.map(_worker, jobs))
-    else:
-        y = np.concatenate([_worker(j) for j in jobs])
-    seconds = time.perf_counter() - t0
+        if not (args.db and args.label):
+            ap.error("--db and --label are needed unless --load is given")
+        pools, runs = [], []
+        with Registry(args.db, create=False) as registry:
+            for label in args.label:
+                run_id = resolve_label(registry, label)["run_id"]
+                runs.append(run_id)
+                pools.append(load(registry, run_id)["boards"])
+        pool = np.concatenate(pools)
+        rows = pool[rng.choice(pool.shape[0], args.boards, replace=False)]
+        rows = perturb(base, rows, rng.integers(0, args.perturb + 1, size=args.boards),
+                       args.top, rng)
+        sib, n_groups, futures_n, death = args.siblings, args.boards, args.futures, args.death
+        if sib:
+            group, rows, terms = siblings(base, rows, sib, args.top, rng)
+        else:
+            group, terms = np.arange(n_groups), np.zeros((n_groups, len(PLACEMENT_TERMS)))
+        t0 = time.perf_counter()
+        chunks = np.array_split(np.arange(rows.shape[0]), max(args.workers, 1) * 4)
+        jobs = [(base, rows[c], futures_n, args.length, args.expectimax, death, args.seed,
+                 group[c]) for c in chunks if c.size]
+        if args.workers > 1:
+            with mp.get_context("fork").Pool(args.workers) as p:
+                y = np.concatenate(p.map(_worker, jobs))
+        else:
+            y = np.concatenate([_worker(j) for j in jobs])
+        seconds = time.perf_counter() - t0
+        if args.save:
+            meta = {"runs": runs, "rollout seconds": seconds, "siblings": sib,
+                    "boards": n_groups, "death": death, "seed": args.seed,
+                    "config": vars(args)}
+            np.savez_compressed(args.save, rows=rows, group=group, y=y, terms=terms,
+                                meta=json.dumps(meta))
     x = features(rows, base.well_column)
-    test = (rng.random(args.boards) < args.held_out)[group]
+    # held out by group, drawn after the boards so a --load refit holds out the same ones
+    test = (np.random.default_rng([args.seed, 1]).random(n_groups) < args.held_out)[group]
     mean = y.mean(axis=1)
-    if args.siblings:
+    placement = None
+    if sib:
         # the value's level is the same for every sibling: only differences are fitted
-        coef, _ = fit(within(group[~test], x[~test]), within(group[~test], mean[~test]))
+        if args.fit == "action":
+            # the target is the placement's points and the return after it
+            xa = np.column_stack([terms, x])
+            coef_a, _ = fit(within(group[~test], xa[~test]),
+                            within(group[~test], (terms[:, 2] + mean)[~test]))
+            placement, coef = coef_a[:len(PLACEMENT_TERMS)], coef_a[len(PLACEMENT_TERMS):]
+        else:
+            coef, _ = fit(within(group[~test], x[~test]), within(group[~test], mean[~test]))
         intercept = float((mean[~test] - x[~test] @ coef).mean())
     else:
         coef, intercept = fit(x[~test], mean[~test])
     pred = x[test] @ coef + intercept
     err = pred - mean[test]
     # the error of a board's mean return as an estimate of its expectation
-    noise = np.sqrt((y[test].var(axis=1, ddof=1) / args.futures).mean())
+    noise = np.sqrt((y[test].var(axis=1, ddof=1) / futures_n).mean())
     rmse = float(np.sqrt((err ** 2).mean()))
     spread = float(mean[test].std())
-    params = evaluation(base, coef, args.points_weight)
+    params = evaluation(base, coef, args.points_weight, placement)
     report = {
         "runs": runs, "boards": int(rows.shape[0]), "held out": int(test.sum()),
-        "futures": args.futures, "length": args.length, "expectimax": args.expectimax,
-        "death": args.death, "rollout seconds": round(seconds, 1),
-        "mean return": round(float(mean.mean()), 1),
-        "deaths": round(float((y < -args.death / 2).mean()), 4),
+        "futures": futures_n, "death": death, "fit": args.fit if sib else "value",
+        "rollout seconds": round(seconds, 1), "mean return": round(float(mean.mean()), 1),
+        "deaths": round(float((y < -death / 2).mean()), 4),
         "held-out RMSE against the futures' mean": round(rmse, 1),
         "the mean's own error (futures' spread / sqrt(F))": round(float(noise), 1),
         "held-out spread of the mean": round(spread, 1),
         "R2 against the futures' mean": round(1 - rmse ** 2 / spread ** 2, 3),
     }
-    if args.siblings:
-        g, d = group[test], within(group[test], mean[test])
-        pd = within(g, pred)
+    if sib:
+        g, real = group[test], (terms[:, 2] + mean)[test]
+        d = within(g, real)
+        ours = terms[test] @ placement + pred if placement is not None \
+            else terms[test, 2] + pred
+        bw = dict(zip(TETRIS_TERMS, base.weights, strict=True))
+        theirs = (terms[test] @ np.array([bw[k] for k in PLACEMENT_TERMS])
+                  + board_values(base, rows[test]))
         report.update({
             "held-out sibling spread (within groups)": round(float(d.std()), 1),
-            "held-out RMSE within groups": round(float(np.sqrt(((pd - d) ** 2).mean())), 1),
-            "points won choosing by the fitted value": round(choice_gain(g, pred, mean[test]), 2),
-            "points won choosing by the base evaluation's board terms": round(
-                choice_gain(g, board_values(base, rows[test]), mean[test]), 2),
+            "held-out RMSE within groups": round(float(np.sqrt(
+                ((within(g, ours) - d) ** 2).mean())), 1),
+            "points won choosing by the fit": round(choice_gain(g, ours, real), 2),
+            "points won choosing by the base evaluation": round(choice_gain(g, theirs, real), 2),
             "points won choosing by the realised mean (the bound)": round(
-                choice_gain(g, mean[test], mean[test]), 2)})
+                choice_gain(g, real, real), 2)})
+        if placement is not None:
+            report["placement coefficients"] = {
+                k: round(float(v), 3) for k, v in zip(PLACEMENT_TERMS, placement, strict=True)}
     report.update({
         "coefficients (points per unit)": {k: round(float(v), 3)
                                            for k, v in zip(FEATURES, coef, strict=True)},
         "intercept": round(intercept, 1)})
     out = {"evaluation": params.to_dict(),
            "optimisation": {"method": "benchmarks/fitted_value.py: least squares of rollout "
-                                      "returns on the board terms", "config": vars(args),
+                                      "returns on the evaluation's terms", "config": vars(args),
                             "fit": report}}
     Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
     print(json.dumps(report, indent=1))

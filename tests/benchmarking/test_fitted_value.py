@@ -5,14 +5,17 @@ writes them as an evaluation:
   board, every coefficient on its own term (checked against the features, term by term);
 * the fit recovers a linear value exactly, and the within-group fit ignores each group's
   level;
-* sibling boards are one piece placed different ways on their group's board, and boards of
-  one key meet the same futures (a death costs what ``--death`` says);
+* sibling boards are one piece placed different ways on their group's board, with that
+  placement's own terms, and boards of one key meet the same futures (a death costs what
+  ``--death`` says);
+* a refit from saved rollouts (``--save``, ``--load``) is the same fit;
 * the chooser's gain is the realised return of the sibling ranked first, against the
   group's mean.
 """
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -62,6 +65,14 @@ def test_the_evaluation_is_points_plus_the_fitted_value(fv, surface):
     assert np.allclose(got, want)
     assert params.high_stack == surface.high_stack
     assert params.expectimax_plans == surface.expectimax_plans
+    # a fitted action value: each placement term on its own coefficient too
+    placement = rng.normal(size=len(fv.PLACEMENT_TERMS))
+    params = fv.evaluation(surface, coef, points=1.0, placement=placement)
+    w, lo, sw = params.root_arrays(boards)
+    got = plans.values(w, lo, params.well_column, np.zeros(boards.shape[0]), sw)
+    terms = np.column_stack([plans.landing, plans.eroded, plans.points, plans.small])
+    want = terms @ placement + fv.features(plans.rows, params.well_column) @ coef
+    assert np.allclose(got, want)
 
 
 def test_the_fit_recovers_a_linear_value(fv):
@@ -79,17 +90,27 @@ def test_the_fit_recovers_a_linear_value(fv):
 
 def test_siblings_are_one_piece_placed_different_ways(fv, surface):
     rng = np.random.default_rng(3)
-    boards = some_boards(20, seed=4)
-    group, sibs = fv.siblings(surface, boards, 3, 6, rng)
+    # random boards, and boards with 1-4 rows full outside the well, where pieces clear lines
+    ready = np.zeros((400, T.ROWS), np.int32)
+    for i in range(400):
+        ready[i, T.ROWS - 1 - i % 4:] = T.FULL_ROW & ~(1 << 9)
+    boards = np.concatenate([some_boards(20, seed=4), ready])
+    group, sibs, terms = fv.siblings(surface, boards, 4, 40, rng)  # among all placements
+    # clears of every kind to check, tetrises among them
+    assert terms[:, 3].sum() >= 5 and (terms[:, 2] == T.POINTS[4]).sum() >= 2
     assert group.size > 20 and np.all(np.diff(group) >= 0)
+    assert terms.shape == (group.size, len(fv.PLACEMENT_TERMS))
     for g in np.unique(group):
         mine = sibs[group == g]
         assert len({m.tobytes() for m in mine}) == mine.shape[0]  # no repeats
         # every sibling is a placement of one piece: four more cells, or a clear
         before = sum(bin(int(r)).count("1") for r in boards[g])
-        for m in mine:
+        for m, t in zip(mine, terms[group == g], strict=True):
             after = sum(bin(int(r)).count("1") for r in m)
-            assert (after - before - 4) % T.COLS == 0
+            lines = (before + 4 - after) // T.COLS
+            assert before + 4 - after == lines * T.COLS
+            # the placement's points and small clear are its lines'
+            assert t[2] == T.POINTS[lines] and t[3] == (0 < lines < 4)
 
 
 def test_boards_of_one_key_meet_the_same_futures(fv, surface):
@@ -115,3 +136,28 @@ def test_the_choice_gain(fv):
     value = np.array([0.0, 1.0, 5.0, 4.0, 3.0])  # picks 0.0 in group 0 and 3.0 in group 1
     assert fv.choice_gain(group, value, realised) == pytest.approx(((0 - 5) + (3 - 3)) / 2)
     assert fv.choice_gain(group, realised, realised) == pytest.approx(((10 - 5) + (6 - 3)) / 2)
+
+
+def test_a_refit_from_saved_rollouts_is_the_same_fit(fv, tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(fv, "load", lambda registry, run_id: {"boards": some_boards(40)})
+    monkeypatch.setattr(fv, "resolve_label", lambda registry, label: {"run_id": label})
+    monkeypatch.setattr(fv, "Registry", _NoRegistry)
+    common = ["--siblings", "2", "--fit", "action", "--futures", "2", "--length", "5"]
+    fv.main(["--db", "x", "--label", "r", "--boards", "12", "--save", str(tmp_path / "d.npz"),
+             "--out", str(tmp_path / "a.json"), *common])
+    fv.main(["--load", str(tmp_path / "d.npz"), "--out", str(tmp_path / "b.json"), *common])
+    a, b = (json.loads((tmp_path / f).read_text()) for f in ("a.json", "b.json"))
+    assert a["evaluation"] == b["evaluation"]
+    assert a["optimisation"]["fit"] == b["optimisation"]["fit"]
+    X.parse_tetris_weights((tmp_path / "a.json").read_text())  # a weights file eval reads
+
+
+class _NoRegistry:
+    def __init__(self, *a, **k):
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *a):
+        return False
