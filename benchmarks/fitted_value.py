@@ -220,7 +220,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--futures", type=int, default=4)
     ap.add_argument("--length", type=int, default=100)
     ap.add_argument("--expectimax", type=int, default=16)
-    ap.add_argument("--death", type=float, default=4000.0)
+    ap.add_argument("--death", type=float, default=4000.0,
+                    help="points a game that ends within the window forfeits (with --load: "
+                         "the saved returns re-priced)")
     ap.add_argument("--held-out", type=float, default=0.2)
     ap.add_argument("--points-weight", type=float, default=1.0,
                     help="the scale of the written evaluation (the plan's points' weight)")
@@ -239,8 +241,12 @@ def main(argv: list[str] | None = None) -> int:
         meta = json.loads(str(data.pop("meta")))
         rows, group, y, terms = data["rows"], data["group"], data["y"], data["terms"]
         runs, seconds, sib = meta["runs"], meta["rollout seconds"], meta["siblings"]
+        seed = meta["seed"]
         n_groups, futures_n, death = meta["boards"], y.shape[1], meta["death"]
-        rng = np.random.default_rng(meta["seed"])
+        if args.death != death:
+            # the returns re-priced: a game that ended scored far below any points made
+            y = y + (death - args.death) * (y < -death / 2)
+            death = args.death
     else:
         if not (args.db and args.label):
             ap.error("--db and --label are needed unless --load is given")
@@ -255,6 +261,7 @@ def main(argv: list[str] | None = None) -> int:
         rows = perturb(base, rows, rng.integers(0, args.perturb + 1, size=args.boards),
                        args.top, rng)
         sib, n_groups, futures_n, death = args.siblings, args.boards, args.futures, args.death
+        seed = args.seed
         if sib:
             group, rows, terms = siblings(base, rows, sib, args.top, rng)
         else:
@@ -277,7 +284,7 @@ def main(argv: list[str] | None = None) -> int:
                                 meta=json.dumps(meta))
     x = features(rows, base.well_column)
     # held out by group, drawn after the boards so a --load refit holds out the same ones
-    test = (np.random.default_rng([args.seed, 1]).random(n_groups) < args.held_out)[group]
+    test = (np.random.default_rng([seed, 1]).random(n_groups) < args.held_out)[group]
     mean = y.mean(axis=1)
     placement = None
     if sib:
