@@ -315,7 +315,8 @@ def main(argv: list[str] | None = None) -> int:
         "held-out RMSE against the futures' mean": round(rmse, 1),
         "the mean's own error (futures' spread / sqrt(F))": round(float(noise), 1),
         "held-out spread of the mean": round(spread, 1),
-        "R2 against the futures' mean": round(1 - rmse ** 2 / spread ** 2, 3),
+        "R2 against the futures' mean": round(1 - rmse ** 2 / spread ** 2, 3) if spread
+        else None,
     }
     if sib:
         g, real = group[test], (terms[:, 2] + mean)[test]

@@ -161,3 +161,18 @@ class _NoRegistry:
 
     def __exit__(self, *a):
         return False
+
+
+def test_a_refit_reprices_the_deaths(fv, tmp_path, capsys):
+    rows = some_boards(40)
+    y = np.full((40, 2), 50.0)
+    y[3, 1] = 20.0 - 4000.0  # a game that ended after 20 points
+    meta = {"runs": ["r"], "rollout seconds": 1.0, "siblings": 0, "boards": 40,
+            "death": 4000.0, "seed": 0}
+    np.savez_compressed(tmp_path / "d.npz", rows=rows, group=np.arange(40), y=y,
+                        terms=np.zeros((40, 4)), meta=json.dumps(meta))
+    for death, mean in ((4000.0, (50 * 79 + 20 - 4000) / 80), (0.0, (50 * 79 + 20) / 80)):
+        fv.main(["--load", str(tmp_path / "d.npz"), "--death", str(death),
+                 "--out", str(tmp_path / "o.json")])
+        report = json.loads(capsys.readouterr().out)
+        assert report["mean return"] == round(mean, 1) and report["death"] == death
