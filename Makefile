@@ -189,6 +189,20 @@ band-weights: install
 		--set high_stack=16 --set guard_stack=13 --start-scale 0.5 --death-cost 0 --workers 2 \
 		--choose mean --out difftetris_cli/game/tetris_band_weights.json
 
+# `make fitted-weights` fits the value of docs/horizon.md section 15 on rollouts of the
+# `surface` teacher (about 30 min of rollouts on 2 workers) and rewrites
+# tetris_fitted_weights.json (`--tetris-weights fitted`). Its boards come from FIT_RUNS in
+# FIT_DB: the H = 4 search planner's runs of seeds 1-3 there (`make row-search-h4
+# DB=data/horizon.db SCORE_EPISODES=20 WORKERS=2 SEED=S` plays one; pass their ids or labels).
+FIT_DB   ?= data/horizon.db
+FIT_RUNS ?= eval-20261224T001531-4a09c3 eval-20261224T002210-1e9f0d eval-20261224T004423-5f9165
+fitted-weights: install
+	$(BIN)/python benchmarks/fitted_value.py --db $(FIT_DB) $(foreach r,$(FIT_RUNS),--label $(r)) \
+		--boards 2000 --siblings 4 --futures 4 --length 100 --workers 2 \
+		--save data/fitted_value_rollouts.npz --out data/fitted_value_d4000.json
+	$(BIN)/python benchmarks/fitted_value.py --load data/fitted_value_rollouts.npz --death 0 \
+		--out difftetris_cli/game/tetris_fitted_weights.json
+
 data-tetris: $(DATA_TETRIS)
 $(DATA_TETRIS): $(TETRIS_WEIGHTS) | $(VENV)/.installed
 	mkdir -p $(dir $@)
@@ -261,7 +275,7 @@ row-score-v2-h2: install
 row-score-v2-h8: install
 	$(ROW_SCORE) --denoiser v2 --K 64 --H 8 --rerank eltetris --label "v2 (El-Tetris rerank, H=8)"
 
-.PHONY: teacher-weights band-weights data-tetris denoiser-tetris dqn-points table-score $(ROWS_SCORE)
+.PHONY: teacher-weights band-weights fitted-weights data-tetris denoiser-tetris dqn-points table-score $(ROWS_SCORE)
 table-score: $(ROWS_SCORE)
 	$(DT) report --db $(DB) --format markdown --all
 

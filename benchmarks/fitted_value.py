@@ -30,6 +30,7 @@ remove is shown apart from the part a better value could.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import multiprocessing as mp
 import sys
@@ -341,10 +342,23 @@ def main(argv: list[str] | None = None) -> int:
         "coefficients (points per unit)": {k: round(float(v), 3)
                                            for k, v in zip(FEATURES, coef, strict=True)},
         "intercept": round(intercept, 1)})
+    opt = {"method": "benchmarks/fitted_value.py: least squares of rollout returns on the "
+                     "evaluation's terms", "config": vars(args)}
+    if args.load:
+        # a refit reads only these; the rollouts' own options are theirs, below
+        opt["config"] = {k: v for k, v in vars(args).items()
+                         if k in ("weights", "fit", "death", "held_out", "points_weight",
+                                  "load", "out")}
+    if args.load:
+        opt["rollouts"] = {"config": meta.get("config"),
+                           "sha256": hashlib.sha256(Path(args.load).read_bytes()).hexdigest()}
+    elif args.save:
+        opt["rollouts"] = {"sha256": hashlib.sha256(Path(args.save).read_bytes()).hexdigest()}
     out = {"evaluation": params.to_dict(),
-           "optimisation": {"method": "benchmarks/fitted_value.py: least squares of rollout "
-                                      "returns on the evaluation's terms", "config": vars(args),
-                            "fit": report}}
+           "optimisation": {**opt,
+                            # the timing left out: the same command writes the same bytes
+                            "fit": {k: v for k, v in report.items()
+                                    if k != "rollout seconds"}}}
     Path(args.out).write_text(json.dumps(out, indent=1) + "\n")
     print(json.dumps(report, indent=1))
     return 0

@@ -278,14 +278,17 @@ def parse_tetris_weights(text: str) -> TetrisParams:
 
 SHIPPED_TETRIS_WEIGHTS = {"surface": "tetris_surface_weights.json",
                           "surface-tall": "tetris_surface_tall_weights.json",
-                          "band": "tetris_band_weights.json"}
+                          "band": "tetris_band_weights.json",
+                          "fitted": "tetris_fitted_weights.json"}
 """Other evaluations shipped beside tetris_weights.json, by the name ``--tetris-weights``
 takes: ``surface`` is the shipped weights with the surface terms' ready rows paid, holes
 costing more and the survival mode from 13 rows (docs/horizon.md section 9);
 ``surface-tall`` is ``surface`` with the survival mode from 15 rows, for ``--tail search``
 (docs/horizon.md section 10); ``band`` is ``surface`` below 12 rows, a guard band tuned at
 the cap (``benchmarks/tune_teacher.py --band``) at 12 and 13 rows, El-Tetris from 14
-(docs/horizon.md section 13)."""
+(docs/horizon.md section 13); ``fitted`` is a value in points fitted on rollouts of the
+``surface`` teacher (``benchmarks/fitted_value.py``: the plan's points plus the fitted board
+terms, no per-placement terms, ``surface``'s survival mode; docs/horizon.md section 15)."""
 
 
 def tetris_weights_file(name_or_path: str) -> str:

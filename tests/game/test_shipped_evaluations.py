@@ -2,7 +2,9 @@
 are what their docstring and docs/horizon.md say they are: each name reads as an
 evaluation, ``surface-tall`` is ``surface`` with the survival mode from 15 rows, every
 other number the same, and ``band`` is ``surface`` below a guard band of 12-13 rows with
-El-Tetris from 14 (the band's weights the tuner's final mean, as the file says)."""
+El-Tetris from 14 (the band's weights the tuner's final mean, as the file says), and
+``fitted`` is the plan's points plus the board terms its file's fit reports, in points,
+``surface``'s survival mode and search kept."""
 
 from __future__ import annotations
 
@@ -65,3 +67,22 @@ def test_band_file_is_the_tuners_final_mean():
     assert list(band.guard_weights) + list(band.guard_surface) == mean[:-2]
     assert (band.guard_stack, band.high_stack) == (round(mean[-2]), round(mean[-1]))
     assert "--band" in opt["command"] and "--choose mean" in opt["command"]
+
+
+def test_fitted_is_points_plus_the_fitted_board_terms():
+    surface = X.use_tetris_weights("surface")
+    fitted = X.use_tetris_weights("fitted")
+    text = resources.files(X.__package__).joinpath(X.SHIPPED_TETRIS_WEIGHTS["fitted"])
+    fit = json.loads(text.read_text())["optimisation"]["fit"]
+    coef = fit["coefficients (points per unit)"]
+    w = dict(zip(X.TETRIS_TERMS, fitted.weights, strict=True))
+    assert w["points"] == 1.0
+    assert all(w[k] == 0.0 for k in ("landing_height", "eroded_cells", "small_clear"))
+    for k in ("row_transitions", "col_transitions", "holes", "wells", "well_cells",
+              "max_height"):
+        assert w[k] == pytest.approx(coef[k], abs=5e-4)
+    for k, v in zip(X.SURFACE_TERMS, fitted.surface, strict=True):
+        assert v == pytest.approx(coef[k], abs=5e-4)
+    assert (fitted.high_stack, fitted.expectimax_plans, fitted.death) == (
+        surface.high_stack, surface.expectimax_plans, surface.death)
+    assert fit["fit"] == "value" and fit["death"] == 0.0
