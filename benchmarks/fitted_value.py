@@ -197,10 +197,10 @@ def choice_gain(group: np.ndarray, value: np.ndarray, realised: np.ndarray) -> f
     the group's mean realised return: the points a chooser by ``value`` wins over a random
     sibling."""
     dev = within(group, realised)
-    best = {}
-    for i in np.lexsort((-value, group)):
-        best.setdefault(int(group[i]), i)
-    return float(dev[list(best.values())].mean())
+    order = np.lexsort((-value, group))  # by group, best value first, ties to the lower index
+    g = group[order]
+    first = order[np.r_[True, g[1:] != g[:-1]]]
+    return float(dev[first].mean())
 
 
 def main(argv: list[str] | None = None) -> int:
