@@ -224,6 +224,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--death", type=float, default=4000.0,
                     help="points a game that ends within the window forfeits (with --load: "
                          "the saved returns re-priced)")
+    ap.add_argument("--drop", action="append", default=[], choices=FEATURES,
+                    help="a board term left out of the fit (weight 0, so the kernels skip "
+                         "it where they can: misfits, a 7-piece search a board); repeatable")
     ap.add_argument("--held-out", type=float, default=0.2)
     ap.add_argument("--points-weight", type=float, default=1.0,
                     help="the scale of the written evaluation (the plan's points' weight)")
@@ -284,6 +287,8 @@ def main(argv: list[str] | None = None) -> int:
             np.savez_compressed(args.save, rows=rows, group=group, y=y, terms=terms,
                                 meta=json.dumps(meta))
     x = features(rows, base.well_column)
+    dropped = [FEATURES.index(t) for t in args.drop]
+    x[:, dropped] = 0  # a constant column: the fit gives it no weight (set to 0.0 below)
     # held out by group, drawn after the boards so a --load refit holds out the same ones
     test = (np.random.default_rng([seed, 1]).random(n_groups) < args.held_out)[group]
     mean = y.mean(axis=1)
@@ -301,6 +306,7 @@ def main(argv: list[str] | None = None) -> int:
         intercept = float((mean[~test] - x[~test] @ coef).mean())
     else:
         coef, intercept = fit(x[~test], mean[~test])
+    coef[dropped] = 0.0
     pred = x[test] @ coef + intercept
     err = pred - mean[test]
     # the error of a board's mean return as an estimate of its expectation
@@ -343,12 +349,18 @@ def main(argv: list[str] | None = None) -> int:
                                            for k, v in zip(FEATURES, coef, strict=True)},
         "intercept": round(intercept, 1)})
     opt = {"method": "benchmarks/fitted_value.py: least squares of rollout returns on the "
-                     "evaluation's terms", "config": vars(args)}
+                     "evaluation's terms", "config": dict(vars(args))}
     if args.load:
         # a refit reads only these; the rollouts' own options are theirs, below
         opt["config"] = {k: v for k, v in vars(args).items()
                          if k in ("weights", "fit", "death", "held_out", "points_weight",
                                   "load", "out")}
+    if not args.drop:
+        # no term dropped: the config as it was before --drop, so the files written then
+        # are rewritten byte for byte
+        opt["config"].pop("drop", None)
+    elif args.load:
+        opt["config"]["drop"] = args.drop
     if args.load:
         opt["rollouts"] = {"config": meta.get("config"),
                            "sha256": hashlib.sha256(Path(args.load).read_bytes()).hexdigest()}

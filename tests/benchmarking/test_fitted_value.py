@@ -176,3 +176,42 @@ def test_a_refit_reprices_the_deaths(fv, tmp_path, capsys):
                  "--out", str(tmp_path / "o.json")])
         report = json.loads(capsys.readouterr().out)
         assert report["mean return"] == round(mean, 1) and report["death"] == death
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")  # nothing held out: empty means
+def test_a_dropped_term_is_left_out_of_the_fit(fv, tmp_path, capsys):
+    # returns that depend on misfits too: without it, the fit is the least squares on the
+    # other terms (compared by its values, which collinear terms leave unique), and the
+    # written evaluation gives misfits weight 0
+    rows = some_boards(160, seed=3)
+    x = fv.features(rows, 9)
+    rng = np.random.default_rng(2)
+    y = (x @ rng.normal(size=x.shape[1]))[:, None] + rng.normal(size=(rows.shape[0], 2))
+    meta = {"runs": ["r"], "rollout seconds": 1.0, "siblings": 0, "boards": 160,
+            "death": 4000.0, "seed": 0}
+    np.savez_compressed(tmp_path / "d.npz", rows=rows, group=np.arange(160), y=y,
+                        terms=np.zeros((160, 4)), meta=json.dumps(meta))
+
+    def written(name, *drop):
+        fv.main(["--load", str(tmp_path / "d.npz"), "--held-out", "0", "--out",
+                 str(tmp_path / name), *(a for t in drop for a in ("--drop", t))])
+        capsys.readouterr()
+        return json.loads((tmp_path / name).read_text())
+
+    out = written("o.json", "misfits")
+    ev = out["evaluation"]
+    w = np.array([ev["weights"][k] for k in fv.BOARD_TERMS]
+                 + [ev["surface_weights"][k] for k in X.SURFACE_TERMS])
+    assert ev["surface_weights"]["misfits"] == 0.0
+    assert out["optimisation"]["config"]["drop"] == ["misfits"]
+    keep = [i for i, k in enumerate(fv.FEATURES) if k != "misfits"]
+    coef, _ = fv.fit(x[:, keep], y.mean(axis=1))
+    assert within_mean(x @ w) == pytest.approx(within_mean(x[:, keep] @ coef), abs=1e-6)
+    # no term dropped: misfits is weighted, and the config reads as before --drop existed
+    out = written("p.json")
+    assert out["evaluation"]["surface_weights"]["misfits"] != 0.0
+    assert "drop" not in out["optimisation"]["config"]
+
+
+def within_mean(v: np.ndarray) -> np.ndarray:
+    return v - v.mean()
