@@ -191,8 +191,9 @@ band-weights: install
 
 # `make fitted-weights` fits the value of docs/horizon.md section 15 on rollouts of the
 # `surface` teacher (about 30 min of rollouts on 2 workers) and rewrites
-# tetris_fitted_weights.json (`--tetris-weights fitted`). Its boards come from FIT_RUNS in
-# FIT_DB: the H = 4 search planner's runs of seeds 1-3 there (`make row-search-h4
+# tetris_fitted_weights.json (`--tetris-weights fitted`) and, refitted without the column
+# heights' terms, tetris_fitted_fast_weights.json (`fitted-fast`, section 16). Its boards
+# come from FIT_RUNS in FIT_DB: the H = 4 search planner's runs of seeds 1-3 there (`make row-search-h4
 # DB=data/horizon.db SCORE_EPISODES=20 WORKERS=2 SEED=S` plays one; pass their ids or labels).
 FIT_DB   ?= data/horizon.db
 FIT_RUNS ?= eval-20261224T001531-4a09c3 eval-20261224T002210-1e9f0d eval-20261224T004423-5f9165
@@ -202,6 +203,9 @@ fitted-weights: install
 		--save data/fitted_value_rollouts.npz --out data/fitted_value_d4000.json
 	$(BIN)/python benchmarks/fitted_value.py --load data/fitted_value_rollouts.npz --death 0 \
 		--out difftetris_cli/game/tetris_fitted_weights.json
+	$(BIN)/python benchmarks/fitted_value.py --load data/fitted_value_rollouts.npz --death 0 \
+		--drop misfits --drop bumpiness --drop height_excess_sq \
+		--out difftetris_cli/game/tetris_fitted_fast_weights.json
 
 data-tetris: $(DATA_TETRIS)
 $(DATA_TETRIS): $(TETRIS_WEIGHTS) | $(VENV)/.installed

@@ -56,8 +56,8 @@ def bench_cmd(
                               "shipped one)."),
     tetris_weights: str = typer.Option(_B.tetris_weights, help="--rerank score only: "
                                        "another tetris evaluation, a shipped name (surface, "
-                                       "surface-tall, band, fitted) or a weights file (eval "
-                                       "--help)."),
+                                       "surface-tall, band, fitted, fitted-fast) or a weights "
+                                       "file (eval --help)."),
     precision: str = typer.Option(_B.precision, help=f"The plan model's "
                                   f"denoiser arithmetic ({', '.join(PRECISIONS)}): fp32 "
                                   "(the reference, "

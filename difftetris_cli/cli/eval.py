@@ -65,10 +65,12 @@ def eval_cmd(
                                  "v2) or a path (default: the shipped default)."),
     dqn: str = typer.Option(_E.dqn, help="Critic checkpoint: a path (default: the shipped one)."),
     tetris_weights: str = typer.Option(_E.tetris_weights, help="Another tetris evaluation "
-                                       "for --expert-eval tetris and --rerank score: surface "
-                                       "(shipped: ready rows paid, holes dearer, survival "
-                                       "from 13 rows) or a weights file like the shipped "
-                                       "tetris_weights.json (default: that file)."),
+                                       "for --expert-eval tetris and --rerank score: a "
+                                       "shipped name (surface: ready rows paid, holes "
+                                       "dearer, survival from 13 rows; surface-tall, band, "
+                                       "fitted, fitted-fast: docs/teacher.md) or a weights "
+                                       "file like the shipped tetris_weights.json (default: "
+                                       "that file)."),
     value: str = typer.Option(_E.value, help="causal (v2) only, --rerank value: the learned "
                               "value of the future, a shipped name (value) or a checkpoint "
                               "of `difftetris train-value` (default: the shipped one)."),

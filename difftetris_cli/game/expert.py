@@ -279,7 +279,8 @@ def parse_tetris_weights(text: str) -> TetrisParams:
 SHIPPED_TETRIS_WEIGHTS = {"surface": "tetris_surface_weights.json",
                           "surface-tall": "tetris_surface_tall_weights.json",
                           "band": "tetris_band_weights.json",
-                          "fitted": "tetris_fitted_weights.json"}
+                          "fitted": "tetris_fitted_weights.json",
+                          "fitted-fast": "tetris_fitted_fast_weights.json"}
 """Other evaluations shipped beside tetris_weights.json, by the name ``--tetris-weights``
 takes: ``surface`` is the shipped weights with the surface terms' ready rows paid, holes
 costing more and the survival mode from 13 rows (docs/horizon.md section 9);
@@ -288,7 +289,11 @@ costing more and the survival mode from 13 rows (docs/horizon.md section 9);
 the cap (``benchmarks/tune_teacher.py --band``) at 12 and 13 rows, El-Tetris from 14
 (docs/horizon.md section 13); ``fitted`` is a value in points fitted on rollouts of the
 ``surface`` teacher (``benchmarks/fitted_value.py``: the plan's points plus the fitted board
-terms, no per-placement terms, ``surface``'s survival mode; docs/horizon.md section 15)."""
+terms, no per-placement terms, ``surface``'s survival mode; docs/horizon.md section 15);
+``fitted-fast`` is the same fit on the same rollouts without the three terms of the column
+heights (misfits, bumpiness, height excess: ``fitted_value.py --drop``), so the search
+counts its children from their plan's figures and decides at ``surface``'s cost
+(docs/horizon.md section 16)."""
 
 
 def tetris_weights_file(name_or_path: str) -> str:

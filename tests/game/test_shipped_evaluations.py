@@ -86,3 +86,27 @@ def test_fitted_is_points_plus_the_fitted_board_terms():
     assert (fitted.high_stack, fitted.expectimax_plans, fitted.death) == (
         surface.high_stack, surface.expectimax_plans, surface.death)
     assert fit["fit"] == "value" and fit["death"] == 0.0
+
+
+def test_fitted_fast_is_the_fit_without_the_column_heights_terms():
+    # the same rollouts as fitted, refitted with misfits, bumpiness and the height excess
+    # left out: their weights are zero, so the search counts its children from their plan
+    fitted = json.loads(resources.files(X.__package__).joinpath(
+        X.SHIPPED_TETRIS_WEIGHTS["fitted"]).read_text())["optimisation"]
+    doc = json.loads(resources.files(X.__package__).joinpath(
+        X.SHIPPED_TETRIS_WEIGHTS["fitted-fast"]).read_text())
+    fast = X.use_tetris_weights("fitted-fast")
+    opt = doc["optimisation"]
+    dropped = ("misfits", "bumpiness", "height_excess_sq")
+    assert opt["config"]["drop"] == list(dropped)
+    assert opt["rollouts"] == fitted["rollouts"]
+    surface = dict(zip(X.SURFACE_TERMS, fast.surface, strict=True))
+    assert all(surface[k] == 0.0 for k in dropped)
+    coef = opt["fit"]["coefficients (points per unit)"]
+    w = dict(zip(X.TETRIS_TERMS, fast.weights, strict=True))
+    for k in ("row_transitions", "col_transitions", "holes", "wells", "well_cells",
+              "max_height"):
+        assert w[k] == pytest.approx(coef[k], abs=5e-4)
+    for k in ("well_garbage", "ready_deficit", "ready_rows"):
+        assert surface[k] == pytest.approx(coef[k], abs=5e-4)
+    assert w["points"] == 1.0 and opt["fit"]["death"] == 0.0
