@@ -369,6 +369,17 @@ row-surface-rollout-h4: install
 row-search-h4: install
 	$(ROW_SCORE) --denoiser tetris --K 64 --H 4 --rerank score --tail search \
 		--tetris-weights surface --label "Search (H=4), surface"
+# the value fitted in points without the column heights' terms (docs/horizon.md §16): the
+# strongest configuration at the search's cost
+row-search-h4-fitted-fast: install
+	$(ROW_SCORE) --denoiser tetris --K 64 --H 4 --rerank score --tail search \
+		--tetris-weights fitted-fast --label "Search (H=4), fitted-fast"
+row-search-h2-fitted-fast: install
+	$(ROW_SCORE) --denoiser tetris --K 64 --H 2 --rerank score --tail search \
+		--tetris-weights fitted-fast --label "Search (H=2), fitted-fast"
+row-fitted-fast-teacher: install
+	$(ROW_SCORE) --planner expert --expert-eval tetris --tetris-weights fitted-fast \
+		--label "Teacher (fitted-fast)"
 row-search-h2: install
 	$(ROW_SCORE) --denoiser tetris --K 64 --H 2 --rerank score --tail search \
 		--tetris-weights surface --label "Search (H=2), surface"
@@ -387,7 +398,8 @@ row-search-h8-m4: install
 ROWS_VALUE := row-value-h1 row-value-h2 row-value-h4 row-value-h8 row-value-h4-tail \
 	row-value-h8-tail row-value-h4-m4 row-value-h4-tail-m4 row-score-h1 row-score-h4-expectimax \
 	row-rollout-h4 row-rollout-h8 row-rollout-h16-m4 row-surface-teacher row-surface-h2 \
-	row-surface-rollout-h4 row-search-h2 row-search-h4 row-search-h5 row-search-h8 row-search-h8-m4
+	row-surface-rollout-h4 row-search-h2 row-search-h4 row-search-h5 row-search-h8 row-search-h8-m4 \
+	row-search-h4-fitted-fast row-search-h2-fitted-fast row-fitted-fast-teacher
 
 .PHONY: value-data value improve table-value $(ROWS_VALUE)
 table-value: $(ROWS_VALUE) row-score-teacher row-score-h2-expectimax row-score-eltetris
