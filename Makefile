@@ -204,8 +204,20 @@ fitted-weights: install
 	$(BIN)/python benchmarks/fitted_value.py --load data/fitted_value_rollouts.npz --death 0 \
 		--out difftetris_cli/game/tetris_fitted_weights.json
 	$(BIN)/python benchmarks/fitted_value.py --load data/fitted_value_rollouts.npz --death 0 \
-		--drop misfits --drop bumpiness --drop height_excess_sq \
-		--out difftetris_cli/game/tetris_fitted_fast_weights.json
+		$(FIT_DROP) --out difftetris_cli/game/tetris_fitted_fast_weights.json
+
+# `make fitted-round2` is the second round of docs/horizon.md section 16: rollouts of the
+# `fitted-fast` teacher (about 22 min on 2 workers) from the `fitted-fast` H = 4 planner's
+# runs of seeds 1-3 (FIT2_RUNS in FIT_DB), refitted without the column heights' terms into
+# data/fitted_r2.json (not shipped: it does not pay)
+FIT2_RUNS ?= eval-20261224T080833-b2252b eval-20261224T081151-464c2b eval-20261224T081454-f07a09
+FIT_DROP  := --drop misfits --drop bumpiness --drop height_excess_sq
+fitted-round2: install
+	$(BIN)/python benchmarks/fitted_value.py --db $(FIT_DB) $(foreach r,$(FIT2_RUNS),--label $(r)) \
+		--weights fitted-fast --boards 2000 --siblings 4 --futures 4 --length 100 --workers 2 \
+		$(FIT_DROP) --save data/fitted_r2_rollouts.npz --out data/fitted_r2_d4000.json
+	$(BIN)/python benchmarks/fitted_value.py --load data/fitted_r2_rollouts.npz --death 0 \
+		--weights fitted-fast $(FIT_DROP) --out data/fitted_r2.json
 
 data-tetris: $(DATA_TETRIS)
 $(DATA_TETRIS): $(TETRIS_WEIGHTS) | $(VENV)/.installed
@@ -279,7 +291,7 @@ row-score-v2-h2: install
 row-score-v2-h8: install
 	$(ROW_SCORE) --denoiser v2 --K 64 --H 8 --rerank eltetris --label "v2 (El-Tetris rerank, H=8)"
 
-.PHONY: teacher-weights band-weights fitted-weights data-tetris denoiser-tetris dqn-points table-score $(ROWS_SCORE)
+.PHONY: teacher-weights band-weights fitted-weights fitted-round2 data-tetris denoiser-tetris dqn-points table-score $(ROWS_SCORE)
 table-score: $(ROWS_SCORE)
 	$(DT) report --db $(DB) --format markdown --all
 
