@@ -348,19 +348,16 @@ def main(argv: list[str] | None = None) -> int:
         "coefficients (points per unit)": {k: round(float(v), 3)
                                            for k, v in zip(FEATURES, coef, strict=True)},
         "intercept": round(intercept, 1)})
-    opt = {"method": "benchmarks/fitted_value.py: least squares of rollout returns on the "
-                     "evaluation's terms", "config": dict(vars(args))}
+    # no term dropped: the config as it was before --drop, so the files written then are
+    # rewritten byte for byte (a refit's --drop comes last)
+    config = {k: v for k, v in vars(args).items() if k != "drop" or args.drop}
     if args.load:
         # a refit reads only these; the rollouts' own options are theirs, below
-        opt["config"] = {k: v for k, v in vars(args).items()
-                         if k in ("weights", "fit", "death", "held_out", "points_weight",
-                                  "load", "out")}
-    if not args.drop:
-        # no term dropped: the config as it was before --drop, so the files written then
-        # are rewritten byte for byte
-        opt["config"].pop("drop", None)
-    elif args.load:
-        opt["config"]["drop"] = args.drop
+        config = {k: config[k] for k in ("weights", "fit", "death", "held_out",
+                                          "points_weight", "load", "out", "drop")
+                  if k in config}
+    opt = {"method": "benchmarks/fitted_value.py: least squares of rollout returns on the "
+                     "evaluation's terms", "config": config}
     if args.load:
         opt["rollouts"] = {"config": meta.get("config"),
                            "sha256": hashlib.sha256(Path(args.load).read_bytes()).hexdigest()}

@@ -206,12 +206,9 @@ def test_a_dropped_term_is_left_out_of_the_fit(fv, tmp_path, capsys):
     assert out["optimisation"]["config"]["drop"] == ["misfits"]
     keep = [i for i, k in enumerate(fv.FEATURES) if k != "misfits"]
     coef, _ = fv.fit(x[:, keep], y.mean(axis=1))
-    assert within_mean(x @ w) == pytest.approx(within_mean(x[:, keep] @ coef), abs=1e-6)
+    one = np.zeros(rows.shape[0])  # one group: values compared about their mean
+    assert fv.within(one, x @ w) == pytest.approx(fv.within(one, x[:, keep] @ coef), abs=1e-6)
     # no term dropped: misfits is weighted, and the config reads as before --drop existed
     out = written("p.json")
     assert out["evaluation"]["surface_weights"]["misfits"] != 0.0
     assert "drop" not in out["optimisation"]["config"]
-
-
-def within_mean(v: np.ndarray) -> np.ndarray:
-    return v - v.mean()

@@ -69,23 +69,28 @@ def test_band_file_is_the_tuners_final_mean():
     assert "--band" in opt["command"] and "--choose mean" in opt["command"]
 
 
-def test_fitted_is_points_plus_the_fitted_board_terms():
-    surface = X.use_tetris_weights("surface")
-    fitted = X.use_tetris_weights("fitted")
-    text = resources.files(X.__package__).joinpath(X.SHIPPED_TETRIS_WEIGHTS["fitted"])
-    fit = json.loads(text.read_text())["optimisation"]["fit"]
+def _assert_points_plus_its_fit(params, fit):
+    """``params`` is the plan's points at 1, no other per-placement term, and every board
+    term at the coefficient ``fit`` reports (rounded to 3 places there)."""
     coef = fit["coefficients (points per unit)"]
-    w = dict(zip(X.TETRIS_TERMS, fitted.weights, strict=True))
+    w = dict(zip(X.TETRIS_TERMS, params.weights, strict=True))
     assert w["points"] == 1.0
     assert all(w[k] == 0.0 for k in ("landing_height", "eroded_cells", "small_clear"))
     for k in ("row_transitions", "col_transitions", "holes", "wells", "well_cells",
               "max_height"):
         assert w[k] == pytest.approx(coef[k], abs=5e-4)
-    for k, v in zip(X.SURFACE_TERMS, fitted.surface, strict=True):
+    for k, v in zip(X.SURFACE_TERMS, params.surface, strict=True):
         assert v == pytest.approx(coef[k], abs=5e-4)
+    assert fit["fit"] == "value" and fit["death"] == 0.0
+
+
+def test_fitted_is_points_plus_the_fitted_board_terms():
+    surface = X.use_tetris_weights("surface")
+    fitted = X.use_tetris_weights("fitted")
+    text = resources.files(X.__package__).joinpath(X.SHIPPED_TETRIS_WEIGHTS["fitted"])
+    _assert_points_plus_its_fit(fitted, json.loads(text.read_text())["optimisation"]["fit"])
     assert (fitted.high_stack, fitted.expectimax_plans, fitted.death) == (
         surface.high_stack, surface.expectimax_plans, surface.death)
-    assert fit["fit"] == "value" and fit["death"] == 0.0
 
 
 def test_fitted_fast_is_the_fit_without_the_column_heights_terms():
@@ -102,11 +107,4 @@ def test_fitted_fast_is_the_fit_without_the_column_heights_terms():
     assert opt["rollouts"] == fitted["rollouts"]
     surface = dict(zip(X.SURFACE_TERMS, fast.surface, strict=True))
     assert all(surface[k] == 0.0 for k in dropped)
-    coef = opt["fit"]["coefficients (points per unit)"]
-    w = dict(zip(X.TETRIS_TERMS, fast.weights, strict=True))
-    for k in ("row_transitions", "col_transitions", "holes", "wells", "well_cells",
-              "max_height"):
-        assert w[k] == pytest.approx(coef[k], abs=5e-4)
-    for k in ("well_garbage", "ready_deficit", "ready_rows"):
-        assert surface[k] == pytest.approx(coef[k], abs=5e-4)
-    assert w["points"] == 1.0 and opt["fit"]["death"] == 0.0
+    _assert_points_plus_its_fit(fast, opt["fit"])
