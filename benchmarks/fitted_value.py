@@ -136,6 +136,27 @@ def returns(params: TetrisParams, rows: np.ndarray, n_futures: int, length: int,
     return (points - death * ~alive).reshape(b_n, n_futures).astype(np.float64)
 
 
+def load_rollouts(path: str, death: float
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
+    """What ``--save`` wrote: ``(rows, group, y (S, F), terms, meta)``, the returns re-priced
+    at ``death`` points a game that ended within the window (``meta["death"]`` then says
+    ``death``)."""
+    data = dict(np.load(path, allow_pickle=False))
+    meta = json.loads(str(data.pop("meta")))
+    y = data["y"]
+    if death != meta["death"]:
+        # a game that ended scored far below any points made
+        y = y + (meta["death"] - death) * (y < -meta["death"] / 2)
+        meta["death"] = death
+    return data["rows"], data["group"], y, data["terms"], meta
+
+
+def held_out_groups(seed: int, n_groups: int, share: float) -> np.ndarray:
+    """``(n_groups,)`` bool: the groups held out of the fit, drawn from ``(seed, 1)`` alone so
+    a refit from saved rollouts holds out the same ones."""
+    return np.random.default_rng([seed, 1]).random(n_groups) < share
+
+
 def _worker(a):
     params, rows, f, length, ex, death, seed, keys = a
     return returns(params, rows, f, length, ex, death, seed, keys)
@@ -241,16 +262,10 @@ def main(argv: list[str] | None = None) -> int:
     base = parse_tetris_weights(Path(tetris_weights_file(args.weights)).read_text())
     rng = np.random.default_rng(args.seed)
     if args.load:
-        data = dict(np.load(args.load, allow_pickle=False))
-        meta = json.loads(str(data.pop("meta")))
-        rows, group, y, terms = data["rows"], data["group"], data["y"], data["terms"]
+        rows, group, y, terms, meta = load_rollouts(args.load, args.death)
         runs, seconds, sib = meta["runs"], meta["rollout seconds"], meta["siblings"]
         seed = meta["seed"]
         n_groups, futures_n, death = meta["boards"], y.shape[1], meta["death"]
-        if args.death != death:
-            # the returns re-priced: a game that ended scored far below any points made
-            y = y + (death - args.death) * (y < -death / 2)
-            death = args.death
     else:
         if not (args.db and args.label):
             ap.error("--db and --label are needed unless --load is given")
@@ -290,7 +305,7 @@ def main(argv: list[str] | None = None) -> int:
     dropped = [FEATURES.index(t) for t in args.drop]
     x[:, dropped] = 0  # a constant column: the fit gives it no weight (set to 0.0 below)
     # held out by group, drawn after the boards so a --load refit holds out the same ones
-    test = (np.random.default_rng([seed, 1]).random(n_groups) < args.held_out)[group]
+    test = held_out_groups(seed, n_groups, args.held_out)[group]
     mean = y.mean(axis=1)
     placement = None
     if sib:

@@ -11,9 +11,11 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from difftetris_cli.cli import main
+from difftetris_cli.game import engine as T
 from difftetris_cli.runs.registry import DECISION_COLUMNS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -46,6 +48,19 @@ def benchmark_script(name: str) -> Iterator:
         for entry in set(sys.path) - set(path):
             if Path(entry) == folder:
                 sys.path.remove(entry)
+
+
+def some_boards(n: int, seed: int = 0) -> np.ndarray:
+    """Boards of a game played by random feasible placements for a few dozen moves."""
+    rng = np.random.default_rng(seed)
+    out, rows = [], np.zeros((1, T.ROWS), np.int32)
+    while len(out) < n:
+        piece = int(rng.integers(T.N_PIECES))
+        acts = np.flatnonzero(T.valid_mask_rows(rows, np.array([piece]))[0])
+        after, _, over = T.place_rows(rows, np.array([piece]), rng.choice(acts, 1))
+        rows = np.zeros((1, T.ROWS), np.int32) if over[0] or len(out) % 40 == 39 else after
+        out.append(rows[0].copy())
+    return np.stack(out)
 
 
 def tiny_denoiser(path: Path, seed: int = 0, horizon: int = 4) -> Path:

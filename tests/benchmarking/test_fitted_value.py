@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import benchmark_script
+from helpers import benchmark_script, some_boards
 
 from difftetris_cli.game import engine as T
 from difftetris_cli.game import expert as X
@@ -35,19 +35,6 @@ def fv():
 @pytest.fixture(scope="module")
 def surface():
     yield X.parse_tetris_weights(Path(X.tetris_weights_file("surface")).read_text())
-
-
-def some_boards(n: int, seed: int = 0) -> np.ndarray:
-    """Boards of a game played by random feasible placements for a few dozen moves."""
-    rng = np.random.default_rng(seed)
-    out, rows = [], np.zeros((1, T.ROWS), np.int32)
-    while len(out) < n:
-        piece = int(rng.integers(T.N_PIECES))
-        acts = np.flatnonzero(T.valid_mask_rows(rows, np.array([piece]))[0])
-        after, _, over = T.place_rows(rows, np.array([piece]), rng.choice(acts, 1))
-        rows = np.zeros((1, T.ROWS), np.int32) if over[0] or len(out) % 40 == 39 else after
-        out.append(rows[0].copy())
-    return np.stack(out)
 
 
 def test_the_evaluation_is_points_plus_the_fitted_value(fv, surface):
