@@ -19,8 +19,9 @@ This script reads such a file and reports, on the held-out groups (the same ones
   pairwise products; ``by-stack``: the terms and the terms times the stack height), the
   held-out within-group RMSE and the part of it above the noise floor (the signal the
   value misses, ``sqrt(RMSE^2 - noise^2)``, 0 where the RMSE is at the floor);
-* each value's choice gain, honestly measured: the sibling it ranks first is scored on
-  the second half of the futures only, as is a chooser that knows the first half's mean
+* each value's choice gain, with its standard error over the groups, honestly measured:
+  the sibling it ranks first is scored on the second half of the futures only, as are
+  the rollouts' own teacher's evaluation and a chooser that knows the first half's mean
   (an estimate of what knowing the outcome is worth that is not flattered by noise).
 
     .venv/bin/python benchmarks/value_ceiling.py --load data/fitted_value_rollouts.npz \\
@@ -39,7 +40,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from fitted_value import (  # noqa: E402
     FEATURES,
-    choice_gain,
+    PLACEMENT_TERMS,
+    board_values,
     features,
     held_out_groups,
     load_rollouts,
@@ -47,6 +49,7 @@ from fitted_value import (  # noqa: E402
 )
 
 from difftetris_cli.game.expert import (  # noqa: E402
+    TETRIS_TERMS,
     parse_tetris_weights,
     stack_height,
     tetris_weights_file,
@@ -95,11 +98,24 @@ def within_fit(group: np.ndarray, x: np.ndarray, y: np.ndarray, ridge: float) ->
     return coef
 
 
-def second_half_gain(group: np.ndarray, score: np.ndarray, real: np.ndarray) -> float:
+def second_half_gain(group: np.ndarray, score: np.ndarray, real: np.ndarray
+                     ) -> tuple[float, float]:
     """The choice gain of ranking by ``score``, realised on the second half of the futures
-    (``real (S, F)``, F >= 2) alone."""
-    half = real.shape[1] // 2
-    return choice_gain(group, score, real[:, half:].mean(axis=1))
+    (``real (S, F)``, F >= 2) alone, and its standard error over the groups:
+    ``(gain, se)``."""
+    realised = real[:, real.shape[1] // 2:].mean(axis=1)
+    dev = within(group, realised)
+    order = np.lexsort((-score, group))  # fitted_value.choice_gain's ranking and ties
+    g = group[order]
+    first = dev[order[np.r_[True, g[1:] != g[:-1]]]]
+    return float(first.mean()), float(first.std(ddof=1) / np.sqrt(first.size))
+
+
+def gain(group: np.ndarray, score: np.ndarray, real: np.ndarray) -> str:
+    """``second_half_gain`` as the report writes it: ``"14.68 +- 1.52"`` (gain, standard
+    error)."""
+    mean, se = second_half_gain(group, score, real)
+    return f"{mean:.2f} +- {se:.2f}"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -118,7 +134,8 @@ def main(argv: list[str] | None = None) -> int:
     if not meta["siblings"] or y.shape[1] < 2:
         ap.error(f"{args.load} holds no sibling rollouts with two or more futures")
     weights = (meta.get("config") or {}).get("weights") or "surface"
-    well = parse_tetris_weights(Path(tetris_weights_file(weights)).read_text()).well_column
+    base = parse_tetris_weights(Path(tetris_weights_file(weights)).read_text())
+    well = base.well_column
     keep = [k for k, t in enumerate(FEATURES) if t not in args.drop]
     x = features(rows, well)[:, keep]
     stack = stack_height(rows, well).astype(np.float64)
@@ -127,15 +144,19 @@ def main(argv: list[str] | None = None) -> int:
     g = group[test]
     # the value explains the return after the placement (its points are known exactly)
     floor = noise_floor(g, y[test])
+    # the rollouts' own teacher's evaluation as a chooser (in its own units)
+    bw = dict(zip(TETRIS_TERMS, base.weights, strict=True))
+    theirs = terms @ np.array([bw[k] for k in PLACEMENT_TERMS]) + board_values(base, rows)
     report = {"rollouts": args.load, "siblings": int(rows.shape[0]),
               "held-out siblings": int(test.sum()), "futures": int(y.shape[1]),
               "death": args.death, "terms": [FEATURES[k] for k in keep],
               "within-group spread of the futures' mean": round(floor["spread"], 1),
               "its noise (futures' spread / sqrt(F))": round(floor["noise"], 1),
               "signal (what any value of the board could explain)": round(floor["signal"], 1),
-              "points won, second half, choosing by the first half's mean": round(
-                  second_half_gain(g, real[test, : y.shape[1] // 2].mean(axis=1),
-                                   real[test]), 2),
+              "points won, second half, choosing by the first half's mean": gain(
+                  g, real[test, : y.shape[1] // 2].mean(axis=1), real[test]),
+              f"points won, second half, choosing by the teacher's evaluation ({weights})":
+                  gain(g, theirs[test], real[test]),
               "values": {}}
     target = y.mean(axis=1)
     for kind in VALUES:
@@ -149,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
             "columns": int(cols.shape[1]),
             "held-out RMSE within groups": round(rmse, 1),
             "above the noise floor": round(max(rmse ** 2 - floor["noise"] ** 2, 0.0) ** 0.5, 1),
-            "points won, second half": round(second_half_gain(g, score, real[test]), 2)}
+            "points won, second half": gain(g, score, real[test])}
     print(json.dumps(report, indent=1))
     return 0
 

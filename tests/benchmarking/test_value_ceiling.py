@@ -50,12 +50,17 @@ def test_noise_alone_wins_nothing_on_the_other_half(vc):
     real = rng.normal(0, 30, (group.size, 4))  # no sibling is better than another
     first = real[:, :2].mean(axis=1)
     # scored on the futures it chose by, noise looks like a gain ...
-    assert vc.choice_gain(group, first, real.mean(axis=1)) > 10
-    # ... and on the others it is none
-    assert abs(vc.second_half_gain(group, first, real)) < 1.5
+    chosen_on = np.concatenate([real[:, :2], real[:, :2]], axis=1)  # its halves the same
+    assert vc.second_half_gain(group, first, chosen_on)[0] > 10
+    # ... and on the others it is none, within its standard error (30 * sqrt(3/8) / sqrt(3000))
+    gain, se = vc.second_half_gain(group, first, real)
+    assert se == pytest.approx(30 * (3 / 8) ** 0.5 / 3000 ** 0.5, rel=0.1)
+    assert abs(gain) < 4 * se
     # a real advantage is still seen there: 5 points over its group's mean of 1.25
     edge = np.tile([5.0, 0.0, 0.0, 0.0], 3000)
-    assert vc.second_half_gain(group, edge, real + edge[:, None]) == pytest.approx(3.75, abs=0.8)
+    gain, se = vc.second_half_gain(group, edge, real + edge[:, None])
+    assert gain == pytest.approx(3.75, abs=4 * se)
+    assert vc.gain(group, edge, real + edge[:, None]) == f"{gain:.2f} +- {se:.2f}"
 
 
 def test_the_within_fit_recovers_a_linear_value(vc):
@@ -105,8 +110,10 @@ def test_end_to_end_the_linear_value_sits_at_the_floor(vc, tmp_path, capsys):
     assert report["signal (what any value of the board could explain)"] > 10
     assert linear["above the noise floor"] < 0.3 * report[
         "signal (what any value of the board could explain)"]
-    assert linear["points won, second half"] > 5
+    won, se = (float(v) for v in linear["points won, second half"].split(" +- "))
+    assert won > 4 * se
     assert set(report["values"]) == set(vc.VALUES)
+    assert "points won, second half, choosing by the teacher's evaluation (surface)" in report
 
 
 def test_a_file_without_siblings_is_refused(vc, tmp_path, capsys):
