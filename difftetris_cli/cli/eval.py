@@ -83,7 +83,9 @@ def eval_cmd(
                                  "its one-token decode steps (causal); changes float results."),
     futures: int = typer.Option(_E.futures, help="causal (v2) only: imagined futures (the "
                                 "pieces after n) "
-                                "every candidate is scored under; its value is the mean."),
+                                "every candidate is scored under; its value is the mean. "
+                                "--tail search up to H = 5 uses none, but they are still "
+                                "drawn: there M only changes the planner's random stream."),
     gamma: float = typer.Option(_E.gamma, help="causal (v2) only, --rerank mpc: discount of "
                                 "the plan's "
                                 "rewards and of the critic's leaf value."),
