@@ -136,17 +136,22 @@ def returns(params: TetrisParams, rows: np.ndarray, n_futures: int, length: int,
     return (points - death * ~alive).reshape(b_n, n_futures).astype(np.float64)
 
 
-def load_rollouts(path: str, death: float
+def died(y: np.ndarray, death: float) -> np.ndarray:
+    """Where a return priced at ``death`` points a death is one whose game ended: far below
+    any points made (meaningless at ``death`` 0, where a death costs only the window)."""
+    return y < -death / 2
+
+
+def load_rollouts(path: str, death: float | None = None
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
-    """What ``--save`` wrote: ``(rows, group, y (S, F), terms, meta)``, the returns re-priced
-    at ``death`` points a game that ended within the window (``meta["death"]`` then says
-    ``death``)."""
+    """What ``--save`` wrote: ``(rows, group, y (S, F), terms, meta)``. With ``death`` the
+    returns are re-priced at that many points a game that ended within the window
+    (``meta["death"]`` then says ``death``); None keeps the saved pricing."""
     data = dict(np.load(path, allow_pickle=False))
     meta = json.loads(str(data.pop("meta")))
     y = data["y"]
-    if death != meta["death"]:
-        # a game that ended scored far below any points made
-        y = y + (meta["death"] - death) * (y < -meta["death"] / 2)
+    if death is not None and death != meta["death"]:
+        y = y + (meta["death"] - death) * died(y, meta["death"])
         meta["death"] = death
     return data["rows"], data["group"], y, data["terms"], meta
 
@@ -333,7 +338,7 @@ def main(argv: list[str] | None = None) -> int:
         "runs": runs, "boards": int(rows.shape[0]), "held out": int(test.sum()),
         "futures": futures_n, "death": death, "fit": args.fit if sib else "value",
         "rollout seconds": round(seconds, 1), "mean return": round(float(mean.mean()), 1),
-        "deaths": round(float((y < -death / 2).mean()), 4),
+        "deaths": round(float(died(y, death).mean()), 4),
         "held-out RMSE against the futures' mean": round(rmse, 1),
         "the mean's own error (futures' spread / sqrt(F))": round(float(noise), 1),
         "held-out spread of the mean": round(spread, 1),

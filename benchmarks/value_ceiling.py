@@ -42,6 +42,7 @@ from fitted_value import (  # noqa: E402
     FEATURES,
     PLACEMENT_TERMS,
     board_values,
+    died,
     features,
     held_out_groups,
     load_rollouts,
@@ -130,9 +131,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ridge", type=float, default=1e-3,
                     help="the ridge of the richer values (linear: fitted_value.py's 1e-6)")
     args = ap.parse_args(argv)
-    rows, group, y, terms, meta = load_rollouts(args.load, args.death)
+    rows, group, y, terms, meta = load_rollouts(args.load)
     if not meta["siblings"] or y.shape[1] < 2:
         ap.error(f"{args.load} holds no sibling rollouts with two or more futures")
+    # the deaths counted at the saved pricing (at 0 they could not be told apart)
+    ended = died(y, meta["death"]) if meta["death"] > 0 else None
+    if ended is not None:
+        y = y + (meta["death"] - args.death) * ended
     weights = (meta.get("config") or {}).get("weights") or "surface"
     base = parse_tetris_weights(Path(tetris_weights_file(weights)).read_text())
     well = base.well_column
@@ -149,7 +154,10 @@ def main(argv: list[str] | None = None) -> int:
     theirs = terms @ np.array([bw[k] for k in PLACEMENT_TERMS]) + board_values(base, rows)
     report = {"rollouts": args.load, "siblings": int(rows.shape[0]),
               "held-out siblings": int(test.sum()), "futures": int(y.shape[1]),
-              "death": args.death, "terms": [FEATURES[k] for k in keep],
+              "death": args.death,
+              "futures that ended within the window": None if ended is None
+              else round(float(ended.mean()), 4),
+              "terms": [FEATURES[k] for k in keep],
               "within-group spread of the futures' mean": round(floor["spread"], 1),
               "its noise (futures' spread / sqrt(F))": round(floor["noise"], 1),
               "signal (what any value of the board could explain)": round(floor["signal"], 1),

@@ -7,7 +7,8 @@
 * the richer values' columns are the terms and their products (or the terms times the
   stack height);
 * end to end, on a file of boards whose return is a linear value plus noise, the linear
-  value sits at the noise floor and wins points; a file without siblings is refused.
+  value sits at the noise floor and wins points, and the futures that ended are counted
+  at the file's own pricing; a file without siblings is refused.
 """
 
 from __future__ import annotations
@@ -94,6 +95,7 @@ def rollouts_file(vc, path, siblings: int, seed: int = 3):
     x = vc.features(rows, 9)
     value = x @ rng.normal(0, 3, x.shape[1])
     y = value[:, None] + rng.normal(0, 20, (400, 4))
+    y[7, 2] -= 4000.0  # one future whose game ended, priced at the saved 4000
     terms = np.zeros((400, 4))
     meta = {"runs": [], "rollout seconds": 0.0, "siblings": siblings, "boards": 100,
             "death": 4000.0, "seed": 0, "config": {"weights": "surface"}}
@@ -113,6 +115,9 @@ def test_end_to_end_the_linear_value_sits_at_the_floor(vc, tmp_path, capsys):
     won, se = (float(v) for v in linear["points won, second half"].split(" +- "))
     assert won > 4 * se
     assert set(report["values"]) == set(vc.VALUES)
+    # counted at the saved pricing, though the report re-prices deaths at 0
+    assert report["death"] == 0.0
+    assert report["futures that ended within the window"] == round(1 / 1600, 4)
     assert "points won, second half, choosing by the teacher's evaluation (surface)" in report
 
 
