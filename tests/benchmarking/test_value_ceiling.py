@@ -95,7 +95,9 @@ def rollouts_file(vc, path, siblings: int, seed: int = 3):
     x = vc.features(rows, 9)
     value = x @ rng.normal(0, 3, x.shape[1])
     y = value[:, None] + rng.normal(0, 20, (400, 4))
-    y[7, 2] -= 4000.0  # one future whose game ended, priced at the saved 4000
+    # one future whose game ended, priced at the saved 4000, in a held-out group
+    g = int(np.flatnonzero(vc.held_out_groups(0, 100, 0.5))[0])
+    y[4 * g, 2] -= 4000.0
     terms = np.zeros((400, 4))
     meta = {"runs": [], "rollout seconds": 0.0, "siblings": siblings, "boards": 100,
             "death": 4000.0, "seed": 0, "config": {"weights": "surface"}}
@@ -115,8 +117,11 @@ def test_end_to_end_the_linear_value_sits_at_the_floor(vc, tmp_path, capsys):
     won, se = (float(v) for v in linear["points won, second half"].split(" +- "))
     assert won > 4 * se
     assert set(report["values"]) == set(vc.VALUES)
-    # counted at the saved pricing, though the report re-prices deaths at 0
+    # counted at the saved pricing, though the report re-prices deaths at 0: the ended
+    # future's return is then its points, and the noise the futures' own (20 a future)
     assert report["death"] == 0.0
+    assert report["its noise (futures' spread / sqrt(F))"] == pytest.approx(
+        20 * (0.75 / 4) ** 0.5, rel=0.15)
     assert report["futures that ended within the window"] == round(1 / 1600, 4)
     assert "points won, second half, choosing by the teacher's evaluation (surface)" in report
 
