@@ -128,6 +128,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--drop", action="append", default=[], choices=FEATURES,
                     help="a board term left out of every value (repeatable)")
     ap.add_argument("--held-out", type=float, default=0.2)
+    ap.add_argument("--weights", default=None,
+                    help="the rollouts' teacher's evaluation (a shipped name or a file; "
+                         "default: the one the rollouts' own config names)")
     ap.add_argument("--ridge", type=float, default=1e-3,
                     help="the ridge of the richer values (linear: fitted_value.py's 1e-6)")
     args = ap.parse_args(argv)
@@ -138,8 +141,11 @@ def main(argv: list[str] | None = None) -> int:
     ended = died(y, meta["death"]) if meta["death"] > 0 else None
     if ended is not None:
         y = y + (meta["death"] - args.death) * ended
-    weights = (meta.get("config") or {}).get("weights") or "surface"
-    base = parse_tetris_weights(Path(tetris_weights_file(weights)).read_text())
+    weights = args.weights or (meta.get("config") or {}).get("weights") or "surface"
+    path = Path(tetris_weights_file(weights))
+    if not path.is_file():
+        ap.error(f"the rollouts' teacher's evaluation {weights} is not here (pass --weights)")
+    base = parse_tetris_weights(path.read_text())
     well = base.well_column
     keep = [k for k, t in enumerate(FEATURES) if t not in args.drop]
     x = features(rows, well)[:, keep]

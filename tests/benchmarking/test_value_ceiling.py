@@ -132,3 +132,11 @@ def test_a_file_without_siblings_is_refused(vc, tmp_path, capsys):
         vc.main(["--load", str(path)])
     assert e.value.code == 2
     assert "no sibling rollouts" in capsys.readouterr().err
+
+
+def test_a_teacher_that_is_not_here_is_named(vc, tmp_path, capsys):
+    path = rollouts_file(vc, tmp_path / "sib.npz", siblings=4)
+    with pytest.raises(SystemExit) as e:
+        vc.main(["--load", str(path), "--weights", str(tmp_path / "gone.json")])
+    assert e.value.code == 2
+    assert "gone.json is not here (pass --weights)" in capsys.readouterr().err
