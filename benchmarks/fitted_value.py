@@ -137,8 +137,9 @@ def returns(params: TetrisParams, rows: np.ndarray, n_futures: int, length: int,
 
 
 def died(y: np.ndarray, death: float) -> np.ndarray:
-    """Where a return priced at ``death`` points a death is one whose game ended: far below
-    any points made (meaningless at ``death`` 0, where a death costs only the window)."""
+    """Which returns, priced at ``death`` points a death, are of games that ended within the
+    window: those far below any points made. At ``death`` 0 a death costs only the rest of
+    the window, and none can be told apart (all False)."""
     return y < -death / 2
 
 
