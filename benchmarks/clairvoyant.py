@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from difftetris_cli.analysis.compare import paired_stats, resolve_label
+from difftetris_cli.analysis.compare import paired_stats, resolve_run
 from difftetris_cli.analysis.statistics import bootstrap_ci
 from difftetris_cli.game import engine as T
 from difftetris_cli.game.expert import (
@@ -280,7 +280,7 @@ def main(argv: list[str] | None = None) -> int:
                 at, _, name = at.partition(":")
                 if not (label and at.isdigit()):
                     label, at, name = given, "", ""
-                run_id = resolve_label(registry, label)["run_id"]
+                run_id = resolve_run(registry, label)["run_id"]
                 against[label] = {r["episode"]: r["score"] for r in registry.db.query(
                     "SELECT episode, score FROM episodes WHERE run_id = ?", [run_id])}
                 if at:

@@ -44,7 +44,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from wasted_tetrises import WELL, holes, ready_rows  # noqa: E402
 
-from difftetris_cli.analysis.compare import resolve_label  # noqa: E402
+from difftetris_cli.analysis.compare import resolve_run  # noqa: E402
 from difftetris_cli.game import engine as T  # noqa: E402
 from difftetris_cli.game.expert import (  # noqa: E402
     TetrisParams,
@@ -199,7 +199,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     params = parse_tetris_weights(Path(tetris_weights_file(args.weights)).read_text())
     with Registry(args.db, create=False) as registry:
-        run_id = resolve_label(registry, args.label)["run_id"]
+        run_id = resolve_run(registry, args.label)["run_id"]
         d = load(registry, run_id)
     pool = select(d, args.cls, args.high_stack)
     rng = np.random.default_rng(args.seed)

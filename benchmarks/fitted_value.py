@@ -42,7 +42,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from decision_oracle import load, play_on, teacher_scores  # noqa: E402
 
-from difftetris_cli.analysis.compare import resolve_label  # noqa: E402
+from difftetris_cli.analysis.compare import resolve_run  # noqa: E402
 from difftetris_cli.game import engine as T  # noqa: E402
 from difftetris_cli.game import kernels as K  # noqa: E402
 from difftetris_cli.game.expert import (  # noqa: E402
@@ -278,7 +278,7 @@ def main(argv: list[str] | None = None) -> int:
         pools, runs = [], []
         with Registry(args.db, create=False) as registry:
             for label in args.label:
-                run_id = resolve_label(registry, label)["run_id"]
+                run_id = resolve_run(registry, label)["run_id"]
                 runs.append(run_id)
                 pools.append(load(registry, run_id)["boards"])
         pool = np.concatenate(pools)

@@ -1,5 +1,5 @@
 """Paired comparison pooled over seeds: each ``--pair "A|B"`` names two runs of one seed
-(labels in the registry, resolved as ``difftetris compare`` resolves them); their episodes
+(run ids, or labels resolved as ``difftetris compare`` resolves them); their episodes
 are paired by episode index, the pairs of every ``--pair`` are pooled, and
 ``analysis.compare.paired_stats`` gives the mean difference, its 95% paired bootstrap CI,
 the Wilcoxon p and the win shares, per pair and pooled.
@@ -14,15 +14,15 @@ from __future__ import annotations
 import argparse
 import json
 
-from difftetris_cli.analysis.compare import paired_stats, resolve_label
+from difftetris_cli.analysis.compare import paired_stats, resolve_run
 from difftetris_cli.analysis.table import episodes_frame
 from difftetris_cli.runs.registry import Registry
 
 
 def _episodes(registry: Registry, label: str) -> dict[int, tuple[float, bool]]:
-    """Episode index -> (score, ended before the cap) of the run ``compare`` takes for the
-    label (``resolve_label``)."""
-    eps = episodes_frame(registry, resolve_label(registry, label)["run_id"])
+    """Episode index -> (score, ended before the cap) of the run with that id, or the run
+    ``compare`` takes for the label (``resolve_run``)."""
+    eps = episodes_frame(registry, resolve_run(registry, label)["run_id"])
     return {int(e): (float(s), t != "max_steps")
             for e, s, t in zip(eps["episode"], eps["score"], eps["termination"], strict=True)}
 

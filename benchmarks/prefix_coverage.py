@@ -33,7 +33,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from decision_oracle import load  # noqa: E402
 
-from difftetris_cli.analysis.compare import resolve_label  # noqa: E402
+from difftetris_cli.analysis.compare import resolve_run  # noqa: E402
 from difftetris_cli.game import engine as T  # noqa: E402
 from difftetris_cli.game.expert import use_tetris_weights  # noqa: E402
 from difftetris_cli.game.score import expectimax_values  # noqa: E402
@@ -92,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--H must be 3 to {SEARCH_EXACT_H} (the exact search)")
     params = use_tetris_weights(args.tetris_weights)
     with Registry(args.db, create=False) as registry:
-        run_id = resolve_label(registry, args.label)["run_id"]
+        run_id = resolve_run(registry, args.label)["run_id"]
         d = load(registry, run_id)
     n = d["boards"].shape[0]
     pick = np.sort(np.random.default_rng(args.seed).choice(n, min(args.states, n),

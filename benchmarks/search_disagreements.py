@@ -21,7 +21,7 @@ import json
 import numpy as np
 from wasted_tetrises import WELL, holes, ready_rows
 
-from difftetris_cli.analysis.compare import resolve_label
+from difftetris_cli.analysis.compare import resolve_run
 from difftetris_cli.game import engine as T
 from difftetris_cli.game import expert as X
 from difftetris_cli.game.score import expectimax_values
@@ -79,7 +79,7 @@ def main() -> None:
     params = X.use_tetris_weights(X.tetris_weights_file(args.tetris_weights)
                                   if args.tetris_weights else None)
     with Registry(args.db, create=False) as registry:
-        run_id = resolve_label(registry, args.label)["run_id"]
+        run_id = resolve_run(registry, args.label)["run_id"]
         recs = list(registry.db.query(
             "SELECT board, piece, next_piece FROM decisions WHERE run_id = ? "
             "ORDER BY episode, step", [run_id]))

@@ -33,7 +33,7 @@ import json
 
 import numpy as np
 
-from difftetris_cli.analysis.compare import resolve_label
+from difftetris_cli.analysis.compare import resolve_run
 from difftetris_cli.game import engine as T
 from difftetris_cli.game.expert import stack_height, tetris_board_features
 from difftetris_cli.runs.registry import Registry
@@ -156,7 +156,7 @@ def main() -> None:
     args = ap.parse_args()
     with Registry(args.db, create=False) as registry:
         for label in args.label:
-            run_id = resolve_label(registry, label)["run_id"]
+            run_id = resolve_run(registry, label)["run_id"]
             print(json.dumps({"label": label, **wasted(registry, run_id, args.high_stack)}))
 
 

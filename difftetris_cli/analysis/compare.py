@@ -177,6 +177,16 @@ def resolve_label(registry: Registry, label: str) -> dict[str, Any]:
     return best
 
 
+def resolve_run(registry: Registry, name: str) -> dict[str, Any]:
+    """The eval run ``name`` stands for: the run with that id where there is one, else the
+    run ``resolve_label`` takes for it as a label (the benchmarks' ``--label``, which takes
+    either). UserError as ``resolve_label``'s when it is neither."""
+    run = registry.get_run(name)
+    if run is not None and run["command"] == "eval":
+        return run
+    return resolve_label(registry, name)
+
+
 def select_pair(registry: Registry, labels: Sequence[str] = (),
                 run_ids: Sequence[str] = ()) -> tuple[dict[str, Any], dict[str, Any]]:
     """The two eval runs (A, B) named by exactly two labels or exactly two run ids."""

@@ -20,6 +20,7 @@ from helpers import run_cli, snapshot
 from scipy import stats
 
 from difftetris_cli.analysis import compare as C
+from difftetris_cli.errors import UserError
 from difftetris_cli.runs.registry import Registry
 
 # label -> list of runs in start order; a run: (config seed or None, status,
@@ -231,6 +232,22 @@ def test_label_resolution(reg_db):
         assert C.resolve_label(reg, "gamma")["run_id"] == ids["gamma"][1]  # any status
         assert C.run_seed(reg, C.resolve_label(reg, "noseed")) == 0  # from episodes.seed
         assert C.run_seed(reg, C.resolve_label(reg, "other_seed")) == 1
+    finally:
+        reg.close()
+
+
+def test_a_run_is_named_by_its_id_or_its_label(reg_db):
+    db, ids = reg_db
+    reg = Registry(db, create=False)
+    try:
+        # an id names that run, even where its label would resolve to another
+        assert C.resolve_run(reg, ids["alpha"][0])["run_id"] == ids["alpha"][0]
+        assert C.resolve_label(reg, "alpha")["run_id"] == ids["alpha"][1]
+        assert C.resolve_run(reg, "alpha")["run_id"] == ids["alpha"][1]
+        with pytest.raises(UserError, match="no eval run labelled 'eval-nope'"):
+            C.resolve_run(reg, "eval-nope")
+        with pytest.raises(UserError, match="no eval run labelled"):  # not an eval run
+            C.resolve_run(reg, ids["trainer"][0])
     finally:
         reg.close()
 

@@ -127,7 +127,7 @@ def test_the_choice_gain(fv):
 
 def test_a_refit_from_saved_rollouts_is_the_same_fit(fv, tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(fv, "load", lambda registry, run_id: {"boards": some_boards(40)})
-    monkeypatch.setattr(fv, "resolve_label", lambda registry, label: {"run_id": label})
+    monkeypatch.setattr(fv, "resolve_run", lambda registry, label: {"run_id": label})
     monkeypatch.setattr(fv, "Registry", _NoRegistry)
     common = ["--siblings", "2", "--fit", "action", "--futures", "2", "--length", "5"]
     fv.main(["--db", "x", "--label", "r", "--boards", "12", "--save", str(tmp_path / "d.npz"),

@@ -105,7 +105,7 @@ def test_a_run_of_the_best_pairs_loses_nothing(pc, tmp_path, monkeypatch, capsys
     played = {"boards": rows[keep], "piece": piece[keep], "next_piece": nxt[keep],
               "action": best[keep]}
     monkeypatch.setattr(pc, "load", lambda registry, run_id: played)
-    monkeypatch.setattr(pc, "resolve_label", lambda registry, label: {"run_id": "r"})
+    monkeypatch.setattr(pc, "resolve_run", lambda registry, label: {"run_id": "r"})
     monkeypatch.setattr(pc, "Registry", _NoRegistry)
     assert pc.main(["--db", "x.db", "--label", "r", "--tetris-weights", "fitted-fast",
                     "--states", "50"]) == 0
