@@ -219,15 +219,21 @@ def within(group: np.ndarray, v: np.ndarray) -> np.ndarray:
     return v - (sums / counts.reshape((-1,) + (1,) * (v.ndim - 1)))[inv]
 
 
+def chosen_deviations(group: np.ndarray, value: np.ndarray, realised: np.ndarray
+                      ) -> np.ndarray:
+    """Per group, the realised return of the sibling ``value`` ranks first (ties to the
+    lower index) minus the group's mean realised return, ``(groups,)``."""
+    dev = within(group, realised)
+    order = np.lexsort((-value, group))  # by group, best value first, ties to the lower index
+    g = group[order]
+    return dev[order[np.r_[True, g[1:] != g[:-1]]]]
+
+
 def choice_gain(group: np.ndarray, value: np.ndarray, realised: np.ndarray) -> float:
     """Mean over groups of the realised return of the sibling ``value`` ranks first, minus
     the group's mean realised return: the points a chooser by ``value`` wins over a random
     sibling."""
-    dev = within(group, realised)
-    order = np.lexsort((-value, group))  # by group, best value first, ties to the lower index
-    g = group[order]
-    first = order[np.r_[True, g[1:] != g[:-1]]]
-    return float(dev[first].mean())
+    return float(chosen_deviations(group, value, realised).mean())
 
 
 def main(argv: list[str] | None = None) -> int:

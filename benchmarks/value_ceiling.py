@@ -42,6 +42,7 @@ from fitted_value import (  # noqa: E402
     FEATURES,
     PLACEMENT_TERMS,
     board_values,
+    chosen_deviations,
     died,
     features,
     held_out_groups,
@@ -104,11 +105,7 @@ def second_half_gain(group: np.ndarray, score: np.ndarray, real: np.ndarray
     """The choice gain of ranking by ``score``, realised on the second half of the futures
     (``real (S, F)``, F >= 2) alone, and its standard error over the groups:
     ``(gain, se)``."""
-    realised = real[:, real.shape[1] // 2:].mean(axis=1)
-    dev = within(group, realised)
-    order = np.lexsort((-score, group))  # fitted_value.choice_gain's ranking and ties
-    g = group[order]
-    first = dev[order[np.r_[True, g[1:] != g[:-1]]]]
+    first = chosen_deviations(group, score, real[:, real.shape[1] // 2:].mean(axis=1))
     return float(first.mean()), float(first.std(ddof=1) / np.sqrt(first.size))
 
 

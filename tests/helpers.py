@@ -63,6 +63,20 @@ def some_boards(n: int, seed: int = 0) -> np.ndarray:
     return np.stack(out)
 
 
+class NoRegistry:
+    """Stands in for ``Registry`` where a test hands a script its runs' records itself: it
+    opens and closes nothing."""
+
+    def __init__(self, *a, **k):
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *a):
+        return False
+
+
 def tiny_denoiser(path: Path, seed: int = 0, horizon: int = 4) -> Path:
     """An untrained PlanDenoiser checkpoint (~40k parameters), deterministic in ``seed``."""
     from difftetris_cli.planning.maskgit.model import DenoiserConfig, PlanDenoiser, save_denoiser

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from helpers import benchmark_script, some_boards
+from helpers import NoRegistry, benchmark_script, some_boards
 
 from difftetris_cli.game import engine as T
 from difftetris_cli.game import expert as X
@@ -128,7 +128,7 @@ def test_the_choice_gain(fv):
 def test_a_refit_from_saved_rollouts_is_the_same_fit(fv, tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(fv, "load", lambda registry, run_id: {"boards": some_boards(40)})
     monkeypatch.setattr(fv, "resolve_run", lambda registry, label: {"run_id": label})
-    monkeypatch.setattr(fv, "Registry", _NoRegistry)
+    monkeypatch.setattr(fv, "Registry", NoRegistry)
     common = ["--siblings", "2", "--fit", "action", "--futures", "2", "--length", "5"]
     fv.main(["--db", "x", "--label", "r", "--boards", "12", "--save", str(tmp_path / "d.npz"),
              "--out", str(tmp_path / "a.json"), *common])
@@ -137,17 +137,6 @@ def test_a_refit_from_saved_rollouts_is_the_same_fit(fv, tmp_path, monkeypatch, 
     assert a["evaluation"] == b["evaluation"]
     assert a["optimisation"]["fit"] == b["optimisation"]["fit"]
     X.parse_tetris_weights((tmp_path / "a.json").read_text())  # a weights file eval reads
-
-
-class _NoRegistry:
-    def __init__(self, *a, **k):
-        pass
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *a):
-        return False
 
 
 def test_a_refit_reprices_the_deaths(fv, tmp_path, capsys):

@@ -14,7 +14,7 @@ import json
 
 import numpy as np
 import pytest
-from helpers import benchmark_script, some_boards
+from helpers import NoRegistry, benchmark_script, some_boards
 
 from difftetris_cli.game import engine as T
 from difftetris_cli.game.expert import use_tetris_weights
@@ -106,21 +106,10 @@ def test_a_run_of_the_best_pairs_loses_nothing(pc, tmp_path, monkeypatch, capsys
               "action": best[keep]}
     monkeypatch.setattr(pc, "load", lambda registry, run_id: played)
     monkeypatch.setattr(pc, "resolve_run", lambda registry, label: {"run_id": "r"})
-    monkeypatch.setattr(pc, "Registry", _NoRegistry)
+    monkeypatch.setattr(pc, "Registry", NoRegistry)
     assert pc.main(["--db", "x.db", "--label", "r", "--tetris-weights", "fitted-fast",
                     "--states", "50"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["decisions"] == int(keep.sum())
     assert report["best first placement the one played"] == 1.0
     assert report["value lost, mean"] == 0.0
-
-
-class _NoRegistry:
-    def __init__(self, *a, **k):
-        pass
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *a):
-        return False
