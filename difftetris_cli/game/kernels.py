@@ -55,7 +55,17 @@ ROW_TRANSITIONS = np.array(
 """Filled/empty changes along a row with both walls counted as filled."""
 
 
-@njit(cache=True, nogil=True)
+_leaf = njit(cache=True, nogil=True, _nrt=False)
+"""The decorator of the helpers that read and write arrays they are given and allocate none:
+compiled without numba's reference counting (``_nrt=False``). Compiled with it, such a
+helper increments and decrements the count of every array argument on each call (an
+atomic operation each; the pruning pass leaves them where the helper has several returns
+or loops), and in the teacher's search those calls were most of the time: ``_child``
+alone made 18 of them per child, 0.6 million per decision of the H = 4 search. Integer
+work and control flow only change, so every result is the same bits (docs/speed.md)."""
+
+
+@_leaf
 def _feasible(board, piece, action):
     if not _STATIC[piece, action]:
         return False
@@ -65,7 +75,7 @@ def _feasible(board, piece, action):
     return True
 
 
-@njit(cache=True, nogil=True)
+@_leaf
 def _place(board, piece, action, out):
     """Drop, lock and clear onto ``out`` (20,); returns (lines, landing y, eroded cells)."""
     y = _ROWS - 1
@@ -109,7 +119,7 @@ def _place(board, piece, action, out):
     return lines, y, lines * cells
 
 
-@njit(cache=True, nogil=True)
+@_leaf
 def _landing_height(y, piece, action):
     """El-Tetris' landing height of a piece whose bounding box tops at row ``y``."""
     return (_ROWS - y) - (_HEIGHTS[piece, action] - 1) / 2.0
@@ -123,7 +133,7 @@ def _placed(n_boards, dtype):
             np.empty(n_boards, dtype=np.int64))
 
 
-@njit(cache=True, nogil=True)
+@_leaf
 def _store(k, board, piece, action, after, lines, dead, landing, eroded, out):
     """Place ``piece`` by ``action`` on ``board`` into ``out`` and write the result as
     entry ``k`` of the output arrays."""
@@ -136,7 +146,7 @@ def _store(k, board, piece, action, after, lines, dead, landing, eroded, out):
     eroded[k] = er
 
 
-@njit(cache=True, nogil=True)
+@_leaf
 def _top(board):
     """The first non-empty row (20 for an empty board)."""
     for r in range(_ROWS):
@@ -145,7 +155,7 @@ def _top(board):
     return _ROWS
 
 
-@njit(cache=True, nogil=True)
+@_leaf
 def _well_bits(row):
     """Well cells of one row mask: empty with both neighbours filled (walls count), shifted
     up by one (bits 1..10)."""
@@ -153,7 +163,7 @@ def _well_bits(row):
     return ~walled & (walled << 1) & (walled >> 1) & _INNER
 
 
-@njit(cache=True, nogil=True)
+@_leaf
 def _wells(board, mask, start, levels):
     """El-Tetris' cumulative wells of ``board | mask`` from row ``start`` down (the rows above
     must hold no well cell): a run of L well cells costs 1 + 2 + ... + L.
@@ -184,7 +194,7 @@ def _wells_row(well, levels, n_levels):
     return total, k
 
 
-@njit(cache=True, nogil=True)
+@_leaf
 def _tetris_features(board, well_column, out, levels):
     """``expert.tetris_board_features``' six integers of one board into ``out``."""
     bit = 1 << well_column
@@ -224,7 +234,7 @@ def _tetris_features(board, well_column, out, levels):
     out[5] = max_h
 
 
-@njit(cache=True, nogil=True)
+@_leaf
 def _eltetris_features(board, out, levels):
     """Row transitions, column transitions, holes and cumulative wells of one board."""
     start = max(_top(board) - 1, 0)
@@ -275,7 +285,7 @@ _LOWBIT = np.array([(x & -x).bit_length() - 1 for x in range(1 << T.COLS)], dtyp
 """The index of the lowest set bit of a row mask (-1 for 0)."""
 
 
-@njit(cache=True, nogil=True)
+@_leaf
 def _surface(board, well_column, h, out):
     """The six surface terms of one board into ``out`` (``expert.SURFACE_TERMS``):
 
@@ -387,7 +397,7 @@ def _well_terms(board, well_column, out):
     out[5] = ready
 
 
-@njit(cache=True, nogil=True)
+@_leaf
 def _surface_value(board, well_column, w, h, f):
     """The surface terms weighted by ``w`` (6,), summed left to right.
 
@@ -514,7 +524,7 @@ def _run_cost(mask):
     return total
 
 
-@njit(cache=True, nogil=True)
+@_leaf
 def _parent(board, well_column, m, wb, coltop, colwell, fcol, st):
     """What ``_child`` needs of a plan's board, once for all its children:
 
@@ -588,7 +598,7 @@ def _parent(board, well_column, m, wb, coltop, colwell, fcol, st):
     return not full
 
 
-@njit(cache=True, nogil=True, inline="always")
+@_leaf
 def _child(board, piece, action, well_column, m, wb, coltop, colwell, fcol, st, f, nr):
     """``_place`` and then ``_tetris_features`` and ``_well_terms`` of the board it makes,
     from ``_parent``'s figures of ``board`` and the piece's few rows, where the placement
@@ -719,19 +729,30 @@ def _scan(rows, pieces, over, landing, eroded, points, small, root, weights, low
     st = np.empty(8, dtype=np.int64)
     nr = np.empty(4, dtype=np.int64)
     m = 0
+    last = -1  # the plan whose board and root ``board``, ``quick`` and the figures are of
+    quick = False
     for i in range(n_plans):
         if over[i]:
             continue
-        for r in range(_ROWS):
-            board[r] = rows[i, r]
         g = root[i]
         piece = pieces[i]
-        # the low-stack children from the plan's figures, unless a surface term of the
-        # column heights is weighted
-        quick = low[g] and not (has_surface[g] and (surface[g, 0] != 0.0 or surface[g, 1] != 0.0
-                                                    or surface[g, 2] != 0.0))
-        if quick:
-            quick = _parent(board, well_column, rm, wb, coltop, colwell, fcol, st)
+        same = last >= 0 and root[last] == g
+        if same:
+            for r in range(_ROWS):
+                if rows[i, r] != board[r]:
+                    same = False
+                    break
+        last = i
+        if not same:  # a plan's children of each piece share its board's figures
+            for r in range(_ROWS):
+                board[r] = rows[i, r]
+            # the low-stack children from the plan's figures, unless a surface term of the
+            # column heights is weighted
+            quick = low[g] and not (has_surface[g] and (surface[g, 0] != 0.0
+                                                        or surface[g, 1] != 0.0
+                                                        or surface[g, 2] != 0.0))
+            if quick:
+                quick = _parent(board, well_column, rm, wb, coltop, colwell, fcol, st)
         k = 0  # children kept so far (``store``), in slots m .. m + k - 1, best first
         for a in range(T.N_ACTIONS):
             if not _feasible(board, piece, a):
@@ -901,7 +922,7 @@ def replay(root, actions, pieces):
 
 
 # ---------------------------------------------------------------------------- the engine's core
-@njit(cache=True, nogil=True)
+@_leaf
 def _mask_into(board, piece, out):
     """Write the feasible actions of ``piece`` on ``board`` into ``out (40,)``; returns
     whether any is."""

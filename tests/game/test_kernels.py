@@ -244,6 +244,49 @@ def test_children_best_skips_only_terms_of_zero_weight():
         assert on.any() and (plain[on] != got[on]).any(), k
 
 
+def test_children_best_of_one_board_asked_in_a_row_is_the_numpy_values():
+    """The ply asks each board for its children of the 7 pieces in a row, and the scan
+    reuses a plan's board figures for the next plan when its board and root are the same.
+    Here each board comes 7 times in a row under one root, then 7 times under a second
+    root whose stack mode or surface weights differ (so whether its children are counted
+    from the board's figures differs too), then under that root 7 times the same board but
+    for one cell, one plan of each run over: every value must be ``values``' bit for bit."""
+    rng = np.random.default_rng(13)
+    base = BOARDS[:60]
+    twin = base.copy()
+    twin[:, -1] ^= 1 << 3  # each board followed by itself less or plus one cell
+    twin[twin == T.FULL_ROW] ^= 1 << 4  # never a full row
+    n_b, n_roots = base.shape[0], 2 * base.shape[0]
+    # per board b, 7 plans each: b under root b, b under root n_b + b, then under that
+    # root the board one cell off; one plan of each run over
+    root = np.repeat(np.stack([np.arange(n_b), np.arange(n_b) + n_b,
+                               np.arange(n_b) + n_b], axis=1).ravel(), T.N_PIECES)
+    n = root.size
+    rows = np.repeat(np.stack([base, base, twin], axis=1).reshape(-1, T.ROWS), T.N_PIECES,
+                     axis=0)
+    plans = X._Plans(root, np.zeros(n, dtype=np.int64), rows,
+                     rng.uniform(0, 30, n), rng.integers(0, 9, n).astype(float),
+                     rng.integers(0, 70, n).astype(float), rng.random(n) < 0.2,
+                     np.arange(n) % T.N_PIECES == 3)
+    pieces = np.tile(np.arange(T.N_PIECES), plans.root.size // T.N_PIECES)
+    weights = np.array(X.tetris_params().weights) * rng.uniform(0.3, 3.0, (n_roots, 10))
+    low = np.ones(n_roots, dtype=bool)
+    low[n_b:][rng.random(n_b) < 0.4] = False  # the second root's stack high
+    surface = np.zeros((n_roots, 6))
+    column = rng.random(n_roots) < 0.3  # a column term weighted: no child counted
+    surface[column, 1] = rng.normal(0, 3, column.sum())
+    surface[:, 5] = rng.normal(0, 3, n_roots)
+    death = rng.uniform(100, 20000, n_roots)
+    got = plans.children_best(pieces, weights, low, 9, death, surface)
+    i, child = plans.children(pieces)
+    want = X._group_max(i, child.values(weights, low, 9, death, surface), plans.root.size)
+    assert got.tobytes() == want.tobytes()
+    alive = np.isfinite(got)
+    assert alive.sum() > plans.root.size // 2
+    assert (low[plans.root] & ~column[plans.root] & alive).any()  # counted children here
+    assert ((~low[plans.root] | column[plans.root]) & alive).any()  # and placed ones
+
+
 def test_surface_weights_round_trip_and_the_shipped_file_has_none():
     p = X.tetris_params()
     assert p.surface == () and "surface_weights" not in p.to_dict()
