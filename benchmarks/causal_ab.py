@@ -8,9 +8,9 @@ ratios to the first planner are printed as one JSON line. One torch thread.
 
     .venv/bin/python benchmarks/causal_ab.py --base /tmp/dt_base --denoiser v2 --K 64 --H 8
 
-Make the snapshot without numba's caches (``find DIR -name "*.nbi" -o -name "*.nbc"``,
-delete them): two trees whose caches other processes wrote once stopped inside a kernel
-here (``'descr' is NULL``), and ran once the caches were gone (docs/speed.md).
+With ``--base``, both trees' kernels are compiled in this process into a fresh numba
+cache folder: caches that two other processes wrote can give two different kernels one
+symbol name, and then one tree runs the other's (``_own_kernel_cache``; docs/speed.md).
 """
 
 from __future__ import annotations
@@ -90,6 +90,25 @@ def _build(bench, a, precision: str):
     return bench._build(cfg, arch, model, critic), bench.realistic_states(a.states)
 
 
+def _own_kernel_cache() -> None:
+    """Compile both trees' numba kernels in this process, into a fresh cache folder.
+
+    A kernel's machine-code symbol is its module's name and a counter of the process that
+    compiled it. Two trees' caches written by two processes can then hold one symbol name
+    each for two different functions, and once both are loaded here one tree's kernels
+    call the other's: where the two differ, a wrong result or a stop inside a kernel
+    (``NRT_adapt_ndarray_to_python``: ``'descr' is NULL``). Compiled here, every symbol
+    is this process's own (a few seconds a tree)."""
+    import os
+    import tempfile
+
+    os.environ["NUMBA_CACHE_DIR"] = tempfile.mkdtemp(prefix="causal_ab_numba_")
+    if "numba" in sys.modules:
+        from numba.core import config
+
+        config.reload_config()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--base", default=None)
@@ -116,6 +135,7 @@ def main() -> None:
     torch.set_num_threads(1)
     planners = {}
     if a.base:
+        _own_kernel_cache()
         base = Package(a.base)
         _use_tetris_weights(base, a.tetris_weights)
         planners["base"] = build(base, a, "fp32")
