@@ -135,6 +135,30 @@ def test_the_compiled_ply_has_no_fused_multiply_add():
     assert not any(op in asm for op in ("vfmadd", "vfmsub", "vfnmadd", "vfnmsub"))
 
 
+def test_the_search_helpers_count_no_references():
+    """``_child`` runs once per child of the search (36,000 times a decision at H = 4).
+    Compiled with numba's runtime it increments and decrements its 9 array arguments'
+    reference counts on every call (atomic operations, most of the search's time on a
+    Zen 5: docs/speed.md); ``kernels._leaf`` compiles it without. The machine code of an
+    uncached compile with its own options must call neither, and the same function
+    compiled with the runtime does (so the check can see them)."""
+    from numba import njit
+
+    def asm_of(options):
+        f = njit(**options)(K._child.py_func)
+        board = np.zeros(T.ROWS, dtype=np.int64)
+        scratch = [np.zeros(n, dtype=np.int64) for n in (T.ROWS + 1, T.ROWS, T.COLS, T.COLS,
+                                                         T.COLS, 8, 9, 4)]
+        f(board, 0, 0, 9, *scratch)
+        (sig,) = f.signatures
+        return f.inspect_asm(sig)
+
+    own = {k: v for k, v in K._child.targetoptions.items() if k not in ("nopython", "cache")}
+    assert "NRT_incref" not in asm_of(own) and "NRT_decref" not in asm_of(own)
+    with_runtime = asm_of({k: v for k, v in own.items() if k != "_nrt"})
+    assert "NRT_incref" in with_runtime and "NRT_decref" in with_runtime
+
+
 def _edge_boards(well: int) -> np.ndarray:
     """Boards at the kernels' loop bounds: empty; the stack's first row holding the well
     cell; a tower in the well column only; the well's run down to the floor under a full
