@@ -60,9 +60,10 @@ _leaf = njit(cache=True, nogil=True, _nrt=False)
 compiled without numba's reference counting (``_nrt=False``). Compiled with it, such a
 helper increments and decrements the count of every array argument on each call (an
 atomic operation each; the pruning pass leaves them where the helper has several returns
-or loops), and in the teacher's search those calls were most of the time: ``_child``
-alone made 18 of them per child, 0.6 million per decision of the H = 4 search. Integer
-work and control flow only change, so every result is the same bits (docs/speed.md)."""
+or loops), and in the teacher's search those calls were most of the time on a Zen 5:
+``_child`` alone made 18 of them per child, 0.6 million per decision of the H = 4 search.
+Integer work and control flow only change, so every result is the same bits
+(docs/speed.md). Such a helper cannot allocate an array."""
 
 
 @_leaf
